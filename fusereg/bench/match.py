@@ -1,0 +1,193 @@
+"""``fusereg bench match``: FUSE and its baselines on every pair of a correspondence dataset.
+
+For each shape: heat geodesics, GFE and a flow (trained, or reused from the flow cache). For each
+pair (source before target in name order): the maps of every method, scored by the metrics of
+:mod:`fusereg.metrics` against the dataset's ground truth. Prints a table of means and saves a
+JSON with per-pair values, the resolved config, versions and a ``summary``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fusereg.correspondence import EmbeddingIndex, match, match_anchor, match_knn, match_ot
+from fusereg.dataset import Dataset
+from fusereg.engine import FlowCache, FuseConfig, PreparedShape, embed_shape
+from fusereg.geodesics import geodesic_diameter
+from fusereg.metrics import (
+    GeodesicDistanceTable,
+    coverage,
+    dirichlet_energy,
+    euclidean_errors,
+    geodesic_errors,
+    max_pairwise_distance,
+    shape_edges,
+)
+from fusereg.progress import progress
+
+__all__ = ["BenchOptions", "run_match_benchmark", "format_table", "METHODS"]
+
+log = logging.getLogger(__name__)
+
+METHODS = ("fuse", "fuse_anchor", "knn", "ot")
+
+
+@dataclasses.dataclass(frozen=True)
+class BenchOptions:
+    """Benchmark settings.
+
+    Attributes:
+        pairs: evaluate a seeded random subset of this many pairs (0: all pairs).
+        seed: seeds the pair subset.
+        methods: which matchers to run.
+        geodesic: also compute geodesic errors (one heat solve per distinct target point).
+        ot_reg: entropic regularization of the OT baseline (relative to the mean cost).
+    """
+
+    pairs: int = 0
+    seed: int = 0
+    methods: tuple[str, ...] = METHODS
+    geodesic: bool = True
+    ot_reg: float = 0.01
+
+
+def _versions() -> dict:
+    import scipy
+    import torch
+
+    from fusereg import __version__
+
+    return {"fusereg": __version__, "torch": torch.__version__, "numpy": np.__version__, "scipy": scipy.__version__, "python": platform.python_version()}
+
+
+def _select_pairs(dataset: Dataset, opts: BenchOptions) -> list[tuple[str, str]]:
+    pairs = dataset.pairs()
+    if 0 < opts.pairs < len(pairs):
+        rng = np.random.default_rng(opts.seed)
+        pairs = [pairs[i] for i in sorted(rng.choice(len(pairs), opts.pairs, replace=False))]
+    return pairs
+
+
+def run_match_benchmark(
+    dataset: Dataset,
+    config: FuseConfig = FuseConfig(),
+    opts: BenchOptions = BenchOptions(),
+    cache: FlowCache | None = None,
+    show_progress: bool = True,
+) -> dict:
+    """Run the benchmark; returns the result dict that ``fusereg bench match`` writes as JSON."""
+    import torch
+
+    unknown = set(opts.methods) - set(METHODS)
+    if unknown:
+        raise ValueError(f"unknown methods {sorted(unknown)}; allowed: {', '.join(METHODS)}")
+    pairs = _select_pairs(dataset, opts)
+    needed = sorted({n for p in pairs for n in p}, key=dataset.names.index)
+    log.info("%d pairs over %d shapes, torch threads %d", len(pairs), len(needed), torch.get_num_threads())
+
+    prepared: dict[str, PreparedShape] = {}
+    for name in progress(needed, desc="shapes", disable=not show_progress):
+        shape, lm = dataset.load(name)
+        prepared[name] = embed_shape(shape, lm, config, cache, show_progress)
+
+    rows = []
+    by_target: dict[str, list[tuple[str, str]]] = {}
+    for a, b in pairs:
+        by_target.setdefault(b, []).append((a, b))
+    bar = progress(total=len(pairs), desc="pairs", disable=not show_progress)
+    for target_name, group in by_target.items():
+        tgt = prepared[target_name]
+        y = tgt.shape.points
+        eucl_norm = max_pairwise_distance(y)
+        table = GeodesicDistanceTable(tgt.solver) if opts.geodesic else None
+        geo_diam = geodesic_diameter(tgt.solver) if opts.geodesic else None
+        index = EmbeddingIndex(tgt.gfe.values)
+        for a, b in group:
+            src = prepared[a]
+            gt = dataset.ground_truth(a, b, len(src.shape.points), len(y))
+            known = gt >= 0
+            edges = shape_edges(src.shape)
+            row = {"source": a, "target": b}
+            for method in opts.methods:
+                if method == "fuse":
+                    corr = match(src.embedded, tgt.embedded, config.ode, index)
+                elif method == "fuse_anchor":
+                    corr = match_anchor(src.embedded, tgt.embedded, config.ode)
+                elif method == "knn":
+                    corr = match_knn(src.embedded, tgt.embedded, index)
+                else:
+                    corr = match_ot(src.embedded, tgt.embedded, reg=opts.ot_reg)
+                pred = corr.target_index
+                row[f"{method}_eucl"] = float(euclidean_errors(pred[known], gt[known], y, eucl_norm).mean())
+                if table is not None:
+                    row[f"{method}_geod"] = float(geodesic_errors(pred[known], gt[known], table, geo_diam).mean())
+                row[f"{method}_coverage"] = coverage(pred, len(y))
+                row[f"{method}_dirichlet"] = dirichlet_energy(pred, src.shape, y, edges)
+                row[f"{method}_map_s"] = corr.seconds
+            rows.append(row)
+            bar.update(1)
+        del table  # a full target table can be ~200 MB
+    bar.close()
+
+    def mean(key):
+        vals = [r[key] for r in rows if key in r]
+        return float(np.mean(vals)) if vals else None
+
+    summary = {f"{m}_{k}": mean(f"{m}_{k}") for m in opts.methods for k in ("eucl", "geod", "coverage", "dirichlet")}
+    trained = [p.train_s for p in prepared.values() if not p.cached]
+    summary.update(
+        {
+            "train_s_per_shape": float(np.median(trained)) if trained else None,
+            "geodesics_s_per_shape": float(np.median([p.geodesics_s for p in prepared.values()])),
+            "map_s_per_pair": float(np.median([r["fuse_map_s"] for r in rows])) if "fuse" in opts.methods else None,
+            "pairs": len(rows),
+            "shapes": len(prepared),
+            "flows_cached": sum(p.cached for p in prepared.values()),
+        }
+    )
+    if summary.get("fuse_eucl") is not None and summary.get("knn_eucl"):
+        summary["fuse_over_knn"] = summary["fuse_eucl"] / summary["knn_eucl"]
+    return {
+        "dataset": str(dataset.root),
+        "config": config.to_dict(),
+        "options": dataclasses.asdict(opts),
+        "versions": _versions(),
+        "torch_threads": torch.get_num_threads(),
+        "shapes": {
+            n: {"points": len(p.shape.points), "geodesics_s": p.geodesics_s, "train_s": p.train_s, "cached": p.cached, "gfe_scale": p.gfe.scale}
+            for n, p in prepared.items()
+        },
+        "pairs": rows,
+        "summary": summary,
+        "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+    }
+
+
+def format_table(result: dict) -> str:
+    """The summary as a plain-text table (means over pairs; lower is better but for coverage)."""
+    s = result["summary"]
+    methods = [m for m in result["options"]["methods"]]
+    cols = ("eucl", "geod", "coverage", "dirichlet")
+    lines = [f"{'method':<12}" + "".join(f"{c:>11}" for c in cols)]
+    for m in methods:
+        cells = []
+        for c in cols:
+            v = s.get(f"{m}_{c}")
+            cells.append(f"{v:>11.4f}" if v is not None else f"{'-':>11}")
+        lines.append(f"{m:<12}" + "".join(cells))
+    lines.append("")
+    fmt = lambda v, unit="": "-" if v is None else f"{v:.3f}{unit}"
+    lines.append(
+        f"pairs {s['pairs']}, shapes {s['shapes']} ({s['flows_cached']} flows cached); "
+        f"geodesics {fmt(s['geodesics_s_per_shape'], ' s')}/shape, training {fmt(s['train_s_per_shape'], ' s')}/shape, "
+        f"FUSE map {fmt(s['map_s_per_pair'], ' s')}/pair (medians)"
+    )
+    if "fuse_over_knn" in s:
+        lines.append(f"FUSE / KNN Euclidean error: {s['fuse_over_knn']:.3f}")
+    return "\n".join(lines)

@@ -1,0 +1,287 @@
+"""Anny bodies as plain triangle meshes with fixed, named extremity landmarks.
+
+A thin layer over the ``anny`` package (NAVER Labs' parametric human model):
+
+- :class:`AnnyBody` poses and shapes the model and returns its skin as a
+  :class:`~fusereg.shapes.TriangleMesh`: the largest connected piece only (Anny's eyes, teeth and
+  tongue are separate pieces, which would leave geodesic distances undefined), so every body has
+  the same N = 13,348 vertices, the same faces, and vertex i is the same point of the body on
+  every phenotype and pose. ``vertex_ids`` maps them back to Anny's template vertices.
+- :meth:`AnnyBody.landmarks` gives :data:`~fusereg.landmarks.HUMAN_LANDMARKS` as fixed vertex
+  indices, chosen once on the neutral body.
+- :func:`random_body` draws a seeded phenotype and a mild pose.
+
+Conventions (Anny's): metres, z up, the body faces -y, and x points to the body's left; Anny's
+``.L`` bones are on the body's left side. Anny's model data is built once (about 1-3 minutes)
+and cached under ``$ANNY_CACHE_DIR`` (default ``~/.cache/anny``); later loads take seconds.
+
+Pose: a dict mapping Anny bone labels (``AnnyBody.bone_labels``, e.g. ``"lowerarm01.L"``) to an
+axis-angle rotation (3,) in radians. Anny's default "local-ref" parameterization applies it about
+the bone's head, in world-aligned axes of the neutral pose, after the parent's rotation; bones
+left out keep the neutral pose. :attr:`AnnyBody.flexion_axes` and
+:attr:`AnnyBody.abduction_axes` give the axes that bend elbows and knees and swing the limbs.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import time
+from typing import Mapping
+
+import numpy as np
+
+from fusereg.errors import ConfigError
+from fusereg.landmarks import HUMAN_LANDMARKS, Landmarks
+from fusereg.shapes import TriangleMesh
+
+__all__ = ["AnnyBody", "random_body", "PHENOTYPE_RANGES"]
+
+log = logging.getLogger(__name__)
+
+#: Range of each phenotype value drawn by :func:`random_body` (all of Anny's lie in [0, 1]; on
+#: ``age``, 0.33 is a child, 0.67 a young adult and 1 an old one).
+PHENOTYPE_RANGES: dict[str, tuple[float, float]] = {
+    "gender": (0.0, 1.0),
+    "age": (0.55, 0.9),
+    "muscle": (0.2, 0.8),
+    "weight": (0.2, 0.8),
+    "height": (0.2, 0.8),
+    "proportions": (0.3, 0.7),
+}
+
+# Bone groups that make up each landmark's body part, and the bones whose direction points
+# along it (from the first bone's head towards the mean of the others' heads).
+_HAND_BONES = ("wrist", "finger", "metacarpal")
+_FOOT_BONES = ("foot", "toe")
+_FORWARD = np.array([0.0, -1.0, 0.0])  # Anny bodies face -y
+_SIDE = {"L": np.array([1.0, 0.0, 0.0]), "R": np.array([-1.0, 0.0, 0.0])}  # outwards, per side
+
+
+def _anny_cache_exists() -> bool:
+    from anny.models.model_data import CURRENT_DATA_VERSION
+    from anny.paths import get_anny_cache_path
+
+    root = get_anny_cache_path()
+    return root is not None and any((root / f"v{CURRENT_DATA_VERSION}").glob("build_compact_model_data_*.safetensors"))
+
+
+@functools.lru_cache(maxsize=None)
+def _anny_model(device: str = "cpu"):
+    """The Anny model, built once per process (and once per machine by Anny's own cache)."""
+    import anny  # lazy: heavy import (torch, roma)
+
+    if not _anny_cache_exists():
+        log.info("building the Anny body model once (cached afterwards); this takes a few minutes")
+    t0 = time.perf_counter()
+    # Dense linear blend skinning: plain torch, no NVIDIA Warp kernels to compile on CPU.
+    model = anny.Anny(skinning_method="lbs").to(device)
+    log.debug("Anny model ready in %.1fs", time.perf_counter() - t0)
+    return model
+
+
+def _largest_component(faces: np.ndarray, n: int) -> np.ndarray:
+    """Sorted vertex ids of the largest edge-connected piece of a triangle mesh."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
+    graph = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    _, label = connected_components(graph, directed=False)
+    return np.flatnonzero(label == np.bincount(label).argmax())
+
+
+class AnnyBody:
+    """Anny bodies of any phenotype and pose as :class:`TriangleMesh`, one shared topology.
+
+    Args:
+        device: torch device of the model ("cpu" or "cuda").
+
+    Attributes:
+        bone_labels: Anny's bone names, the keys a pose may use.
+        phenotype_labels: Anny's phenotype names, the keys a phenotype may use (values in [0, 1],
+            0.5 by default).
+        vertex_ids: (N,) Anny template vertex of each mesh vertex.
+        faces: (M, 3) triangles of every generated mesh, indexing its N vertices.
+        flexion_axes: bone label -> (3,) unit axis; a positive angle about it bends the elbow
+            (``lowerarm01.*``) or knee (``lowerleg01.*``), or swings the arm (``upperarm01.*``)
+            or thigh (``upperleg01.*``) forwards.
+        abduction_axes: bone label -> (3,) unit axis; a positive angle about it lifts the arm
+            (``upperarm01.*``) or thigh (``upperleg01.*``) sideways, away from the body.
+    """
+
+    def __init__(self, device: str = "cpu"):
+        self.device = device
+        self._model = _anny_model(device)
+        self.bone_labels: tuple[str, ...] = tuple(self._model.bone_labels)
+        self.phenotype_labels: tuple[str, ...] = tuple(self._model.phenotype_labels)
+        faces = self._model.faces.detach().cpu().numpy().astype(np.int64)
+        n_template = int(self._model.template_vertices.shape[0])
+        self.vertex_ids = _largest_component(faces, n_template)
+        remap = np.full(n_template, -1, dtype=np.int64)
+        remap[self.vertex_ids] = np.arange(len(self.vertex_ids))
+        keep = (remap[faces] >= 0).all(axis=1)
+        self.faces = remap[faces[keep]]
+        neutral, heads = self._forward({}, {})
+        self._choose_landmarks(neutral, heads)
+        self._choose_axes(heads)
+
+    @property
+    def n_vertices(self) -> int:
+        return len(self.vertex_ids)
+
+    # -- forward --------------------------------------------------------------------------------
+
+    def _forward(self, phenotype: Mapping[str, float], pose: Mapping[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+        """(N, 3) mesh vertices and (J, 3) posed bone heads, in metres."""
+        import torch
+        from scipy.spatial.transform import Rotation
+
+        model = self._model
+        deltas = {}
+        for label, rotvec in pose.items():
+            m = np.eye(4)
+            m[:3, :3] = Rotation.from_rotvec(rotvec).as_matrix()
+            deltas[label] = torch.as_tensor(m[None], dtype=model.dtype, device=model.device)
+        with torch.no_grad():
+            out = model(pose_parameters=deltas or None, phenotype_kwargs=dict(phenotype))
+        verts = out["vertices"][0].detach().cpu().numpy().astype(np.float64)
+        heads = out["bone_poses"][0, :, :3, 3].detach().cpu().numpy().astype(np.float64)
+        return verts[self.vertex_ids], heads
+
+    def _check_phenotype(self, phenotype: Mapping[str, float]) -> dict[str, float]:
+        unknown = sorted(set(phenotype) - set(self.phenotype_labels))
+        if unknown:
+            raise ConfigError(f"unknown phenotype key(s) {unknown}; allowed: {list(self.phenotype_labels)}")
+        out = {}
+        for key, value in phenotype.items():
+            v = float(value)
+            if not 0.0 <= v <= 1.0:
+                raise ConfigError(f"phenotype {key!r} = {value!r} must lie in [0, 1]")
+            out[key] = v
+        return out
+
+    def _check_pose(self, pose: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        unknown = sorted(set(pose) - set(self.bone_labels))
+        if unknown:
+            raise ConfigError(f"unknown bone label(s) {unknown} in pose; see AnnyBody.bone_labels, e.g. 'lowerarm01.L'")
+        out = {}
+        for label, rotvec in pose.items():
+            r = np.asarray(rotvec, dtype=np.float64)
+            if r.shape != (3,) or not np.isfinite(r).all():
+                raise ConfigError(f"pose[{label!r}]: expected a finite axis-angle vector of shape (3,), got {r.shape}")
+            out[label] = r
+        return out
+
+    def generate(
+        self,
+        phenotype: Mapping[str, float] | None = None,
+        pose: Mapping[str, np.ndarray] | None = None,
+        seed: int = 0,
+        name: str | None = None,
+    ) -> TriangleMesh:
+        """One body as a mesh of N vertices in metres (z up, facing -y).
+
+        Args:
+            phenotype: values in [0, 1] for some of ``phenotype_labels`` (others: 0.5).
+            pose: bone label -> (3,) axis-angle in radians (see module doc); others: neutral.
+            seed: when ``phenotype`` or ``pose`` is None, it is drawn by :func:`random_body`
+                with this seed; otherwise unused.
+            name: the mesh's name (default ``"anny_<seed>"``).
+        """
+        if phenotype is None or pose is None:
+            drawn_phenotype, drawn_pose = random_body(seed, self)
+            phenotype = drawn_phenotype if phenotype is None else phenotype
+            pose = drawn_pose if pose is None else pose
+        verts, _ = self._forward(self._check_phenotype(phenotype), self._check_pose(pose))
+        return TriangleMesh(verts, self.faces, name=name or f"anny_{seed}")
+
+    # -- landmarks ------------------------------------------------------------------------------
+
+    def _part(self, prefixes: tuple[str, ...], side: str | None) -> np.ndarray:
+        """Mesh vertices whose heaviest skinning bone starts with one of ``prefixes`` (on ``side``)."""
+        weights = self._model.vertex_bone_weights.detach().cpu().numpy()[self.vertex_ids]
+        bones = self._model.vertex_bone_indices.detach().cpu().numpy()[self.vertex_ids]
+        dominant = bones[np.arange(len(bones)), weights.argmax(axis=1)]
+        wanted = [
+            j
+            for j, label in enumerate(self.bone_labels)
+            if label.split(".")[0].rstrip("0123456789-").startswith(prefixes) and (side is None or label.endswith(f".{side}"))
+        ]
+        return np.flatnonzero(np.isin(dominant, wanted))
+
+    def _choose_landmarks(self, neutral: np.ndarray, heads: np.ndarray) -> None:
+        """Fix one vertex per landmark on the neutral body (0.5 phenotype, neutral pose)."""
+        head_part = self._part(("head",), None)
+        picks = {"head_top": int(head_part[np.argmax(neutral[head_part, 2])])}
+        bone = {label: j for j, label in enumerate(self.bone_labels)}
+        for side, word in (("R", "right"), ("L", "left")):
+            # Hand: the fingertip farthest along the forearm (elbow -> wrist).
+            axis = heads[bone[f"wrist.{side}"]] - heads[bone[f"lowerarm01.{side}"]]
+            part = self._part(_HAND_BONES, side)
+            picks[f"{word}_hand"] = int(part[np.argmax(neutral[part] @ axis)])
+            # Foot: the toe tip farthest along the foot (ankle -> toe joints).
+            toes = [j for label, j in bone.items() if label.startswith("toe") and label.endswith(f".{side}")]
+            axis = heads[toes].mean(axis=0) - heads[bone[f"foot.{side}"]]
+            part = self._part(_FOOT_BONES, side)
+            picks[f"{word}_foot"] = int(part[np.argmax(neutral[part] @ axis)])
+        self.landmark_indices: dict[str, int] = {name: picks[name] for name in HUMAN_LANDMARKS}
+
+    def landmarks(self, mesh: TriangleMesh | None = None) -> Landmarks:
+        """:data:`HUMAN_LANDMARKS` of a body from :meth:`generate` (the same vertices on all).
+
+        Raises ValueError when ``mesh`` does not have this model's N vertices.
+        """
+        if mesh is not None and len(mesh.points) != self.n_vertices:
+            raise ValueError(
+                f"{getattr(mesh, 'name', 'mesh')}: has {len(mesh.points)} vertices, an Anny body from "
+                f"AnnyBody.generate has {self.n_vertices}"
+            )
+        return Landmarks(HUMAN_LANDMARKS, np.array([self.landmark_indices[n] for n in HUMAN_LANDMARKS]))
+
+    # -- joint axes -----------------------------------------------------------------------------
+
+    def _choose_axes(self, heads: np.ndarray) -> None:
+        bone = {label: j for j, label in enumerate(self.bone_labels)}
+
+        def axis(parent: str, child: str, towards: np.ndarray) -> np.ndarray:
+            # A rotation about d x w by a positive angle turns the bone direction d towards w.
+            d = heads[bone[child]] - heads[bone[parent]]
+            a = np.cross(d / np.linalg.norm(d), towards)
+            return a / np.linalg.norm(a)
+
+        self.flexion_axes: dict[str, np.ndarray] = {}
+        self.abduction_axes: dict[str, np.ndarray] = {}
+        for s in ("L", "R"):
+            self.flexion_axes[f"upperarm01.{s}"] = axis(f"upperarm01.{s}", f"lowerarm01.{s}", _FORWARD)
+            self.flexion_axes[f"lowerarm01.{s}"] = axis(f"lowerarm01.{s}", f"wrist.{s}", _FORWARD)
+            self.flexion_axes[f"upperleg01.{s}"] = axis(f"upperleg01.{s}", f"lowerleg01.{s}", _FORWARD)
+            self.flexion_axes[f"lowerleg01.{s}"] = axis(f"lowerleg01.{s}", f"foot.{s}", -_FORWARD)  # knees bend back
+            self.abduction_axes[f"upperarm01.{s}"] = axis(f"upperarm01.{s}", f"lowerarm01.{s}", _SIDE[s])
+            self.abduction_axes[f"upperleg01.{s}"] = axis(f"upperleg01.{s}", f"lowerleg01.{s}", _SIDE[s])
+
+
+def random_body(seed: int, body: AnnyBody | None = None) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+    """A seeded (phenotype, pose) for :meth:`AnnyBody.generate`.
+
+    Phenotype values are uniform in :data:`PHENOTYPE_RANGES`. The pose bends each elbow by
+    5-60 degrees and each knee by 0-40, swings each arm -15..35 degrees forwards and lifts it
+    -15..20 sideways, and swings each thigh -10..25 forwards and 0..10 sideways: varied, but
+    far from self-contact. ``body`` supplies the joint axes (default: a shared :class:`AnnyBody`).
+    """
+    from scipy.spatial.transform import Rotation
+
+    body = body or AnnyBody()
+    rng = np.random.default_rng(seed)
+    phenotype = {k: float(rng.uniform(lo, hi)) for k, (lo, hi) in PHENOTYPE_RANGES.items()}
+    deg = np.deg2rad
+    pose: dict[str, np.ndarray] = {}
+    for s in ("L", "R"):
+        pose[f"lowerarm01.{s}"] = body.flexion_axes[f"lowerarm01.{s}"] * deg(rng.uniform(5, 60))
+        pose[f"lowerleg01.{s}"] = body.flexion_axes[f"lowerleg01.{s}"] * deg(rng.uniform(0, 40))
+        for limb, flex, lift in (("upperarm01", (-15, 35), (-15, 20)), ("upperleg01", (-10, 25), (0, 10))):
+            # Sideways lift first, then the forward swing, composed into one rotation.
+            r = Rotation.from_rotvec(body.abduction_axes[f"{limb}.{s}"] * deg(rng.uniform(*lift)))
+            r = Rotation.from_rotvec(body.flexion_axes[f"{limb}.{s}"] * deg(rng.uniform(*flex))) * r
+            pose[f"{limb}.{s}"] = r.as_rotvec()
+    return phenotype, pose

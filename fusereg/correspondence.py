@@ -1,0 +1,165 @@
+"""Point-to-point maps between two embedded shapes: FUSE and its baselines.
+
+- ``fuse``: the composed map. Source embeddings go back to the anchor by the source's inverse flow,
+  then forward to the target by the target's flow; each lands on its nearest target point in the
+  target's embedding space. Embedding coordinates beyond the flow's dimension (the orientation
+  channel, see :mod:`fusereg.embedding`) are pose-invariant labels, not distributions to
+  transport: they are carried through unchanged and take part in the nearest-neighbour search.
+- ``fuse_anchor``: both shapes go back to the anchor; nearest neighbour there.
+- ``knn``: nearest neighbour between the raw embeddings (no flows).
+- ``ot``: entropic optimal transport (Sinkhorn) between the raw embeddings with the squared
+  embedding distance as the cost; each source point goes to its heaviest target in the plan.
+
+All take :class:`Embedded` shapes and return a :class:`Correspondence`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Callable
+
+import numpy as np
+
+from fusereg.errors import ConfigError
+from fusereg.flow.shape_flow import ODEConfig, ShapeFlow
+
+__all__ = [
+    "Embedded",
+    "Correspondence",
+    "EmbeddingIndex",
+    "match",
+    "match_anchor",
+    "match_knn",
+    "match_ot",
+    "MATCHERS",
+]
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class Embedded:
+    """One shape as the matchers see it.
+
+    Attributes:
+        gfe: (N, L) embedding at the shape's points.
+        flow: its trained flow (needed by the FUSE matchers only).
+        name: for messages.
+    """
+
+    gfe: np.ndarray
+    flow: ShapeFlow | None = None
+    name: str = "shape"
+
+
+@dataclasses.dataclass(frozen=True)
+class Correspondence:
+    """A map from every source point to a target point.
+
+    Attributes:
+        target_index: (N_source,) index of the matched target point.
+        distance: (N_source,) distance to that match in the space where it was found (lower means
+            a closer, more confident match).
+        method: which matcher made it.
+        seconds: wall time of the map (flows and nearest neighbours; not training).
+    """
+
+    target_index: np.ndarray
+    distance: np.ndarray
+    method: str
+    seconds: float
+
+
+class EmbeddingIndex:
+    """A KD-tree over a shape's embedding, built once and queried by many maps."""
+
+    def __init__(self, values: np.ndarray):
+        from scipy.spatial import cKDTree
+
+        self.values = np.asarray(values, dtype=np.float64)
+        self._tree = cKDTree(self.values)
+
+    def query(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(distance, index) of the nearest indexed point for each row of x (n, L)."""
+        d, i = self._tree.query(np.asarray(x, dtype=np.float64), workers=-1)
+        return d, i.astype(np.int64)
+
+
+def _need_flow(e: Embedded, method: str) -> ShapeFlow:
+    if e.flow is None:
+        raise ConfigError(f"{method}: shape {e.name!r} has no trained flow")
+    if e.flow.dim > e.gfe.shape[1]:
+        raise ConfigError(f"{method}: flow of {e.name!r} has dimension {e.flow.dim}, embedding only {e.gfe.shape[1]}")
+    return e.flow
+
+
+def _check_dims(source: Embedded, target: Embedded) -> None:
+    if source.gfe.shape[1] != target.gfe.shape[1]:
+        raise ConfigError(
+            f"embeddings differ in dimension: {source.name!r} has {source.gfe.shape[1]}, {target.name!r} has {target.gfe.shape[1]}"
+        )
+
+
+def match(source: Embedded, target: Embedded, ode: ODEConfig = ODEConfig(), index: EmbeddingIndex | None = None) -> Correspondence:
+    """FUSE: target.flow.forward(source.flow.inverse(source.gfe)), then nearest target point."""
+    _check_dims(source, target)
+    t0 = time.perf_counter()
+    k = _need_flow(source, "fuse").dim
+    if _need_flow(target, "fuse").dim != k:
+        raise ConfigError(f"fuse: flows of {source.name!r} and {target.name!r} differ in dimension")
+    y = target.flow.forward(source.flow.inverse(source.gfe[:, :k], ode), ode)
+    d, i = (index or EmbeddingIndex(target.gfe)).query(np.hstack([y, source.gfe[:, k:]]))
+    return Correspondence(i, d, "fuse", time.perf_counter() - t0)
+
+
+def match_anchor(source: Embedded, target: Embedded, ode: ODEConfig = ODEConfig()) -> Correspondence:
+    """FUSE in the anchor: both shapes inverted to the Gaussian, nearest neighbour there."""
+    _check_dims(source, target)
+    t0 = time.perf_counter()
+    k = _need_flow(source, "fuse_anchor").dim
+    zs = source.flow.inverse(source.gfe[:, :k], ode)
+    zt = _need_flow(target, "fuse_anchor").inverse(target.gfe[:, :k], ode)
+    d, i = EmbeddingIndex(np.hstack([zt, target.gfe[:, k:]])).query(np.hstack([zs, source.gfe[:, k:]]))
+    return Correspondence(i, d, "fuse_anchor", time.perf_counter() - t0)
+
+
+def match_knn(source: Embedded, target: Embedded, index: EmbeddingIndex | None = None) -> Correspondence:
+    """Baseline: nearest target point in the raw embedding."""
+    _check_dims(source, target)
+    t0 = time.perf_counter()
+    d, i = (index or EmbeddingIndex(target.gfe)).query(source.gfe)
+    return Correspondence(i, d, "knn", time.perf_counter() - t0)
+
+
+def match_ot(source: Embedded, target: Embedded, reg: float = 0.05, max_iter: int = 1000, max_points: int = 8000) -> Correspondence:
+    """Baseline: entropic OT between the embeddings, uniform weights, squared-distance cost.
+
+    ``reg`` is the entropic regularization relative to the mean cost (the cost matrix is divided by
+    its mean, so ``reg`` is dimensionless). Each source point maps to its heaviest target in the
+    plan. Dense: memory grows as N x M, so shapes above ``max_points`` are refused.
+    """
+    import ot  # lazy: POT
+    import torch
+
+    _check_dims(source, target)
+    n, m = len(source.gfe), len(target.gfe)
+    if max(n, m) > max_points:
+        raise ConfigError(f"ot: {n} x {m} points exceed max_points={max_points} (dense plan)")
+    t0 = time.perf_counter()
+    xs = torch.as_tensor(source.gfe, dtype=torch.float32)
+    xt = torch.as_tensor(target.gfe, dtype=torch.float32)
+    cost = torch.cdist(xs, xt) ** 2
+    cost = cost / cost.mean()
+    a, b = torch.full((n,), 1.0 / n), torch.full((m,), 1.0 / m)
+    plan = ot.sinkhorn(a, b, cost, reg, method="sinkhorn_log", numItermax=max_iter, stopThr=1e-6)
+    i = torch.argmax(plan, dim=1).numpy().astype(np.int64)
+    d = np.linalg.norm(source.gfe - target.gfe[i], axis=1)
+    return Correspondence(i, d, "ot", time.perf_counter() - t0)
+
+
+#: name -> matcher(source, target, **params)
+MATCHERS: dict[str, Callable[..., Correspondence]] = {
+    "fuse": match,
+    "fuse_anchor": match_anchor,
+    "knn": match_knn,
+    "ot": match_ot,
+}

@@ -1,0 +1,170 @@
+"""The FUSE engine end to end for one shape: geodesics -> GFE -> flow (trained or cached).
+
+:class:`FuseConfig` gathers every setting that changes a result; :func:`embed_shape` turns a
+shape and its landmarks into an :class:`~fusereg.correspondence.Embedded` ready for matching, and
+:class:`FlowCache` keeps trained flows on disk keyed by everything they depend on.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fusereg.correspondence import Embedded
+from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
+from fusereg.errors import CheckpointError
+from fusereg.flow import ArchConfig, ODEConfig, ShapeFlow, TrainConfig, train_flow
+from fusereg.geodesics import HeatGeodesicSolver
+from fusereg.landmarks import Landmarks
+
+__all__ = ["FuseConfig", "FlowCache", "PreparedShape", "embed_shape", "default_cache_dir"]
+
+log = logging.getLogger(__name__)
+
+
+@dataclasses.dataclass(frozen=True)
+class FuseConfig:
+    """Everything that defines a FUSE result.
+
+    Attributes:
+        embedding: how the GFE is computed.
+        arch: the velocity network.
+        train: flow-matching training.
+        ode: integration used by the maps.
+    """
+
+    embedding: EmbeddingSpec = dataclasses.field(default_factory=EmbeddingSpec)
+    arch: ArchConfig = dataclasses.field(default_factory=ArchConfig)
+    train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
+    ode: ODEConfig = dataclasses.field(default_factory=ODEConfig)
+
+    def to_dict(self) -> dict:
+        return {
+            "embedding": self.embedding.to_dict(),
+            "arch": dataclasses.asdict(self.arch),
+            "train": dataclasses.asdict(self.train),
+            "ode": dataclasses.asdict(self.ode),
+        }
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "FuseConfig":
+        from fusereg.config import build_dataclass
+
+        return cls(
+            embedding=EmbeddingSpec.from_dict({**EmbeddingSpec().to_dict(), **d.get("embedding", {})}),
+            arch=build_dataclass(ArchConfig, d.get("arch", {}), "arch"),
+            train=build_dataclass(TrainConfig, d.get("train", {}), "train"),
+            ode=build_dataclass(ODEConfig, d.get("ode", {}), "ode"),
+        )
+
+
+def default_cache_dir() -> Path:
+    """``$FUSEREG_CACHE_DIR``, else ``~/.cache/fusereg``."""
+    return Path(os.environ.get("FUSEREG_CACHE_DIR", Path.home() / ".cache" / "fusereg"))
+
+
+class FlowCache:
+    """Trained flows on disk, one safetensors file per (shape content, landmarks, settings)."""
+
+    def __init__(self, root: str | Path | None = None):
+        self.root = Path(root) if root is not None else default_cache_dir() / "flows"
+
+    @staticmethod
+    def key(shape, landmarks: Landmarks, config: FuseConfig) -> str:
+        from fusereg import __version__
+
+        h = hashlib.sha256()
+        h.update(np.ascontiguousarray(shape.points, dtype=np.float64).tobytes())
+        faces = getattr(shape, "faces", None)
+        if faces is not None:
+            h.update(np.ascontiguousarray(faces, dtype=np.int64).tobytes())
+        h.update(json.dumps(landmarks.to_json(), sort_keys=True).encode())
+        settings = {k: v for k, v in config.to_dict().items() if k != "ode"}  # ODE does not change the flow
+        settings["train"].pop("device", None)
+        flow_dims = len(config.embedding.landmarks)
+        h.update(json.dumps({"settings": settings, "flow_dims": flow_dims, "version": __version__}, sort_keys=True).encode())
+        return h.hexdigest()[:24]
+
+    def path(self, key: str) -> Path:
+        return self.root / f"{key}.safetensors"
+
+    def load(self, key: str) -> ShapeFlow | None:
+        path = self.path(key)
+        if not path.is_file():
+            return None
+        try:
+            return ShapeFlow.load(path)
+        except CheckpointError as exc:
+            log.warning("ignoring unreadable cached flow (%s); it will be retrained", exc)
+            return None
+
+    def save(self, key: str, flow: ShapeFlow) -> Path:
+        return flow.save(self.path(key))
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class PreparedShape:
+    """A shape with its solver, embedding and flow, plus how long each took.
+
+    Attributes:
+        shape: the mesh or cloud.
+        landmarks: its landmarks.
+        solver: heat-method solver (reusable for metrics).
+        gfe: its geodesic embedding.
+        flow: its trained flow.
+        geodesics_s: seconds for the factorization and the landmark solves.
+        train_s: seconds spent training (0 when the flow came from the cache).
+        cached: whether the flow came from the cache.
+    """
+
+    shape: object
+    landmarks: Landmarks
+    solver: HeatGeodesicSolver
+    gfe: GeodesicEmbedding
+    flow: ShapeFlow
+    geodesics_s: float
+    train_s: float
+    cached: bool
+
+    @property
+    def embedded(self) -> Embedded:
+        return Embedded(self.gfe.values, self.flow, getattr(self.shape, "name", "shape"))
+
+
+def embed_shape(
+    shape,
+    landmarks: Landmarks,
+    config: FuseConfig = FuseConfig(),
+    cache: FlowCache | None = None,
+    show_progress: bool = True,
+) -> PreparedShape:
+    """Geodesics, GFE and a flow for one shape; the flow is loaded from ``cache`` when present."""
+    name = getattr(shape, "name", "shape")
+    t0 = time.perf_counter()
+    solver = HeatGeodesicSolver(shape, config.embedding.t_coef)
+    gfe = compute_gfe(shape, landmarks, config.embedding, solver)
+    geodesics_s = time.perf_counter() - t0
+
+    key = FlowCache.key(shape, landmarks, config) if cache is not None else None
+    flow = cache.load(key) if cache is not None else None
+    cached, train_s = flow is not None, 0.0
+    if flow is None:
+        rng = np.random.default_rng(config.train.seed)
+        samples = shape.sample(config.train.pool_size, rng)
+        t1 = time.perf_counter()
+        meta = {"embedding": config.embedding.to_dict(), "shape": name, "gfe_scale": gfe.scale}
+        # Flows carry the geodesic coordinates only; extra channels ride along (see correspondence).
+        data = gfe.at(samples)[:, : len(config.embedding.landmarks)]
+        flow = train_flow(data, config.arch, config.train, meta, show_progress, desc=name)
+        train_s = time.perf_counter() - t1
+        if cache is not None:
+            cache.save(key, flow)
+    log.info("%s: geodesics %.2fs, flow %s", name, geodesics_s, "cached" if cached else f"trained in {train_s:.1f}s")
+    return PreparedShape(shape, landmarks, solver, gfe, flow, geodesics_s, train_s, cached)

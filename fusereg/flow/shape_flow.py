@@ -1,0 +1,141 @@
+"""A trained per-shape flow: anchor N(0, I) <-> the shape's embedding distribution.
+
+Saved as one safetensors file (weights and standardization) whose header metadata holds JSON:
+architecture, embedding spec, training config, seed, statistics and the package version. Loading
+never unpickles anything.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from fusereg.errors import CheckpointError
+from fusereg.flow.model import ArchConfig, VelocityMLP
+from fusereg.flow.solver import integrate
+from fusereg.flow.train import STANDARDIZERS, TrainConfig, train_velocity
+
+__all__ = ["ShapeFlow", "ODEConfig", "train_flow", "FORMAT"]
+
+FORMAT = "fusereg.shape_flow/1"
+
+
+@dataclasses.dataclass(frozen=True)
+class ODEConfig:
+    """Integration of a flow: method (see ``fusereg.flow.solver.STEPPERS``) and steps per direction."""
+
+    method: str = "midpoint"
+    forward_steps: int = 4
+    inverse_steps: int = 4
+
+    def __post_init__(self):
+        from fusereg.errors import ConfigError
+        from fusereg.flow.solver import STEPPERS
+
+        if self.method not in STEPPERS:
+            raise ConfigError(f"ode.method = {self.method!r}; allowed: {', '.join(STEPPERS)}")
+        if self.forward_steps < 1 or self.inverse_steps < 1:
+            raise ConfigError("ode.forward_steps and ode.inverse_steps must be >= 1")
+
+
+class ShapeFlow:
+    """Velocity net plus the per-dimension standardization of the shape's embedding.
+
+    The net works on standardized coordinates y = (x - mean) / std; ``forward`` returns and
+    ``inverse`` takes embedding coordinates x.
+    """
+
+    def __init__(self, model: VelocityMLP, mean: np.ndarray, std: np.ndarray, meta: dict | None = None):
+        self.model = model.eval()
+        self.mean = torch.as_tensor(np.asarray(mean), dtype=torch.float32)
+        self.std = torch.as_tensor(np.asarray(std), dtype=torch.float32)
+        self.meta = dict(meta or {})
+
+    @property
+    def dim(self) -> int:
+        return self.model.dim
+
+    def _run(self, y: torch.Tensor, t0: float, t1: float, steps: int, method: str) -> torch.Tensor:
+        with torch.inference_mode():
+            return integrate(self.model, y, t0, t1, steps, method)
+
+    def forward(self, z, ode: ODEConfig = ODEConfig()) -> np.ndarray:
+        """Anchor samples z (n, dim) -> embedding points (n, dim)."""
+        y = self._run(torch.as_tensor(np.asarray(z), dtype=torch.float32), 0.0, 1.0, ode.forward_steps, ode.method)
+        return (y * self.std + self.mean).numpy().astype(np.float64)
+
+    def inverse(self, x, ode: ODEConfig = ODEConfig()) -> np.ndarray:
+        """Embedding points x (n, dim) -> anchor coordinates (n, dim)."""
+        y = (torch.as_tensor(np.asarray(x), dtype=torch.float32) - self.mean) / self.std
+        return self._run(y, 1.0, 0.0, ode.inverse_steps, ode.method).numpy().astype(np.float64)
+
+    def sample(self, n: int, seed: int = 0, ode: ODEConfig = ODEConfig()) -> np.ndarray:
+        """n draws from the learned embedding distribution."""
+        g = torch.Generator().manual_seed(seed)
+        return self.forward(torch.randn(n, self.dim, generator=g), ode)
+
+    # --- persistence ---------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        from safetensors.torch import save_file
+
+        from fusereg.io import atomic_path
+
+        tensors = {f"model.{k}": v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()}
+        tensors["mean"], tensors["std"] = self.mean.contiguous(), self.std.contiguous()
+        header = {"format": FORMAT, "dim": self.dim, "arch": dataclasses.asdict(self.model.arch), **self.meta}
+        with atomic_path(path) as tmp:
+            save_file(tensors, tmp, metadata={"fusereg": json.dumps(header, sort_keys=True)})
+        return Path(path)
+
+    @classmethod
+    def load(cls, path: str | Path) -> "ShapeFlow":
+        from safetensors import SafetensorError, safe_open
+
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no such flow file")
+        try:
+            with safe_open(str(path), framework="pt") as fh:
+                raw = (fh.metadata() or {}).get("fusereg")
+                tensors = {k: fh.get_tensor(k) for k in fh.keys()}
+        except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+            raise CheckpointError(f"{path}: not a readable safetensors file (truncated or corrupt?): {exc}") from None
+        if raw is None:
+            raise CheckpointError(f"{path}: safetensors file without fusereg metadata; not a fusereg flow")
+        try:
+            header = json.loads(raw)
+        except json.JSONDecodeError:
+            raise CheckpointError(f"{path}: fusereg metadata is not valid JSON") from None
+        if header.get("format") != FORMAT:
+            raise CheckpointError(f"{path}: format {header.get('format')!r}, expected {FORMAT!r}")
+        try:
+            model = VelocityMLP(int(header["dim"]), ArchConfig(**header["arch"]))
+            state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
+            model.load_state_dict(state, strict=True)
+            mean, std = tensors["mean"].numpy(), tensors["std"].numpy()
+        except (KeyError, TypeError, RuntimeError) as exc:
+            raise CheckpointError(f"{path}: weights do not match the stored architecture: {exc}") from None
+        meta = {k: v for k, v in header.items() if k not in ("format", "dim", "arch")}
+        return cls(model, mean, std, meta)
+
+
+def train_flow(
+    data: np.ndarray,
+    arch: ArchConfig = ArchConfig(),
+    cfg: TrainConfig = TrainConfig(),
+    meta: dict | None = None,
+    show_progress: bool = True,
+    desc: str = "flow",
+) -> ShapeFlow:
+    """Standardize ``data`` (n, dim) (``cfg.standardize``) and train a flow onto it."""
+    from fusereg import __version__
+
+    data = np.asarray(data, dtype=np.float64)
+    mean, std = STANDARDIZERS[cfg.standardize](data)
+    model, stats = train_velocity((data - mean) / std, arch, cfg, show_progress, desc)
+    info = {"train": dataclasses.asdict(cfg), "stats": stats, "version": __version__, **(meta or {})}
+    return ShapeFlow(model, mean, std, info)

@@ -1,0 +1,24 @@
+"""One progress helper for all long work, so bars look alike and obey --quiet."""
+
+from __future__ import annotations
+
+import os
+import sys
+
+from tqdm.auto import tqdm
+
+__all__ = ["progress", "set_quiet"]
+
+_QUIET = [os.environ.get("FUSEREG_QUIET", "") not in ("", "0")]
+
+
+def set_quiet(quiet: bool) -> None:
+    """Silence (or restore) every progress bar of this process."""
+    _QUIET[0] = bool(quiet)
+
+
+def progress(iterable=None, desc: str = "", total: int | None = None, disable: bool = False, **kw):
+    """A tqdm bar on stderr; hidden when quiet, or when stderr is not a terminal and
+    FUSEREG_PROGRESS is unset (keeps logs and CI output clean)."""
+    hidden = disable or _QUIET[0] or (not sys.stderr.isatty() and not os.environ.get("FUSEREG_PROGRESS"))
+    return tqdm(iterable, desc=desc, total=total, disable=hidden, leave=False, dynamic_ncols=True, **kw)

@@ -1,0 +1,242 @@
+"""Off-screen pictures of shapes and maps (PyVista / VTK, headless through EGL).
+
+- :func:`correspondence_colors`: a smooth colour per point from its normalized coordinates; a map
+  is shown by painting the target with them and pulling them back to the source.
+- :func:`render_correspondence`: source and target side by side, from the front and from behind.
+- :func:`render_error`: a per-point heat map on one shape, with a colour bar.
+
+Shapes are plain arrays: points (N, 3) and faces (M, 3), or faces None for a point cloud (drawn
+as small spheres). The view is chosen from the shapes' extent: the longest axis points up and
+the camera looks along the thinnest (for an Anny body, z up, seen from -y: the front); both can
+be given instead. PNGs are
+written atomically. PyVista is imported inside the functions, so importing this module is cheap.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["correspondence_colors", "pulled_back_colors", "render_correspondence", "render_error", "LANDMARK_COLORS"]
+
+# VTK's default X11 window fails without a display; EGL renders on the GPU or Mesa headless.
+os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
+
+#: Colour of the i-th landmark on every shape (so the same landmark looks the same on both).
+LANDMARK_COLORS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4", "#f032e6", "#bfef45")
+
+_WINDOW = (1600, 900)
+_BACKGROUND = "white"
+
+
+def correspondence_colors(points: np.ndarray) -> np.ndarray:
+    """(N, 3) RGB in [0, 1] varying smoothly over ``points`` (N, 3).
+
+    Each coordinate is normalized to [0, 1] over the shape's 1st-99th percentile range (robust to
+    stray points), then mapped through a smooth ramp so the colours stay saturated.
+    """
+    points = np.asarray(points, dtype=np.float64)
+    if points.ndim != 2 or points.shape[1] != 3:
+        raise ValueError(f"expected points of shape (N, 3), got {points.shape}")
+    lo, hi = np.percentile(points, [1, 99], axis=0)
+    u = np.clip((points - lo) / np.maximum(hi - lo, 1e-12), 0.0, 1.0)
+    return 0.1 + 0.85 * (3 * u**2 - 2 * u**3)  # smoothstep: keeps the ends apart and the middle vivid
+
+
+def pulled_back_colors(target_points: np.ndarray, target_index: np.ndarray) -> np.ndarray:
+    """(N_source, 3) colours of the matched target points: the source as the map sees it."""
+    return correspondence_colors(target_points)[np.asarray(target_index)]
+
+
+def _indices(landmarks) -> np.ndarray | None:
+    if landmarks is None:
+        return None
+    return np.asarray(getattr(landmarks, "indices", landmarks), dtype=np.int64).ravel()
+
+
+def _frame(points: np.ndarray, up=None, front=None) -> tuple[np.ndarray, np.ndarray]:
+    """(up, front) unit vectors of the view; the first panel's camera sits on the front side.
+
+    Unless given, up is the coordinate axis of largest spread (standard deviation, which a limb
+    sticking out barely moves), and front the negative axis of least spread among the other two.
+    """
+    spread = np.asarray(points, dtype=np.float64).std(axis=0)
+    eye = np.eye(3)
+    up = eye[int(np.argmax(spread))] if up is None else np.asarray(up, dtype=np.float64)
+    up = up / np.linalg.norm(up)
+    if front is None:
+        others = [a for a in range(3) if a != int(np.argmax(np.abs(up)))]
+        front = -eye[min(others, key=lambda a: spread[a])]
+    front = np.asarray(front, dtype=np.float64)
+    front = front - (front @ up) * up
+    if np.linalg.norm(front) < 1e-9:
+        raise ValueError("the view's front direction must not be parallel to its up direction")
+    return up, front / np.linalg.norm(front)
+
+
+def _polydata(points: np.ndarray, faces: np.ndarray | None):
+    import pyvista as pv
+
+    if faces is None:
+        return pv.PolyData(np.asarray(points, dtype=np.float64))
+    return pv.PolyData.from_regular_faces(np.asarray(points, dtype=np.float64), np.asarray(faces, dtype=np.int64))
+
+
+def _add_shape(plotter, points, faces, offset, colors=None, scalars=None, **kw) -> None:
+    mesh = _polydata(points + offset, faces)
+    style = {"smooth_shading": True} if faces is not None else {"render_points_as_spheres": True, "point_size": 5}
+    if colors is not None:
+        mesh.point_data["rgb"] = (np.clip(colors, 0, 1) * 255).astype(np.uint8)
+        plotter.add_mesh(mesh, scalars="rgb", rgb=True, **style, **kw)
+    else:
+        mesh.point_data["value"] = scalars
+        plotter.add_mesh(mesh, scalars="value", **style, **kw)
+
+
+def _add_landmarks(plotter, points, offset, landmarks, radius) -> None:
+    import pyvista as pv
+
+    for k, i in enumerate(_indices(landmarks)):
+        plotter.add_mesh(pv.Sphere(radius=radius, center=points[i] + offset), color=LANDMARK_COLORS[k % len(LANDMARK_COLORS)])
+
+
+def _centered(points: np.ndarray) -> np.ndarray:
+    points = np.asarray(points, dtype=np.float64)
+    return points - 0.5 * (points.min(axis=0) + points.max(axis=0))
+
+
+def _screenshot(plotter, path: str | Path) -> Path:
+    from fusereg.io import atomic_path
+
+    path = Path(path)
+    try:
+        with atomic_path(path) as tmp:
+            plotter.screenshot(tmp)
+    finally:
+        plotter.close()
+    return path
+
+
+def render_correspondence(
+    source_points: np.ndarray,
+    source_faces: np.ndarray | None,
+    target_points: np.ndarray,
+    target_faces: np.ndarray | None,
+    target_index: np.ndarray,
+    path: str | Path,
+    landmarks_src=None,
+    landmarks_tgt=None,
+    title: str | None = None,
+    *,
+    up=None,
+    front=None,
+) -> Path:
+    """PNG of a map: target coloured by :func:`correspondence_colors`, source by the pulled-back colours.
+
+    Two panels (front and back), each with the source on the left and the target on the right.
+
+    Args:
+        source_points, target_points: (N, 3) and (M, 3) positions.
+        source_faces, target_faces: (F, 3) triangles, or None for a point cloud.
+        target_index: (N,) matched target point of each source point.
+        path: the PNG to write.
+        landmarks_src, landmarks_tgt: optional :class:`~fusereg.landmarks.Landmarks` or index
+            arrays, drawn as spheres (the k-th landmark in the same colour on both).
+        title: text at the top.
+        up, front: optional (3,) view directions (see module doc; for Anny bodies z up and -y front).
+    """
+    import pyvista as pv
+
+    src, tgt = _centered(source_points), _centered(target_points)
+    target_index = np.asarray(target_index, dtype=np.int64).ravel()
+    if len(target_index) != len(src):
+        raise ValueError(f"target_index has {len(target_index)} entries, the source has {len(src)} points")
+    if len(target_index) and (target_index.min() < 0 or target_index.max() >= len(tgt)):
+        raise ValueError(f"target_index must lie in [0, {len(tgt)})")
+    tgt_colors = correspondence_colors(tgt)
+    src_colors = tgt_colors[target_index]
+    up, front = _frame(np.concatenate([src, tgt]), up, front)
+    size = max(np.ptp(src, axis=0).max(), np.ptp(tgt, axis=0).max())
+    radius = 0.018 * size
+
+    plotter = pv.Plotter(off_screen=True, window_size=_WINDOW, shape=(1, 2), border=False)
+    plotter.set_background(_BACKGROUND)
+    for col, look in enumerate((-front, front)):  # camera in front, then behind
+        plotter.subplot(0, col)
+        right = np.cross(look, up)  # screen right
+        # Half-widths on screen; the gap keeps the two apart by 10% of the larger shape.
+        half_gap = 0.5 * (np.abs(src @ right).max() + np.abs(tgt @ right).max()) + 0.05 * size
+        off_src, off_tgt = -half_gap * right, half_gap * right
+        _add_shape(plotter, src, source_faces, off_src, colors=src_colors)
+        _add_shape(plotter, tgt, target_faces, off_tgt, colors=tgt_colors)
+        if landmarks_src is not None:
+            _add_landmarks(plotter, src, off_src, landmarks_src, radius)
+        if landmarks_tgt is not None:
+            _add_landmarks(plotter, tgt, off_tgt, landmarks_tgt, radius)
+        plotter.add_text(("front" if col == 0 else "back") + ":  source (pulled-back colours)  |  target", position="lower_edge", font_size=10, color="black")
+        if title and col == 0:
+            plotter.add_text(title, position="upper_left", font_size=12, color="black")
+        plotter.view_vector(-look, viewup=up)
+        plotter.reset_camera()
+        plotter.camera.zoom(1.15)
+    return _screenshot(plotter, path)
+
+
+def render_error(
+    points: np.ndarray,
+    faces: np.ndarray | None,
+    errors: np.ndarray,
+    path: str | Path,
+    title: str | None = None,
+    label: str = "error",
+    clim: tuple[float, float] | None = None,
+    *,
+    up=None,
+    front=None,
+) -> Path:
+    """PNG heat map of a per-point value (e.g. a map's error at each source point), front and back.
+
+    Args:
+        points: (N, 3) positions; faces: (F, 3) triangles or None for a point cloud.
+        errors: (N,) values; low is pale, high is dark red.
+        path: the PNG to write.
+        title: text at the top; label: the colour bar's title.
+        clim: colour range (default: 0 to the 99th percentile, so a few outliers do not wash
+            out the rest).
+        up, front: optional (3,) view directions, as in :func:`render_correspondence`.
+    """
+    import pyvista as pv
+
+    pts = _centered(points)
+    errors = np.asarray(errors, dtype=np.float64).ravel()
+    if len(errors) != len(pts):
+        raise ValueError(f"errors has {len(errors)} entries, the shape has {len(pts)} points")
+    if clim is None:
+        finite = errors[np.isfinite(errors)]
+        top = float(np.percentile(finite, 99)) if len(finite) else 1.0
+        clim = (0.0, top if top > 0 else 1.0)
+    up, front = _frame(pts, up, front)
+
+    plotter = pv.Plotter(off_screen=True, window_size=_WINDOW, shape=(1, 2), border=False)
+    plotter.set_background(_BACKGROUND)
+    for col, look in enumerate((-front, front)):
+        plotter.subplot(0, col)
+        _add_shape(
+            plotter,
+            pts,
+            faces,
+            np.zeros(3),
+            scalars=errors,
+            cmap="YlOrRd",
+            clim=clim,
+            show_scalar_bar=col == 1,
+            scalar_bar_args={"title": label, "color": "black", "vertical": True, "fmt": "%.3f"},
+        )
+        plotter.add_text("front" if col == 0 else "back", position="lower_edge", font_size=10, color="black")
+        if title and col == 0:
+            plotter.add_text(title, position="upper_left", font_size=12, color="black")
+        plotter.view_vector(-look, viewup=up)
+        plotter.reset_camera()
+    return _screenshot(plotter, path)
