@@ -130,12 +130,14 @@ def match_knn(source: Embedded, target: Embedded, index: EmbeddingIndex | None =
     return Correspondence(i, d, "knn", time.perf_counter() - t0)
 
 
-def match_ot(source: Embedded, target: Embedded, reg: float = 0.05, max_iter: int = 1000, max_points: int = 8000) -> Correspondence:
+def match_ot(source: Embedded, target: Embedded, reg: float = 0.05, max_iter: int = 300, max_points: int = 8000) -> Correspondence:
     """Baseline: entropic OT between the embeddings, uniform weights, squared-distance cost.
 
     ``reg`` is the entropic regularization relative to the mean cost (the cost matrix is divided by
     its mean, so ``reg`` is dimensionless). Each source point maps to its heaviest target in the
-    plan. Dense: memory grows as N x M, so shapes above ``max_points`` are refused.
+    plan. Smaller ``reg`` is sharper and more accurate but needs the log-domain solver (used below
+    0.04), which is 20-70x slower. Dense: memory grows as N x M, so shapes above ``max_points`` are
+    refused.
     """
     import ot  # lazy: POT
     import torch
@@ -150,7 +152,10 @@ def match_ot(source: Embedded, target: Embedded, reg: float = 0.05, max_iter: in
     cost = torch.cdist(xs, xt) ** 2
     cost = cost / cost.mean()
     a, b = torch.full((n,), 1.0 / n), torch.full((m,), 1.0 / m)
-    plan = ot.sinkhorn(a, b, cost, reg, method="sinkhorn_log", numItermax=max_iter, stopThr=1e-6)
+    method = "sinkhorn" if reg >= 0.04 else "sinkhorn_log"
+    plan = ot.sinkhorn(a, b, cost, reg, method=method, numItermax=max_iter, stopThr=1e-5, warn=False)
+    if not torch.isfinite(plan).all():  # underflow of exp(-cost / reg): redo in the log domain
+        plan = ot.sinkhorn(a, b, cost, reg, method="sinkhorn_log", numItermax=max_iter, stopThr=1e-5, warn=False)
     i = torch.argmax(plan, dim=1).numpy().astype(np.int64)
     d = np.linalg.norm(source.gfe - target.gfe[i], axis=1)
     return Correspondence(i, d, "ot", time.perf_counter() - t0)

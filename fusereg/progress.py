@@ -18,7 +18,9 @@ def set_quiet(quiet: bool) -> None:
 
 
 def progress(iterable=None, desc: str = "", total: int | None = None, disable: bool = False, **kw):
-    """A tqdm bar on stderr; hidden when quiet, or when stderr is not a terminal and
-    FUSEREG_PROGRESS is unset (keeps logs and CI output clean)."""
-    hidden = disable or _QUIET[0] or (not sys.stderr.isatty() and not os.environ.get("FUSEREG_PROGRESS"))
+    """A tqdm bar on stderr; hidden when quiet. Shown on a terminal by default; FUSEREG_PROGRESS=1
+    forces bars on, FUSEREG_PROGRESS=0 off (keeps logs and CI output clean)."""
+    forced = os.environ.get("FUSEREG_PROGRESS")
+    shown = sys.stderr.isatty() if forced is None else forced not in ("", "0")
+    hidden = disable or _QUIET[0] or not shown
     return tqdm(iterable, desc=desc, total=total, disable=hidden, leave=False, dynamic_ncols=True, **kw)

@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import platform
 import time
 from pathlib import Path
 
@@ -20,6 +19,7 @@ from fusereg.correspondence import EmbeddingIndex, match, match_anchor, match_kn
 from fusereg.dataset import Dataset
 from fusereg.engine import FlowCache, FuseConfig, PreparedShape, embed_shape
 from fusereg.geodesics import geodesic_diameter
+from fusereg.matching import software_versions
 from fusereg.metrics import (
     GeodesicDistanceTable,
     coverage,
@@ -54,16 +54,7 @@ class BenchOptions:
     seed: int = 0
     methods: tuple[str, ...] = METHODS
     geodesic: bool = True
-    ot_reg: float = 0.01
-
-
-def _versions() -> dict:
-    import scipy
-    import torch
-
-    from fusereg import __version__
-
-    return {"fusereg": __version__, "torch": torch.__version__, "numpy": np.__version__, "scipy": scipy.__version__, "python": platform.python_version()}
+    ot_reg: float = 0.05
 
 
 def _select_pairs(dataset: Dataset, opts: BenchOptions) -> list[tuple[str, str]]:
@@ -157,7 +148,7 @@ def run_match_benchmark(
         "dataset": str(dataset.root),
         "config": config.to_dict(),
         "options": dataclasses.asdict(opts),
-        "versions": _versions(),
+        "versions": software_versions(),
         "torch_threads": torch.get_num_threads(),
         "shapes": {
             n: {"points": len(p.shape.points), "geodesics_s": p.geodesics_s, "train_s": p.train_s, "cached": p.cached, "gfe_scale": p.gfe.scale}

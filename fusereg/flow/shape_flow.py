@@ -28,7 +28,7 @@ FORMAT = "fusereg.shape_flow/1"
 class ODEConfig:
     """Integration of a flow: method (see ``fusereg.flow.solver.STEPPERS``) and steps per direction."""
 
-    method: str = "midpoint"
+    method: str = "rk4"
     forward_steps: int = 4
     inverse_steps: int = 4
 
