@@ -16,8 +16,16 @@ __all__ = ["build_dataclass", "load_config_file", "apply_overrides"]
 
 def _coerce(value, typ, where: str):
     origin = typing.get_origin(typ)
-    if typ is float and isinstance(value, (int, float)) and not isinstance(value, bool):
-        return float(value)
+    if typ is float:
+        if isinstance(value, str):
+            # YAML 1.1 reads 1e-3 (no dot) as a string; take it when it is a number.
+            try:
+                return float(value)
+            except ValueError:
+                pass
+        elif isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{where}: expected a number, got {type(value).__name__} {value!r}")
     if typ in (int, str, bool):
         if type(value) is not typ:
             raise ConfigError(f"{where}: expected {typ.__name__}, got {type(value).__name__} {value!r}")

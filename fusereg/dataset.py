@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from fusereg.errors import FuseregError
-from fusereg.landmarks import Landmarks, load_landmarks
+from fusereg.landmarks import load_landmarks
 from fusereg.shapes import MESH_SUFFIXES, load_shape
 
 __all__ = ["Dataset", "load_dataset"]
@@ -60,7 +60,8 @@ class Dataset:
                 gt = np.load(path, allow_pickle=False) if suffix == ".npy" else np.loadtxt(path, dtype=np.int64, ndmin=1)
                 gt = np.asarray(gt, dtype=np.int64).ravel()
                 if len(gt) != n_source or gt.max(initial=-1) >= n_target or gt.min(initial=0) < -1:
-                    raise FuseregError(f"{path}: expected {n_source} indices in [-1, {n_target}), got {len(gt)} in [{gt.min()}, {gt.max()}]")
+                    span = f" in [{gt.min()}, {gt.max()}]" if len(gt) else ""
+                    raise FuseregError(f"{path}: expected {n_source} indices in [-1, {n_target}), got {len(gt)}{span}")
                 return gt
         if n_source != n_target:
             raise FuseregError(

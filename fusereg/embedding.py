@@ -137,7 +137,10 @@ def compute_gfe(
     solver: HeatGeodesicSolver | None = None,
 ) -> GeodesicEmbedding:
     """The GFE of ``shape`` (N points) from its landmarks: one heat factorization, L solves."""
-    spec = spec or EmbeddingSpec(landmarks.names)
+    if spec is None:
+        # The orientation channel needs its (up, right, left) landmarks; without them, pure GFE.
+        has_orientation = set(EmbeddingSpec.orientation_landmarks) <= set(landmarks.names)
+        spec = EmbeddingSpec(landmarks.names, orientation_weight=EmbeddingSpec.orientation_weight if has_orientation else 0.0)
     lm = landmarks.reorder(spec.landmarks).check(len(shape.points), getattr(shape, "name", "shape"))
     solver = solver or HeatGeodesicSolver(shape, spec.t_coef)
     dist = solver.distances(lm.indices)

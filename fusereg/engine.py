@@ -55,14 +55,17 @@ class FuseConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "FuseConfig":
+        """Build from plain data; unknown sections, keys or ill-typed values raise ConfigError."""
         from fusereg.config import build_dataclass
+        from fusereg.errors import ConfigError
 
-        return cls(
-            embedding=EmbeddingSpec.from_dict({**EmbeddingSpec().to_dict(), **d.get("embedding", {})}),
-            arch=build_dataclass(ArchConfig, d.get("arch", {}), "arch"),
-            train=build_dataclass(TrainConfig, d.get("train", {}), "train"),
-            ode=build_dataclass(ODEConfig, d.get("ode", {}), "ode"),
-        )
+        sections = {"embedding": EmbeddingSpec, "arch": ArchConfig, "train": TrainConfig, "ode": ODEConfig}
+        if not isinstance(d, dict):
+            raise ConfigError(f"config: expected a mapping with sections {sorted(sections)}, got {type(d).__name__}")
+        unknown = sorted(set(d) - set(sections))
+        if unknown:
+            raise ConfigError(f"config: unknown section(s) {unknown}; allowed: {sorted(sections)}")
+        return cls(**{key: build_dataclass(typ, d.get(key) or {}, key) for key, typ in sections.items()})
 
 
 def default_cache_dir() -> Path:
@@ -118,7 +121,7 @@ class PreparedShape:
         landmarks: its landmarks.
         solver: heat-method solver (reusable for metrics).
         gfe: its geodesic embedding.
-        flow: its trained flow.
+        flow: its trained flow (None when made without one).
         geodesics_s: seconds for the factorization and the landmark solves.
         train_s: seconds spent training (0 when the flow came from the cache).
         cached: whether the flow came from the cache.
@@ -128,7 +131,7 @@ class PreparedShape:
     landmarks: Landmarks
     solver: HeatGeodesicSolver
     gfe: GeodesicEmbedding
-    flow: ShapeFlow
+    flow: ShapeFlow | None
     geodesics_s: float
     train_s: float
     cached: bool
@@ -144,14 +147,20 @@ def embed_shape(
     config: FuseConfig = FuseConfig(),
     cache: FlowCache | None = None,
     show_progress: bool = True,
+    with_flow: bool = True,
 ) -> PreparedShape:
-    """Geodesics, GFE and a flow for one shape; the flow is loaded from ``cache`` when present."""
+    """Geodesics, GFE and a flow for one shape; the flow is loaded from ``cache`` when present.
+
+    ``with_flow=False`` stops after the embedding (``flow`` is None), for the flow-free baselines.
+    """
     name = getattr(shape, "name", "shape")
     t0 = time.perf_counter()
     solver = HeatGeodesicSolver(shape, config.embedding.t_coef)
     gfe = compute_gfe(shape, landmarks, config.embedding, solver)
     geodesics_s = time.perf_counter() - t0
 
+    if not with_flow:
+        return PreparedShape(shape, landmarks, solver, gfe, None, geodesics_s, 0.0, False)
     key = FlowCache.key(shape, landmarks, config) if cache is not None else None
     flow = cache.load(key) if cache is not None else None
     cached, train_s = flow is not None, 0.0

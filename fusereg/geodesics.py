@@ -32,14 +32,15 @@ class HeatGeodesicSolver:
     def __init__(self, shape: TriangleMesh | PointCloud, t_coef: float = 1.0, robust: bool = True):
         import potpourri3d as pp3d  # lazy: compiled extension
 
+        if not isinstance(shape, (TriangleMesh, PointCloud)):
+            raise TypeError(f"no geodesic solver for {type(shape).__name__}; expected a TriangleMesh or PointCloud")
         self.shape = shape
         self.n = len(shape.points)
         if isinstance(shape, TriangleMesh):
+            _require_connected(shape)
             self._solver = pp3d.MeshHeatMethodDistanceSolver(shape.vertices, shape.faces, t_coef, robust)
-        elif isinstance(shape, PointCloud):
-            self._solver = pp3d.PointCloudHeatSolver(shape.points, t_coef)
         else:
-            raise TypeError(f"no geodesic solver for {type(shape).__name__}")
+            self._solver = pp3d.PointCloudHeatSolver(shape.points, t_coef)
 
     def distance(self, source: int) -> np.ndarray:
         """(N,) distances from one point index, in the shape's units."""
@@ -56,6 +57,31 @@ class HeatGeodesicSolver:
     def distances(self, sources) -> np.ndarray:
         """(N, L) distances from each of L point indices."""
         return np.stack([self.distance(s) for s in np.asarray(sources).ravel()], axis=1)
+
+
+def _require_connected(mesh: TriangleMesh) -> None:
+    """Refuse meshes in several pieces: the heat method returns finite but meaningless distances
+    across pieces, which would silently corrupt every embedding."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    f = mesh.faces
+    used = np.unique(f)
+    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
+    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
+    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(mesh.points.shape[0],) * 2)
+    n_comp, labels = connected_components(graph, directed=False)
+    sizes = np.bincount(labels[used])
+    pieces = int((sizes > 0).sum())
+    unused = len(mesh.points) - len(used)
+    if pieces > 1 or unused:
+        detail = f"{pieces} disconnected pieces (sizes {sorted(sizes[sizes > 0].tolist(), reverse=True)[:5]})" if pieces > 1 else ""
+        if unused:
+            detail += (", " if detail else "") + f"{unused} vertices in no triangle"
+        raise ShapeError(
+            f"{mesh.name}: mesh has {detail}; geodesics need one connected surface "
+            "(keep the largest piece, e.g. trimesh's mesh.split(only_watertight=False), or load it as a point cloud)"
+        )
 
 
 def geodesic_distances(shape, sources, t_coef: float = 1.0) -> np.ndarray:

@@ -166,6 +166,8 @@ def load_shape(path: str | Path, kind: str = "auto") -> TriangleMesh | PointClou
     if path.stat().st_size == 0:
         raise ShapeError(f"{path}: file is empty")
     name = path.stem
+    if kind == "mesh" and suffix in (".npy", ".pcd", ".xyz"):
+        raise ShapeError(f"{path}: expected a mesh, but {suffix} files hold point clouds")
     if suffix == ".npy":
         try:
             arr = np.load(path, allow_pickle=False)
@@ -185,6 +187,9 @@ def load_shape(path: str | Path, kind: str = "auto") -> TriangleMesh | PointClou
         if not geoms:
             raise ShapeError(f"{path}: file holds no geometry")
         loaded = trimesh.util.concatenate(geoms)
+    if suffix == ".stl" and hasattr(loaded, "merge_vertices"):
+        # STL stores separate triangles; weld shared corners or the mesh has no connectivity.
+        loaded.merge_vertices()
     faces = getattr(loaded, "faces", None)
     vertices = np.asarray(getattr(loaded, "vertices", np.empty((0, 3))))
     if len(vertices) == 0:
@@ -208,12 +213,24 @@ def _load_cloud_open3d(path: Path, name: str) -> PointCloud:
 
 
 def save_shape(shape: TriangleMesh | PointCloud, path: str | Path, colors: np.ndarray | None = None) -> Path:
-    """Write a mesh or cloud (PLY/OBJ/OFF/STL) atomically; ``colors`` (N, 3) in [0, 1] per point."""
+    """Write atomically: meshes as PLY/OBJ/OFF/STL, clouds as PLY/OBJ/XYZ/NPY; ``colors`` (N, 3)
+    in [0, 1] per point (PLY and OBJ keep them)."""
     import trimesh
 
     from fusereg.io import atomic_path
 
     path = Path(path)
+    suffix = path.suffix.lower()
+    if isinstance(shape, PointCloud) and suffix not in (".ply", ".obj", ".xyz", ".npy"):
+        raise ShapeError(f"{path}: point clouds are saved as .ply, .obj, .xyz or .npy, not {suffix!r}")
+    if suffix in (".xyz", ".npy"):
+        with atomic_path(path) as tmp:
+            if suffix == ".npy":
+                with open(tmp, "wb") as fh:
+                    np.save(fh, shape.points)
+            else:
+                np.savetxt(tmp, shape.points, fmt="%.9g")
+        return path
     vcolors = None if colors is None else (np.clip(colors, 0, 1) * 255).astype(np.uint8)
     if isinstance(shape, TriangleMesh):
         obj = trimesh.Trimesh(shape.vertices, shape.faces, vertex_colors=vcolors, process=False)

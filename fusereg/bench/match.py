@@ -11,13 +11,13 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from pathlib import Path
 
 import numpy as np
 
 from fusereg.correspondence import EmbeddingIndex, match, match_anchor, match_knn, match_ot
 from fusereg.dataset import Dataset
 from fusereg.engine import FlowCache, FuseConfig, PreparedShape, embed_shape
+from fusereg.errors import ConfigError
 from fusereg.geodesics import geodesic_diameter
 from fusereg.matching import software_versions
 from fusereg.metrics import (
@@ -36,6 +36,7 @@ __all__ = ["BenchOptions", "run_match_benchmark", "format_table", "METHODS"]
 log = logging.getLogger(__name__)
 
 METHODS = ("fuse", "fuse_anchor", "knn", "ot")
+OT_MAX_POINTS = 8000
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,16 +77,23 @@ def run_match_benchmark(
     import torch
 
     unknown = set(opts.methods) - set(METHODS)
-    if unknown:
-        raise ValueError(f"unknown methods {sorted(unknown)}; allowed: {', '.join(METHODS)}")
+    if unknown or not opts.methods:
+        raise ConfigError(f"unknown methods {sorted(unknown) or '(none given)'}; allowed: {', '.join(METHODS)}")
     pairs = _select_pairs(dataset, opts)
     needed = sorted({n for p in pairs for n in p}, key=dataset.names.index)
     log.info("%d pairs over %d shapes, torch threads %d", len(pairs), len(needed), torch.get_num_threads())
 
+    # Load everything first: a bad file or an impossible option fails before any training.
+    loaded = {name: dataset.load(name) for name in needed}
+    if "ot" in opts.methods:
+        biggest = max(len(shape.points) for shape, _ in loaded.values())
+        if biggest > OT_MAX_POINTS:
+            raise ConfigError(f"ot: shapes of up to {biggest} points exceed the dense OT limit of {OT_MAX_POINTS}; drop 'ot' from --methods")
+    with_flow = any(m.startswith("fuse") for m in opts.methods)
     prepared: dict[str, PreparedShape] = {}
     for name in progress(needed, desc="shapes", disable=not show_progress):
-        shape, lm = dataset.load(name)
-        prepared[name] = embed_shape(shape, lm, config, cache, show_progress)
+        shape, lm = loaded.pop(name)
+        prepared[name] = embed_shape(shape, lm, config, cache, show_progress, with_flow=with_flow)
 
     rows = []
     by_target: dict[str, list[tuple[str, str]]] = {}
@@ -113,7 +121,7 @@ def run_match_benchmark(
                 elif method == "knn":
                     corr = match_knn(src.embedded, tgt.embedded, index)
                 else:
-                    corr = match_ot(src.embedded, tgt.embedded, reg=opts.ot_reg)
+                    corr = match_ot(src.embedded, tgt.embedded, reg=opts.ot_reg, max_points=OT_MAX_POINTS)
                 pred = corr.target_index
                 row[f"{method}_eucl"] = float(euclidean_errors(pred[known], gt[known], y, eucl_norm).mean())
                 if table is not None:
@@ -131,7 +139,7 @@ def run_match_benchmark(
         return float(np.mean(vals)) if vals else None
 
     summary = {f"{m}_{k}": mean(f"{m}_{k}") for m in opts.methods for k in ("eucl", "geod", "coverage", "dirichlet")}
-    trained = [p.train_s for p in prepared.values() if not p.cached]
+    trained = [p.train_s for p in prepared.values() if p.flow is not None and not p.cached]
     summary.update(
         {
             "train_s_per_shape": float(np.median(trained)) if trained else None,
@@ -139,7 +147,7 @@ def run_match_benchmark(
             "map_s_per_pair": float(np.median([r["fuse_map_s"] for r in rows])) if "fuse" in opts.methods else None,
             "pairs": len(rows),
             "shapes": len(prepared),
-            "flows_cached": sum(p.cached for p in prepared.values()),
+            "flows_cached": sum(p.cached for p in prepared.values() if p.flow is not None),
         }
     )
     if summary.get("fuse_eucl") is not None and summary.get("knn_eucl"):

@@ -110,15 +110,17 @@ class ShapeFlow:
             header = json.loads(raw)
         except json.JSONDecodeError:
             raise CheckpointError(f"{path}: fusereg metadata is not valid JSON") from None
-        if header.get("format") != FORMAT:
-            raise CheckpointError(f"{path}: format {header.get('format')!r}, expected {FORMAT!r}")
+        if not isinstance(header, dict) or header.get("format") != FORMAT:
+            found = header.get("format") if isinstance(header, dict) else type(header).__name__
+            raise CheckpointError(f"{path}: format {found!r}, expected {FORMAT!r}")
         try:
             model = VelocityMLP(int(header["dim"]), ArchConfig(**header["arch"]))
             state = {k[len("model."):]: v for k, v in tensors.items() if k.startswith("model.")}
             model.load_state_dict(state, strict=True)
             mean, std = tensors["mean"].numpy(), tensors["std"].numpy()
-        except (KeyError, TypeError, RuntimeError) as exc:
-            raise CheckpointError(f"{path}: weights do not match the stored architecture: {exc}") from None
+        except (KeyError, TypeError, ValueError, AttributeError, RuntimeError) as exc:
+            # ConfigError is a ValueError: a corrupt architecture lands here too.
+            raise CheckpointError(f"{path}: corrupt header or weights that do not match it: {exc}") from None
         meta = {k: v for k, v in header.items() if k not in ("format", "dim", "arch")}
         return cls(model, mean, std, meta)
 

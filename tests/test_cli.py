@@ -1,0 +1,192 @@
+"""The ``fusereg`` command line, end to end on data made here."""
+
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from fusereg import __version__
+from fusereg.cli import build_parser, main
+from fusereg.shapes import load_shape
+
+TINY = ["--set", "train.steps=50", "--set", "train.pool_size=20000"]
+BENCH_KEYS = (
+    "fuse_eucl",
+    "fuse_geod",
+    "fuse_coverage",
+    "fuse_anchor_eucl",
+    "knn_eucl",
+    "knn_coverage",
+    "ot_eucl",
+    "train_s_per_shape",
+    "map_s_per_pair",
+)
+
+
+@pytest.fixture(scope="module")
+def bench_run(capsule_dataset, tmp_path_factory):
+    """Run ``fusereg bench match`` twice on the capsule dataset with one flow cache."""
+    out = tmp_path_factory.mktemp("bench")
+    cache = out / "cache"
+    args = ["bench", "match", "--dataset", str(capsule_dataset), "--methods", "fuse,fuse_anchor,knn,ot", "--cache", str(cache), "-q", *TINY]
+    codes = [main([*args, "--out", str(out / f"run{k}.json")]) for k in (1, 2)]
+    return codes, [json.loads((out / f"run{k}.json").read_text()) for k in (1, 2)], cache
+
+
+def test_bench_match_writes_the_summary(bench_run, capsule_dataset):
+    codes, (first, _), _ = bench_run
+    assert codes[0] == 0
+    s = first["summary"]
+    for key in BENCH_KEYS:
+        assert key in s and s[key] is not None, key
+    for m in ("fuse", "fuse_anchor", "knn", "ot"):
+        assert 0 <= s[f"{m}_eucl"] < 0.2
+    assert 0 < s["fuse_coverage"] <= 1 and 0 < s["knn_coverage"] <= 1
+    assert s["train_s_per_shape"] > 0 and s["map_s_per_pair"] > 0
+    assert s["pairs"] == 3 and s["shapes"] == 3 and s["flows_cached"] == 0
+    assert first["config"]["train"]["steps"] == 50  # the override reached the run
+    assert first["dataset"] == str(capsule_dataset) and first["wall_s"] > 0
+
+
+def test_bench_match_reuses_its_flow_cache(bench_run):
+    codes, (first, second), cache = bench_run
+    assert codes[1] == 0
+    assert second["summary"]["flows_cached"] == 3
+    assert len(list(cache.glob("*.safetensors"))) == 3
+    assert second["summary"]["fuse_eucl"] == first["summary"]["fuse_eucl"]
+
+
+def test_bench_match_prints_the_table(capsule_dataset, tmp_path, capsys):
+    args = ["bench", "match", "--dataset", str(capsule_dataset), "--methods", "knn", "--no-cache", "--no-geodesic", "--pairs", "1"]
+    code = main([*args, "-q", *TINY])
+    assert code == 0
+    out = capsys.readouterr().out
+    assert out.splitlines()[0].split() == ["method", "eucl", "geod", "coverage", "dirichlet"]
+    assert out.splitlines()[1].startswith("knn")
+    assert "pairs 1, shapes 2" in out
+
+
+def test_missing_dataset_is_a_clean_error(tmp_path, capsys):
+    missing = tmp_path / "no_such_dataset"
+    assert main(["bench", "match", "--dataset", str(missing), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("fusereg: error:") and str(missing) in err and "Traceback" not in err
+
+
+def test_console_script_exit_code(tmp_path):
+    missing = tmp_path / "nothing_here"
+    exe = os.path.join(os.path.dirname(sys.executable), "fusereg")
+    cmd = [exe] if os.path.exists(exe) else [sys.executable, "-m", "fusereg.cli"]
+    proc = subprocess.run([*cmd, "bench", "match", "--dataset", str(missing)], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 2
+    assert "fusereg: error:" in proc.stderr and str(missing) in proc.stderr
+
+
+def test_bad_override_names_the_key(capsule_dataset, capsys):
+    assert main(["bench", "match", "--dataset", str(capsule_dataset), "--set", "train.stepz=5", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "train: unknown key(s) ['stepz']" in err
+
+
+def test_bad_config_value_names_the_key(capsule_dataset, capsys):
+    assert main(["bench", "match", "--dataset", str(capsule_dataset), "--set", "ode.method=verlet", "-q"]) == 2
+    assert "ode.method = 'verlet'" in capsys.readouterr().err
+
+
+def test_unknown_method_is_a_clean_error(capsule_dataset, capsys):
+    assert main(["bench", "match", "--dataset", str(capsule_dataset), "--methods", "fuse,fmaps", "-q"]) == 2
+    assert "fmaps" in capsys.readouterr().err
+
+
+def test_config_file(capsule_dataset, tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("train:\n  steps: 5\n  pool_size: 2000\narch:\n  width: 8\n  depth: 1\n")
+    out = tmp_path / "r.json"
+    args = ["bench", "match", "--dataset", str(capsule_dataset), "--config", str(cfg), "--set", "train.steps=7"]
+    assert main([*args, "--methods", "fuse", "--no-cache", "--no-geodesic", "--pairs", "1", "--out", str(out), "-q"]) == 0
+    config = json.loads(out.read_text())["config"]
+    assert config["train"]["steps"] == 7 and config["train"]["pool_size"] == 2000 and config["arch"]["width"] == 8
+
+
+# --- fusereg match -----------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def match_run(capsule_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("match")
+    src, tgt = capsule_dataset / "capsule_0.off", capsule_dataset / "capsule_2.off"
+    args = ["match", str(src), str(tgt), "--landmarks", str(capsule_dataset / "landmarks.json"), "--cache", str(out / "cache"), "-q", *TINY]
+    first = main([*args, "--out", str(out / "first")])
+    second = main([*args, "--out", str(out / "second"), "--no-render"])
+    return out, (first, second), (src, tgt)
+
+
+def test_match_writes_its_outputs(match_run):
+    out, (code, _), (src, tgt) = match_run
+    assert code == 0
+    d = out / "first"
+    assert sorted(p.name for p in d.iterdir()) == ["correspondence.npz", "correspondence.png", "source_colored.ply", "summary.json"]
+    with np.load(d / "correspondence.npz") as z:
+        idx, dist = z["target_index"], z["distance"]
+    assert idx.shape == (578,) and idx.dtype == np.int64 and dist.shape == (578,)
+    assert idx.min() >= 0 and idx.max() < 578
+    colored = load_shape(d / "source_colored.ply")
+    np.testing.assert_allclose(colored.points, load_shape(src).points, atol=1e-6)
+    assert (d / "correspondence.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    summary = json.loads((d / "summary.json").read_text())
+    assert summary["source"] == str(src) and summary["target"] == str(tgt)
+    assert summary["method"] == "fuse" and summary["n_source"] == summary["n_target"] == 578
+    assert summary["source_kind"] == summary["target_kind"] == "TriangleMesh"
+    assert 0 < summary["coverage"] <= 1
+    assert summary["flows_cached"] == {"source": False, "target": False}
+    assert summary["config"]["train"]["steps"] == 50
+    assert summary["versions"]["fusereg"] == __version__
+    assert set(summary["outputs"]) == {"correspondence", "source_colored", "picture", "summary"}
+    assert summary["timings_s"]["render"] > 0
+
+
+def test_match_maps_the_deformed_copy_well(match_run):
+    out, _, (src, tgt) = match_run
+    from fusereg.metrics import euclidean_errors
+
+    with np.load(out / "first" / "correspondence.npz") as z:
+        idx = z["target_index"]
+    assert euclidean_errors(idx, np.arange(578), load_shape(tgt).points).mean() < 0.1
+
+
+def test_match_reuses_cached_flows(match_run):
+    out, (_, code), _ = match_run
+    assert code == 0
+    summary = json.loads((out / "second" / "summary.json").read_text())
+    assert summary["flows_cached"] == {"source": True, "target": True}
+    assert summary["timings_s"]["train_source"] == 0 and summary["timings_s"]["render"] == 0
+    assert not (out / "second" / "correspondence.png").exists()
+    with np.load(out / "first" / "correspondence.npz") as a, np.load(out / "second" / "correspondence.npz") as b:
+        np.testing.assert_array_equal(a["target_index"], b["target_index"])
+
+
+def test_match_with_a_missing_source(capsule_dataset, tmp_path, capsys):
+    missing = tmp_path / "ghost.ply"
+    target, landmarks = capsule_dataset / "capsule_0.off", capsule_dataset / "landmarks.json"
+    code = main(["match", str(missing), str(target), "--landmarks", str(landmarks), "--out", str(tmp_path / "o"), "-q"])
+    assert code == 2
+    assert str(missing) in capsys.readouterr().err
+    assert not (tmp_path / "o").exists()
+
+
+def test_parser():
+    parser = build_parser()
+    with pytest.raises(SystemExit):
+        parser.parse_args(["match", "a.ply", "b.ply", "--out", "x"])  # --landmarks is required
+    args = parser.parse_args(["bench", "match", "--dataset", "d"])
+    assert args.methods == "fuse,fuse_anchor,knn,ot" and args.pairs == 0 and not args.no_cache
+
+
+def test_version(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0
+    assert capsys.readouterr().out.strip() == f"fusereg {__version__}"
