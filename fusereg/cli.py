@@ -74,9 +74,16 @@ def cmd_match(args) -> int:
         cache=_cache(args),
         render=not args.no_render,
     )
-    for k, v in summary.items():
-        print(f"{k}: {v}")
+    _print_summary(summary, Path(args.out))
     return 0
+
+
+def _print_summary(summary: dict, out: Path) -> None:
+    # Scalars only; the nested parts (config, versions, bodies) are in summary.json.
+    for k, v in summary.items():
+        if not isinstance(v, (dict, list)):
+            print(f"{k}: {v}")
+    print(f"full summary: {out / 'summary.json'}")
 
 
 def cmd_demo(args) -> int:
@@ -84,8 +91,7 @@ def cmd_demo(args) -> int:
 
     config = _fuse_config(args)
     summary = run_demo(Path(args.out), config, seed=args.seed, cache=_cache(args))
-    for k, v in summary.items():
-        print(f"{k}: {v}")
+    _print_summary(summary, Path(args.out))
     return 0
 
 
