@@ -49,9 +49,11 @@ def _assign(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 def ot_pairs(x0: np.ndarray, x1: np.ndarray, chunk: int) -> np.ndarray:
     """Permutation of x1 that pairs it with x0 by optimal transport within chunks of ``chunk``.
 
-    Straight, non-crossing conditional paths make the learned flow close to the optimal
-    transport map from the anchor, which is stable under small changes of the shape, so the
-    flows of two similar shapes agree, and needs few ODE steps.
+    The aim is straighter, non-crossing paths (a flow near the optimal transport map from the
+    anchor, which varies stably with the shape). Measured on FAUST 000 -> 047 (pure GFE, 3000
+    steps) it did not beat the independent coupling: 0.034-0.037 (chunks 256-1024, 65k pairs
+    coupled once) against 0.032, and per-step coupling of chunks of 128 was 5x slower to train;
+    hence "independent" is the default.
     """
     order = np.empty(len(x0), dtype=np.int64)
     for s in range(0, len(x0), chunk):
