@@ -91,6 +91,9 @@ class FlowCache:
         h.update(json.dumps(landmarks.to_json(), sort_keys=True).encode())
         settings = {k: v for k, v in config.to_dict().items() if k != "ode"}  # ODE does not change the flow
         settings["train"].pop("device", None)
+        # Flows see the geodesic coordinates only, so the orientation channel's settings stay out.
+        for key in ("orientation_weight", "orientation_landmarks"):
+            settings["embedding"].pop(key, None)
         flow_dims = len(config.embedding.landmarks)
         h.update(json.dumps({"settings": settings, "flow_dims": flow_dims, "version": __version__}, sort_keys=True).encode())
         return h.hexdigest()[:24]
