@@ -70,7 +70,7 @@ def _require_connected(mesh: TriangleMesh) -> None:
     rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
     cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
     graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(mesh.points.shape[0],) * 2)
-    n_comp, labels = connected_components(graph, directed=False)
+    _, labels = connected_components(graph, directed=False)
     sizes = np.bincount(labels[used])
     pieces = int((sizes > 0).sum())
     unused = len(mesh.points) - len(used)
