@@ -22,7 +22,8 @@ from typing import Callable
 import numpy as np
 
 from fusereg.errors import ConfigError
-from fusereg.flow.shape_flow import ODEConfig, ShapeFlow
+from fusereg.flow.config import ODEConfig
+from fusereg.flow.shape_flow import ShapeFlow
 
 __all__ = [
     "Embedded",

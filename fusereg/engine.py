@@ -20,11 +20,12 @@ import numpy as np
 from fusereg.correspondence import Embedded
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
 from fusereg.errors import CheckpointError
-from fusereg.flow import ArchConfig, ODEConfig, ShapeFlow, TrainConfig, train_flow
+from fusereg.flow.config import ArchConfig, ODEConfig, TrainConfig
+from fusereg.flow.shape_flow import ShapeFlow, train_flow
 from fusereg.geodesics import HeatGeodesicSolver
 from fusereg.landmarks import Landmarks
 
-__all__ = ["FuseConfig", "FlowCache", "PreparedShape", "embed_shape", "default_cache_dir"]
+__all__ = ["FuseConfig", "FlowCache", "PreparedShape", "embed_shape", "train_shape_flow", "default_cache_dir"]
 
 log = logging.getLogger(__name__)
 
@@ -144,6 +145,19 @@ class PreparedShape:
         return Embedded(self.gfe.values, self.flow, getattr(self.shape, "name", "shape"))
 
 
+def train_shape_flow(shape, gfe: GeodesicEmbedding, arch: ArchConfig, train: TrainConfig, show_progress: bool = True) -> ShapeFlow:
+    """Train ``shape``'s flow on its GFE at ``train.pool_size`` seeded surface samples.
+
+    Flows carry the geodesic coordinates only; extra channels (orientation) ride along at match
+    time (see :mod:`fusereg.correspondence`).
+    """
+    name = getattr(shape, "name", "shape")
+    samples = shape.sample(train.pool_size, np.random.default_rng(train.seed))
+    meta = {"embedding": gfe.spec.to_dict(), "shape": name, "gfe_scale": gfe.scale}
+    data = gfe.at(samples)[:, : len(gfe.spec.landmarks)]
+    return train_flow(data, arch, train, meta, show_progress, desc=name)
+
+
 def embed_shape(
     shape,
     landmarks: Landmarks,
@@ -168,13 +182,8 @@ def embed_shape(
     flow = cache.load(key) if cache is not None else None
     cached, train_s = flow is not None, 0.0
     if flow is None:
-        rng = np.random.default_rng(config.train.seed)
-        samples = shape.sample(config.train.pool_size, rng)
         t1 = time.perf_counter()
-        meta = {"embedding": config.embedding.to_dict(), "shape": name, "gfe_scale": gfe.scale}
-        # Flows carry the geodesic coordinates only; extra channels ride along (see correspondence).
-        data = gfe.at(samples)[:, : len(config.embedding.landmarks)]
-        flow = train_flow(data, config.arch, config.train, meta, show_progress, desc=name)
+        flow = train_shape_flow(shape, gfe, config.arch, config.train, show_progress)
         train_s = time.perf_counter() - t1
         if cache is not None:
             cache.save(key, flow)

@@ -1,9 +1,21 @@
-"""Per-shape flows: velocity network, flow-matching training, ODE solvers, saved flows."""
+"""Per-shape flows: velocity network, flow-matching training, ODE solvers, saved flows.
 
-from fusereg.flow.model import ArchConfig, VelocityMLP
-from fusereg.flow.shape_flow import ODEConfig, ShapeFlow, train_flow
-from fusereg.flow.solver import STEPPERS, integrate
-from fusereg.flow.train import COUPLINGS, TIME_SAMPLERS, TrainConfig, train_velocity
+The public names below are resolved on first access (PEP 562), so importing this package, or
+:mod:`fusereg.flow.config` and :mod:`fusereg.flow.shape_flow`, does not import torch; the modules
+that need it (model, solver, train) load when one of their names is used.
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from fusereg.flow.config import COUPLINGS, ArchConfig, ODEConfig, TrainConfig
+    from fusereg.flow.model import VelocityMLP
+    from fusereg.flow.shape_flow import ShapeFlow, train_flow
+    from fusereg.flow.solver import STEPPERS, integrate
+    from fusereg.flow.train import TIME_SAMPLERS, train_velocity
 
 __all__ = [
     "ArchConfig",
@@ -18,3 +30,34 @@ __all__ = [
     "TrainConfig",
     "train_velocity",
 ]
+
+#: public name -> submodule that defines it (the torch-free one where there is a choice)
+_LAZY = {
+    "ArchConfig": "config",
+    "ODEConfig": "config",
+    "TrainConfig": "config",
+    "COUPLINGS": "config",
+    "ShapeFlow": "shape_flow",
+    "train_flow": "shape_flow",
+    "VelocityMLP": "model",
+    "STEPPERS": "solver",
+    "integrate": "solver",
+    "TIME_SAMPLERS": "train",
+    "train_velocity": "train",
+}
+_SUBMODULES = ("config", "model", "shape_flow", "solver", "train")
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        value = getattr(importlib.import_module(f"{__name__}.{_LAZY[name]}"), name)
+    elif name in _SUBMODULES:  # ``fusereg.flow.train`` worked after a bare ``import fusereg.flow``
+        value = importlib.import_module(f"{__name__}.{name}")
+    else:
+        raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    globals()[name] = value
+    return value
+
+
+def __dir__():
+    return sorted(set(globals()) | set(__all__) | set(_SUBMODULES))

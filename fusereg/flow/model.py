@@ -2,39 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import torch
 from torch import nn
 
-from fusereg.errors import ConfigError
+from fusereg.flow.config import ArchConfig
 
 __all__ = ["ArchConfig", "VelocityMLP"]
-
-
-@dataclasses.dataclass(frozen=True)
-class ArchConfig:
-    """Shape of the velocity MLP.
-
-    Attributes:
-        width: hidden units per layer.
-        depth: number of hidden layers.
-        n_freqs: Fourier frequencies per input coordinate (octaves 1, 2, 4, ... times pi/2).
-        time_freqs: Fourier frequencies of t (t lies in [0, 1], so a few suffice).
-    """
-
-    width: int = 128
-    depth: int = 4
-    n_freqs: int = 6
-    time_freqs: int = 4
-
-    def __post_init__(self):
-        for key in ("width", "depth"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"arch.{key} must be >= 1, got {getattr(self, key)}")
-        for key in ("n_freqs", "time_freqs"):
-            if getattr(self, key) < 0:
-                raise ConfigError(f"arch.{key} must be >= 0, got {getattr(self, key)}")
 
 
 class FourierFeatures(nn.Module):

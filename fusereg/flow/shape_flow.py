@@ -10,36 +10,21 @@ from __future__ import annotations
 import dataclasses
 import json
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
-import torch
 
 from fusereg.errors import CheckpointError
-from fusereg.flow.model import ArchConfig, VelocityMLP
-from fusereg.flow.solver import integrate
-from fusereg.flow.train import STANDARDIZERS, TrainConfig, train_velocity
+from fusereg.flow.config import ArchConfig, ODEConfig, TrainConfig
+
+if TYPE_CHECKING:  # torch and the modules built on it are imported where they are used
+    import torch
+
+    from fusereg.flow.model import VelocityMLP
 
 __all__ = ["ShapeFlow", "ODEConfig", "train_flow", "FORMAT"]
 
 FORMAT = "fusereg.shape_flow/1"
-
-
-@dataclasses.dataclass(frozen=True)
-class ODEConfig:
-    """Integration of a flow: method (see ``fusereg.flow.solver.STEPPERS``) and steps per direction."""
-
-    method: str = "rk4"
-    forward_steps: int = 4
-    inverse_steps: int = 4
-
-    def __post_init__(self):
-        from fusereg.errors import ConfigError
-        from fusereg.flow.solver import STEPPERS
-
-        if self.method not in STEPPERS:
-            raise ConfigError(f"ode.method = {self.method!r}; allowed: {', '.join(STEPPERS)}")
-        if self.forward_steps < 1 or self.inverse_steps < 1:
-            raise ConfigError("ode.forward_steps and ode.inverse_steps must be >= 1")
 
 
 class ShapeFlow:
@@ -50,6 +35,8 @@ class ShapeFlow:
     """
 
     def __init__(self, model: VelocityMLP, mean: np.ndarray, std: np.ndarray, meta: dict | None = None):
+        import torch
+
         self.model = model.eval()
         self.mean = torch.as_tensor(np.asarray(mean), dtype=torch.float32)
         self.std = torch.as_tensor(np.asarray(std), dtype=torch.float32)
@@ -60,21 +47,31 @@ class ShapeFlow:
         return self.model.dim
 
     def _run(self, y: torch.Tensor, t0: float, t1: float, steps: int, method: str) -> torch.Tensor:
+        import torch
+
+        from fusereg.flow.solver import integrate
+
         with torch.inference_mode():
             return integrate(self.model, y, t0, t1, steps, method)
 
     def forward(self, z, ode: ODEConfig = ODEConfig()) -> np.ndarray:
         """Anchor samples z (n, dim) -> embedding points (n, dim)."""
+        import torch
+
         y = self._run(torch.as_tensor(np.asarray(z), dtype=torch.float32), 0.0, 1.0, ode.forward_steps, ode.method)
         return (y * self.std + self.mean).numpy().astype(np.float64)
 
     def inverse(self, x, ode: ODEConfig = ODEConfig()) -> np.ndarray:
         """Embedding points x (n, dim) -> anchor coordinates (n, dim)."""
+        import torch
+
         y = (torch.as_tensor(np.asarray(x), dtype=torch.float32) - self.mean) / self.std
         return self._run(y, 1.0, 0.0, ode.inverse_steps, ode.method).numpy().astype(np.float64)
 
     def sample(self, n: int, seed: int = 0, ode: ODEConfig = ODEConfig()) -> np.ndarray:
         """n draws from the learned embedding distribution."""
+        import torch
+
         g = torch.Generator().manual_seed(seed)
         return self.forward(torch.randn(n, self.dim, generator=g), ode)
 
@@ -94,6 +91,8 @@ class ShapeFlow:
     @classmethod
     def load(cls, path: str | Path) -> "ShapeFlow":
         from safetensors import SafetensorError, safe_open
+
+        from fusereg.flow.model import VelocityMLP
 
         path = Path(path)
         if not path.is_file():
@@ -135,6 +134,7 @@ def train_flow(
 ) -> ShapeFlow:
     """Standardize ``data`` (n, dim) (``cfg.standardize``) and train a flow onto it."""
     from fusereg import __version__
+    from fusereg.flow.train import STANDARDIZERS, train_velocity
 
     data = np.asarray(data, dtype=np.float64)
     mean, std = STANDARDIZERS[cfg.standardize](data)

@@ -39,7 +39,7 @@ def _rk4(v: Velocity, x, t, h):
     return x + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
 
 
-#: name -> (step function, velocity evaluations per step)
+#: name -> (step function, velocity evaluations per step); keys are ``fusereg.flow.config.ODE_METHODS``.
 STEPPERS = {"euler": (_euler, 1), "midpoint": (_midpoint, 2), "heun": (_heun, 2), "rk4": (_rk4, 4)}
 
 

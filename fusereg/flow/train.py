@@ -6,7 +6,6 @@ distribution of t are strategies chosen by name; an EMA of the weights is what g
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 import time
 
@@ -14,10 +13,11 @@ import numpy as np
 import torch
 
 from fusereg.errors import ConfigError
-from fusereg.flow.model import ArchConfig, VelocityMLP
+from fusereg.flow.config import COUPLINGS, SCHEDULES, ArchConfig, TrainConfig
+from fusereg.flow.model import VelocityMLP
 from fusereg.progress import progress
 
-__all__ = ["TrainConfig", "train_velocity", "STANDARDIZERS", "TIME_SAMPLERS", "COUPLINGS", "resolve_device"]
+__all__ = ["TrainConfig", "train_velocity", "STANDARDIZERS", "TIME_SAMPLERS", "COUPLINGS", "SCHEDULES", "resolve_device"]
 
 log = logging.getLogger(__name__)
 
@@ -35,6 +35,7 @@ def _t_logit_normal(u):
     return torch.sigmoid(torch.special.ndtri(u.clamp(1e-6, 1 - 1e-6)))
 
 
+#: name -> (u ~ U(0, 1) -> t); keys are ``fusereg.flow.config.TIME_SAMPLINGS`` (validated there).
 TIME_SAMPLERS = {"uniform": _t_uniform, "cos2": _t_cos2, "logit_normal": _t_logit_normal}
 
 
@@ -62,72 +63,15 @@ def ot_pairs(x0: np.ndarray, x1: np.ndarray, chunk: int) -> np.ndarray:
     return order
 
 
-COUPLINGS = ("independent", "ot")
-SCHEDULES = ("onecycle", "cosine", "constant")
-
 #: name -> (data (n, dim) -> (mean (dim,), std (dim,))). "isotropic" shifts per dimension but
-#: scales all dimensions alike, so the relative geometry of the embedding is kept.
+#: scales all dimensions alike, so the relative geometry of the embedding is kept. Keys are
+#: ``fusereg.flow.config.STANDARDIZATIONS`` (validated there).
 STANDARDIZERS = {
     "per_dim": lambda x: (x.mean(axis=0), x.std(axis=0) + 1e-8),
     "isotropic": lambda x: (x.mean(axis=0), np.full(x.shape[1], x.std() + 1e-8)),
     "center": lambda x: (x.mean(axis=0), np.ones(x.shape[1])),
     "none": lambda x: (np.zeros(x.shape[1]), np.ones(x.shape[1])),
 }
-
-
-@dataclasses.dataclass(frozen=True)
-class TrainConfig:
-    """Flow-matching training settings.
-
-    Attributes:
-        steps: optimizer steps.
-        batch_size: (x0, x1) pairs per step.
-        lr: peak learning rate (AdamW).
-        weight_decay: AdamW weight decay.
-        schedule: learning-rate schedule, one of "onecycle", "cosine", "constant".
-        warmup: fraction of steps spent rising to ``lr`` (onecycle).
-        ema: decay of the exponential moving average of the weights (0 disables).
-        time_sampling: distribution of t, one of ``TIME_SAMPLERS``.
-        coupling: how x0 meets x1, one of ``COUPLINGS``.
-        ot_chunk: assignment size for the "ot" coupling.
-        ot_pairs: (x0, x1) pairs coupled once before training by the "ot" coupling; batches are
-            drawn from them.
-        pool_size: surface samples drawn once per shape, from which batches are taken.
-        standardize: affine map of the embedding before training, one of ``STANDARDIZERS``.
-        seed: seeds the initialization, the sample pool, the batches and the noise.
-        device: "auto" (CUDA when present), "cpu" or "cuda".
-    """
-
-    steps: int = 3000
-    batch_size: int = 2048
-    lr: float = 3e-3
-    weight_decay: float = 1e-4
-    schedule: str = "onecycle"
-    warmup: float = 0.1
-    ema: float = 0.999
-    time_sampling: str = "uniform"
-    coupling: str = "independent"
-    ot_chunk: int = 256
-    ot_pairs: int = 65536
-    pool_size: int = 200_000
-    standardize: str = "isotropic"
-    seed: int = 0
-    device: str = "auto"
-
-    def __post_init__(self):
-        choices = {"standardize": tuple(STANDARDIZERS), "schedule": SCHEDULES, "time_sampling": tuple(TIME_SAMPLERS), "coupling": COUPLINGS, "device": ("auto", "cpu", "cuda")}
-        for key, allowed in choices.items():
-            if getattr(self, key) not in allowed:
-                raise ConfigError(f"train.{key} = {getattr(self, key)!r}; allowed: {', '.join(allowed)}")
-        for key in ("steps", "batch_size", "ot_chunk", "ot_pairs", "pool_size"):
-            if getattr(self, key) < 1:
-                raise ConfigError(f"train.{key} must be >= 1, got {getattr(self, key)}")
-        if not 0 <= self.ema < 1:
-            raise ConfigError(f"train.ema must lie in [0, 1), got {self.ema}")
-        if not 0 <= self.warmup < 1:
-            raise ConfigError(f"train.warmup must lie in [0, 1), got {self.warmup}")
-        if not self.lr > 0:
-            raise ConfigError(f"train.lr must be > 0, got {self.lr}")
 
 
 def resolve_device(device: str) -> torch.device:
