@@ -25,7 +25,7 @@ from fusereg.errors import FuseregError
 from fusereg.landmarks import load_landmarks
 from fusereg.shapes import MESH_SUFFIXES, load_shape
 
-__all__ = ["Dataset", "load_dataset"]
+__all__ = ["Dataset", "load_dataset", "load_ground_truth"]
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -57,18 +57,32 @@ class Dataset:
         for suffix in (".npy", ".txt"):
             path = self.root / "gt" / f"{source}__{target}{suffix}"
             if path.is_file():
-                gt = np.load(path, allow_pickle=False) if suffix == ".npy" else np.loadtxt(path, dtype=np.int64, ndmin=1)
-                gt = np.asarray(gt, dtype=np.int64).ravel()
-                if len(gt) != n_source or gt.max(initial=-1) >= n_target or gt.min(initial=0) < -1:
-                    span = f" in [{gt.min()}, {gt.max()}]" if len(gt) else ""
-                    raise FuseregError(f"{path}: expected {n_source} indices in [-1, {n_target}), got {len(gt)}{span}")
-                return gt
+                return load_ground_truth(path, n_source, n_target)
         if n_source != n_target:
             raise FuseregError(
                 f"{self.root}: no gt/{source}__{target}.npy and the shapes differ in size ({n_source} vs {n_target} points), "
                 "so the shared vertex index cannot serve as ground truth"
             )
         return np.arange(n_source)
+
+
+def load_ground_truth(path: str | Path, n_source: int, n_target: int) -> np.ndarray:
+    """(n_source,) int64 target index per source point (-1: unknown) from a ``.npy`` or ``.txt`` file."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such ground-truth file")
+    try:
+        if path.suffix.lower() == ".npy":
+            gt = np.load(path, allow_pickle=False)
+        else:
+            gt = np.loadtxt(path, dtype=np.int64, ndmin=1)
+    except ValueError as exc:
+        raise FuseregError(f"{path}: not a list of integer point indices ({exc})") from None
+    gt = np.asarray(gt, dtype=np.int64).ravel()
+    if len(gt) != n_source or gt.max(initial=-1) >= n_target or gt.min(initial=0) < -1:
+        span = f" in [{gt.min()}, {gt.max()}]" if len(gt) else ""
+        raise FuseregError(f"{path}: expected {n_source} indices in [-1, {n_target}), got {len(gt)}{span}")
+    return gt
 
 
 def load_dataset(root: str | Path) -> Dataset:

@@ -26,9 +26,10 @@ def atomic_path(path: str | Path):
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix, dir=path.parent)
     os.close(fd)
-    os.chmod(tmp, 0o666 & ~_UMASK)  # mkstemp makes 0600; outputs should read like any file
     try:
         yield tmp
+        # mkstemp makes 0600 (and some writers recreate the file); outputs read like any file.
+        os.chmod(tmp, 0o666 & ~_UMASK)
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):
@@ -67,7 +68,19 @@ def read_json(path: str | Path):
 
 
 def write_npz(path: str | Path, **arrays) -> Path:
+    """Compressed ``.npz`` that ``np.load`` reads; byte-identical for identical arrays.
+
+    ``np.savez`` stamps each member with the current time, so equal results would hash
+    differently; a fixed timestamp makes the file a function of its content (the pipeline's
+    cache compares outputs by hash).
+    """
+    import zipfile
+
     with atomic_path(path) as tmp:
-        with open(tmp, "wb") as fh:
-            np.savez_compressed(fh, **arrays)
+        with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for name, value in arrays.items():
+                info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info.compress_type = zipfile.ZIP_DEFLATED
+                with zf.open(info, "w", force_zip64=True) as fh:
+                    np.lib.format.write_array(fh, np.asanyarray(value), allow_pickle=False)
     return Path(path)
