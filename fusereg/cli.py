@@ -3,6 +3,9 @@
     fusereg match SOURCE TARGET [--landmarks F] [--target-landmarks F] --out DIR
     fusereg bench match --dataset DIR --out results.json [--pairs N]
     fusereg demo [--out DIR]
+    fusereg run PIPELINE [--config F] [--set K=V] [--input NAME=PATH ...] --out DIR
+    fusereg batch PIPELINE --inputs GLOB [--vary NAME] [--input NAME=PATH ...] --out DIR
+    fusereg stages | fusereg graph PIPELINE
 """
 
 from __future__ import annotations
@@ -95,6 +98,106 @@ def cmd_demo(args) -> int:
     return 0
 
 
+def _inputs(items) -> dict[str, str]:
+    from fusereg.errors import ConfigError
+
+    out = {}
+    for item in items or []:
+        name, sep, path = item.partition("=")
+        if not sep or not name or not path:
+            raise ConfigError(f"--input {item!r}: expected NAME=PATH")
+        out[name] = path
+    return out
+
+
+def _graph(args):
+    from fusereg.pipeline import load_graph
+
+    return load_graph(_pipeline_path(args.pipeline), args.config, args.set or [])
+
+
+def _pipeline_path(name: str) -> Path:
+    # A bare name (match_meshes) means the graph shipped in pipelines/ next to the package.
+    path = Path(name)
+    if path.is_file() or path.suffix or "/" in name:
+        return path
+    shipped = Path(__file__).resolve().parents[1] / "pipelines" / f"{name}.yaml"
+    return shipped if shipped.is_file() else path
+
+
+def cmd_run(args) -> int:
+    from fusereg.pipeline import run_graph
+
+    graph = _graph(args)
+    result = run_graph(graph, _inputs(args.input), Path(args.out), threads=args.threads)
+    ran = len(result.executed)
+    print(f"{graph.name}: {len(result.nodes)} nodes, {ran} computed, {len(result.nodes) - ran} reused, {result.seconds:.1f} s")
+    print(f"outputs: {Path(args.out) / 'nodes'}   report: {Path(args.out) / 'report.md'}")
+    return 0
+
+
+def cmd_batch(args) -> int:
+    import glob
+
+    from fusereg.pipeline import run_batch
+
+    graph = _graph(args)
+    paths = sorted(glob.glob(args.inputs))
+    result = run_batch(
+        graph, paths, Path(args.out), vary=args.vary, fixed=_inputs(args.input), workers=args.workers, scheduler=args.scheduler, threads=args.threads
+    )
+    ok = len(result.items) - len(result.failed)
+    print(f"{graph.name}: {len(result.items)} inputs, {ok} ok, {len(result.failed)} failed, {result.seconds:.1f} s   summary: {result.summary}")
+    for item in result.failed:
+        print(f"  FAILED {item.input}: {item.error}", file=sys.stderr)
+    return 1 if result.failed else 0
+
+
+def _type_name(typ) -> str:
+    return getattr(typ, "__name__", None) or str(typ).replace("typing.", "")
+
+
+def cmd_stages(args) -> int:
+    import dataclasses
+
+    from fusereg.pipeline import get_stage, stage_names
+
+    for name in stage_names():
+        spec = get_stage(name)
+        print(f"{name}: {spec.doc}")
+        for port in spec.inputs:
+            print(f"    in   {port.name}: {port.type_name}  [{port.kind}]")
+        for port in spec.outputs:
+            print(f"    out  {port.name}: {port.type_name}  [{port.kind}]")
+        for param in spec.params:
+            if dataclasses.is_dataclass(param.default):
+                fields = ", ".join(f"{k}={v!r}" for k, v in dataclasses.asdict(param.default).items())
+                print(f"    param {param.name}: {param.type_name}({fields})")
+            else:
+                print(f"    param {param.name}: {param.type_name} = {param.default!r}")
+    return 0
+
+
+def cmd_graph(args) -> int:
+    graph = _graph(args)
+    print(f"{graph.name}: {graph.description}")
+    for name, decl in graph.inputs.items():
+        print(f"  input {name}{' (optional)' if decl.optional else ''}: {decl.description}")
+    for name, node in graph.nodes.items():
+        wires = ", ".join(f"{port} <- {ref}" for port, ref in node.inputs.items())
+        print(f"  {name} = {node.stage.name}({wires})")
+        if args.verbose:
+            for k, v in node.params.items():
+                print(f"      {k} = {v!r}")
+    return 0
+
+
+def _add_graph_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("pipeline", help="graph file (or the name of one in pipelines/, e.g. match_meshes)")
+    p.add_argument("--config", help="settings file: PARAM: value for every node, nodes: {NODE: {PARAM: value}}")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="NODE.PARAM=VALUE or PARAM=VALUE (repeatable)")
+
+
 def _add_common(p: argparse.ArgumentParser, engine: bool = True) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="only warnings and results")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
@@ -127,6 +230,35 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     _add_common(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("run", help="run a pipeline graph (cached, resumable)")
+    _add_graph_args(p)
+    p.add_argument("--input", action="append", metavar="NAME=PATH", help="a graph input file (repeatable)")
+    p.add_argument("--out", required=True, help="output folder (nodes/, run.json, report.md)")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("batch", help="run a pipeline once per input file, in parallel or on a Dask cluster")
+    _add_graph_args(p)
+    p.add_argument("--inputs", required=True, help="glob of the files that vary, e.g. 'scans/*.ply' (quote it)")
+    p.add_argument("--vary", help="the graph input they feed (default: the graph's first input)")
+    p.add_argument("--input", action="append", metavar="NAME=PATH", help="a fixed graph input (repeatable)")
+    p.add_argument("--out", required=True, help="output folder: shared/, one folder per input, batch.json")
+    p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
+    p.add_argument("--scheduler", help="dask.distributed scheduler address, e.g. tcp://host:8786")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per task (default 1)")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_batch)
+
+    p = sub.add_parser("stages", help="list the registered pipeline stages and their parameters")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_stages)
+
+    p = sub.add_parser("graph", help="print a pipeline graph after validation")
+    _add_graph_args(p)
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_graph)
 
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench", required=True)
     p = bench.add_parser("match", help="FUSE vs baselines on every pair of a dataset")

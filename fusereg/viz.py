@@ -14,12 +14,14 @@ written atomically. PyVista is imported inside the functions, so importing this 
 
 from __future__ import annotations
 
+import dataclasses
 import os
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
-__all__ = ["correspondence_colors", "pulled_back_colors", "render_correspondence", "render_error", "LANDMARK_COLORS"]
+__all__ = ["Picture", "picture_of", "correspondence_colors", "pulled_back_colors", "render_correspondence", "render_error", "LANDMARK_COLORS"]
 
 # VTK's default X11 window fails without a display; EGL renders on the GPU or Mesa headless.
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
@@ -28,6 +30,28 @@ os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
 LANDMARK_COLORS = ("#e6194b", "#3cb44b", "#4363d8", "#f58231", "#911eb4", "#42d4f4", "#f032e6", "#bfef45")
 
 _WINDOW = (1600, 900)
+
+
+@dataclasses.dataclass(frozen=True)
+class Picture:
+    """A rendered image held in memory: ``png`` is the bytes of a PNG file."""
+
+    png: bytes
+
+    def save(self, path: str | Path) -> Path:
+        """Write the PNG atomically."""
+        from fusereg.io import atomic_path
+
+        with atomic_path(path) as tmp:
+            Path(tmp).write_bytes(self.png)
+        return Path(path)
+
+
+def picture_of(render, *args, **kwargs) -> Picture:
+    """Call a ``render_*`` function of this module into a temporary PNG and return the image."""
+    with tempfile.TemporaryDirectory(prefix="fusereg-render-") as tmp:
+        path = render(*args, path=Path(tmp) / "picture.png", **kwargs)
+        return Picture(Path(path).read_bytes())
 _BACKGROUND = "white"
 
 

@@ -1,0 +1,347 @@
+"""Run a graph: nodes in dependency order, each result kept on disk and reused while it is valid.
+
+Layout of an output folder::
+
+    DIR/
+      nodes/NODE/OUTPUT.SUFFIX     each output in its kind's format (fusereg.pipeline.kinds)
+      nodes/NODE/manifest.json     stage, parameters, the hash of every input, output hashes,
+                                   package version, timings
+      run.json                     the last run: inputs, every node's status and time
+      report.md                    metrics tables and pictures of the last run
+
+A node's **key** hashes its stage (name and version), its resolved parameters, the hashes of its
+inputs (file contents for graph inputs, output hashes for node inputs) and the fusereg version.
+A node whose manifest holds the same key, with its output files intact, is reused without being
+loaded; otherwise it runs. So changing one parameter reruns that node and, when its outputs
+change, what depends on them. Each node is written into a hidden temporary folder that is renamed
+into place only when complete: a run killed midway leaves finished nodes and no half-written one.
+One run at a time per folder (a lock file guards it).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import json
+import logging
+import os
+import shutil
+import time
+from pathlib import Path
+
+from fusereg.errors import ConfigError, FuseregError
+from fusereg.io import read_json, write_json
+from fusereg.pipeline.graph import Graph, Node, Ref
+from fusereg.pipeline.kinds import KINDS, file_hash
+
+__all__ = ["NodeResult", "RunResult", "NodeError", "run_graph", "node_key", "MANIFEST_FORMAT"]
+
+log = logging.getLogger(__name__)
+
+MANIFEST_FORMAT = "fusereg.node/1"
+
+
+class NodeError(FuseregError):
+    """A stage failed; the message names the node and its stage."""
+
+
+@dataclasses.dataclass(frozen=True)
+class NodeResult:
+    """What became of one node in a run.
+
+    Attributes:
+        name, stage: the node and its stage.
+        status: "ran" (computed now), "cached" (valid result in this folder) or "reused" (valid
+            result in a shared folder, e.g. a batch's nodes that do not depend on the input).
+        seconds: time the stage took when it was computed (for cached nodes: back then).
+        directory: the folder holding its outputs and manifest.
+        outputs: output name -> file.
+        hashes: output name -> SHA-256 of the file.
+        key: the node's cache key.
+    """
+
+    name: str
+    stage: str
+    status: str
+    seconds: float
+    directory: Path
+    outputs: dict[str, Path]
+    hashes: dict[str, str]
+    key: str
+
+
+@dataclasses.dataclass(frozen=True)
+class RunResult:
+    """One run of a graph: every node's result, in dependency order."""
+
+    graph: str
+    out_dir: Path
+    nodes: dict[str, NodeResult]
+    seconds: float
+
+    @property
+    def executed(self) -> list[str]:
+        """Names of the nodes computed in this run."""
+        return [n for n, r in self.nodes.items() if r.status == "ran"]
+
+    def output(self, node: str, name: str | None = None) -> Path:
+        """The file of a node's output (its only output when ``name`` is None)."""
+        outs = self.nodes[node].outputs
+        return outs[name] if name is not None else next(iter(outs.values()))
+
+
+def _jsonable(value):
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {k: _jsonable(v) for k, v in dataclasses.asdict(value).items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    return value
+
+
+def node_key(node: Node, input_hashes: dict[str, str | None]) -> str:
+    """The cache key of ``node`` given the hashes of its inputs (see module doc)."""
+    from fusereg import __version__
+
+    blob = {
+        "stage": node.stage.name,
+        "stage_version": node.stage.version,
+        "params": _jsonable(node.params),
+        "inputs": input_hashes,
+        "fusereg": __version__,
+    }
+    return hashlib.sha256(json.dumps(blob, sort_keys=True).encode()).hexdigest()
+
+
+def _valid(directory: Path, key: str) -> dict | None:
+    """The manifest in ``directory`` when it has ``key`` and intact outputs, else None."""
+    path = directory / "manifest.json"
+    if not path.is_file():
+        return None
+    try:
+        manifest = read_json(path)
+    except FuseregError:
+        return None
+    if not isinstance(manifest, dict) or manifest.get("format") != MANIFEST_FORMAT or manifest.get("key") != key:
+        return None
+    for out in manifest.get("outputs", {}).values():
+        f = directory / out["file"]
+        if not f.is_file() or file_hash(f) != out["hash"]:
+            log.warning("%s: %s is missing or changed since it was written; recomputing", directory.name, out["file"])
+            return None
+    return manifest
+
+
+def _from_manifest(node: Node, directory: Path, manifest: dict, status: str) -> NodeResult:
+    outs = manifest["outputs"]
+    return NodeResult(
+        node.name,
+        node.stage.name,
+        status,
+        float(manifest.get("seconds", 0.0)),
+        directory,
+        {k: directory / v["file"] for k, v in outs.items()},
+        {k: v["hash"] for k, v in outs.items()},
+        manifest["key"],
+    )
+
+
+@contextlib.contextmanager
+def _locked(out_dir: Path):
+    import fcntl
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with open(out_dir / ".lock", "w") as fh:
+        try:
+            fcntl.flock(fh, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise FuseregError(f"{out_dir}: another fusereg run is using this folder") from None
+        yield
+
+
+def _clean_partial(nodes_dir: Path) -> None:
+    # Left by a run that was killed; no run holds them (we own the folder's lock).
+    if nodes_dir.is_dir():
+        for p in nodes_dir.iterdir():
+            if p.name.startswith((".tmp-", ".old-")):
+                log.debug("removing unfinished %s", p)
+                shutil.rmtree(p, ignore_errors=True)
+
+
+def _check_inputs(graph: Graph, inputs: dict[str, str | Path]) -> dict[str, Path]:
+    unknown = sorted(set(inputs) - set(graph.inputs))
+    if unknown:
+        raise ConfigError(f"{graph.source}: unknown input(s) {unknown}; the graph takes: {sorted(graph.inputs)}")
+    missing = [n for n, d in graph.inputs.items() if not d.optional and n not in inputs]
+    if missing:
+        needed = ", ".join(f"--input {n}=PATH" for n in missing)
+        raise ConfigError(f"{graph.source}: missing input(s) {missing} ({needed})")
+    paths = {}
+    for name, value in inputs.items():
+        path = Path(value)
+        if not path.is_file():
+            raise FileNotFoundError(f"input {name}: {path}: no such file")
+        paths[name] = path
+    return paths
+
+
+def _limit_threads(threads: int | None) -> None:
+    if threads:
+        import torch
+
+        torch.set_num_threads(threads)
+
+
+def run_graph(
+    graph: Graph,
+    inputs: dict[str, str | Path],
+    out_dir: str | Path,
+    *,
+    reuse: tuple[str | Path, ...] = (),
+    report: bool = True,
+    threads: int | None = None,
+) -> RunResult:
+    """Run ``graph`` on ``inputs`` (graph input name -> file) into ``out_dir`` (see module doc).
+
+    Args:
+        reuse: other output folders whose valid node results are read instead of recomputed
+            (not copied), e.g. a batch's shared folder.
+        report: write ``report.md`` (and its pictures' references) at the end.
+        threads: torch CPU threads for the stages that compute (None: torch's default).
+
+    Raises:
+        ConfigError / FileNotFoundError for bad inputs (before any work); NodeError when a stage
+        fails (the nodes finished before it stay valid for the next run).
+    """
+    out_dir = Path(out_dir)
+    t_start = time.perf_counter()
+    paths = _check_inputs(graph, inputs)
+    input_hashes = {name: file_hash(p) for name, p in paths.items()}
+    nodes_dir = out_dir / "nodes"
+    results: dict[str, NodeResult] = {}
+    values: dict[tuple[str, str], object] = {}  # values computed or loaded in this run
+    threads_set = False
+
+    def value_of(ref: Ref):
+        if ref.node is None:
+            return paths.get(ref.output)
+        key = (ref.node, ref.output)
+        if key not in values:
+            res = results[ref.node]
+            kind = KINDS[graph.nodes[ref.node].stage.output(ref.output).kind]
+            values[key] = kind.load(res.outputs[ref.output])
+        return values[key]
+
+    with _locked(out_dir):
+        _clean_partial(nodes_dir)
+        total = len(graph.nodes)
+        for i, (name, node) in enumerate(graph.nodes.items(), 1):
+            hashes = {
+                port: (input_hashes.get(ref.output) if ref.node is None else results[ref.node].hashes[ref.output])
+                for port, ref in node.inputs.items()
+            }
+            key = node_key(node, hashes)
+            found = None
+            for status, directory in [("cached", nodes_dir / name)] + [("reused", Path(r) / "nodes" / name) for r in reuse]:
+                manifest = _valid(directory, key)
+                if manifest is not None:
+                    found = _from_manifest(node, directory, manifest, status)
+                    break
+            if found is None:
+                if not threads_set:
+                    _limit_threads(threads)
+                    threads_set = True
+                found = _execute(node, key, hashes, {p: value_of(r) for p, r in node.inputs.items()}, nodes_dir, values)
+            results[name] = found
+            when = "" if found.status == "ran" else f" (took {found.seconds:.2f} s when computed)"
+            log.info("[%d/%d] %-24s %-7s %s", i, total, name, found.status, f"{found.seconds:.2f} s" if found.status == "ran" else when.strip())
+        result = RunResult(graph.name, out_dir, results, time.perf_counter() - t_start)
+        _write_run(graph, paths, input_hashes, result)
+        if report:
+            from fusereg.pipeline.report import write_report
+
+            write_report(graph, result)
+    return result
+
+
+def _execute(node: Node, key: str, input_hashes: dict, kwargs: dict, nodes_dir: Path, values: dict) -> NodeResult:
+    from fusereg import __version__
+
+    log.debug("%s: running stage %s (key %s)", node.name, node.stage.name, key[:12])
+    for port in node.stage.inputs:
+        value = kwargs.get(port.name)
+        if not (value is None and port.optional) and not isinstance(value, port.classes):
+            raise NodeError(f"node {node.name!r}: input {port.name!r} is a {type(value).__name__}, but stage {node.stage.name} takes {port.type_name}")
+    t0 = time.perf_counter()
+    try:
+        produced = node.stage.function(**kwargs, **node.params)
+    except FuseregError as exc:
+        raise NodeError(f"node {node.name!r} (stage {node.stage.name}): {exc}") from exc
+    except Exception as exc:  # a bug or a library error: keep the type for the user
+        raise NodeError(f"node {node.name!r} (stage {node.stage.name}) failed: {type(exc).__name__}: {exc}") from exc
+    seconds = time.perf_counter() - t0
+    outputs = node.stage.outputs
+    produced = produced if len(outputs) > 1 else (produced,)
+    if len(produced) != len(outputs):
+        raise NodeError(f"node {node.name!r}: stage {node.stage.name} returned {len(produced)} values for outputs {[o.name for o in outputs]}")
+
+    nodes_dir.mkdir(parents=True, exist_ok=True)
+    tmp = nodes_dir / f".tmp-{node.name}-{os.getpid()}"
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir()
+    try:
+        files = {}
+        for port, value in zip(outputs, produced):
+            if not isinstance(value, port.classes):
+                raise NodeError(f"node {node.name!r}: output {port.name!r} is a {type(value).__name__}, expected {port.type_name}")
+            kind = KINDS[port.kind]
+            fname = f"{port.name}{kind.suffix}"
+            kind.save(value, tmp / fname)
+            files[port.name] = {"file": fname, "kind": kind.name, "hash": file_hash(tmp / fname)}
+            values[(node.name, port.name)] = value
+        manifest = {
+            "format": MANIFEST_FORMAT,
+            "node": node.name,
+            "stage": node.stage.name,
+            "stage_version": node.stage.version,
+            "key": key,
+            "params": _jsonable(node.params),
+            "inputs": {p: {"from": str(r), "hash": input_hashes[p]} for p, r in node.inputs.items()},
+            "outputs": files,
+            "fusereg": __version__,
+            "seconds": seconds,
+            "finished": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+        }
+        write_json(tmp / "manifest.json", manifest)
+        final = nodes_dir / node.name
+        old = nodes_dir / f".old-{node.name}-{os.getpid()}"
+        if final.exists():
+            final.rename(old)
+        tmp.rename(final)
+        shutil.rmtree(old, ignore_errors=True)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return _from_manifest(node, final, manifest, "ran")
+
+
+def _write_run(graph: Graph, paths: dict[str, Path], hashes: dict[str, str], result: RunResult) -> None:
+    from fusereg.matching import software_versions
+
+    write_json(
+        result.out_dir / "run.json",
+        {
+            "graph": graph.name,
+            "graph_file": graph.source,
+            "inputs": {n: {"path": str(p), "hash": hashes[n]} for n, p in paths.items()},
+            "nodes": {
+                n: {"stage": r.stage, "status": r.status, "seconds": r.seconds, "directory": str(r.directory), "outputs": {k: str(v) for k, v in r.outputs.items()}}
+                for n, r in result.nodes.items()
+            },
+            "executed": result.executed,
+            "seconds": result.seconds,
+            "versions": software_versions(),
+        },
+    )

@@ -1,0 +1,207 @@
+"""fusereg's steps as pipeline stages: plain functions with typed inputs and keyword-only parameters.
+
+Each function works on its own (``train_flow(shape, gfe, train=TrainConfig(steps=500))``); the
+pipeline graph binds them by the names in :data:`STAGES` (conventions: see
+:mod:`fusereg.pipeline.registry`). Heavy libraries load inside the functions that need them, so
+listing and validating a graph stays fast.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from fusereg.correspondence import MATCHERS, Correspondence, Embedded
+from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
+from fusereg.errors import ConfigError, FuseregError
+from fusereg.flow.config import ArchConfig, ODEConfig, TrainConfig
+from fusereg.flow.shape_flow import ShapeFlow
+from fusereg.landmarks import Landmarks
+from fusereg.shapes import PointCloud, TriangleMesh
+from fusereg.viz import Picture
+
+__all__ = [
+    "STAGES",
+    "load_shape",
+    "load_landmarks",
+    "geodesic_embedding",
+    "train_flow",
+    "match",
+    "evaluate",
+    "render_correspondence",
+    "render_error_map",
+    "TRUTH_MODES",
+]
+
+Shape = TriangleMesh | PointCloud
+
+#: How ``evaluate`` and ``render_error_map`` find the true map: "auto" uses the truth file when
+#: given, else the shared vertex index when both shapes are meshes with identical faces (one
+#: connectivity, as in registrations); "index" insists on the shared index; "none" skips it.
+TRUTH_MODES = ("auto", "index", "none")
+
+
+def load_shape(path: Path, *, kind: str = "auto") -> Shape:
+    """Read a mesh or point cloud file (see :func:`fusereg.shapes.load_shape`)."""
+    from fusereg.shapes import load_shape as _load
+
+    return _load(path, kind)
+
+
+def load_landmarks(path: Path, shape: Shape) -> Landmarks:
+    """Read a landmarks JSON for ``shape`` (a per-shape table is looked up by the shape's name)."""
+    from fusereg.landmarks import load_landmarks as _load
+
+    return _load(path, shape.points, shape_name=shape.name)
+
+
+def geodesic_embedding(shape: Shape, landmarks: Landmarks, *, embedding: EmbeddingSpec = EmbeddingSpec()) -> GeodesicEmbedding:
+    """Heat-method geodesics from the landmarks and the GFE at every point."""
+    return compute_gfe(shape, landmarks, embedding)
+
+
+def train_flow(shape: Shape, gfe: GeodesicEmbedding, *, arch: ArchConfig = ArchConfig(), train: TrainConfig = TrainConfig()) -> ShapeFlow:
+    """Train the shape's flow from the Gaussian anchor to its GFE distribution (seeded)."""
+    from fusereg.engine import train_shape_flow
+
+    return train_shape_flow(shape, gfe, arch, train)
+
+
+def match(
+    source_gfe: GeodesicEmbedding,
+    target_gfe: GeodesicEmbedding,
+    source_flow: ShapeFlow | None = None,
+    target_flow: ShapeFlow | None = None,
+    *,
+    method: str = "fuse",
+    ode: ODEConfig = ODEConfig(),
+) -> Correspondence:
+    """Map every source point to a target point: ``fuse``, ``fuse_anchor``, ``knn`` or ``ot``."""
+    if method not in MATCHERS:
+        raise ConfigError(f"match.method = {method!r}; allowed: {', '.join(MATCHERS)}")
+    source = Embedded(source_gfe.values, source_flow, "source")
+    target = Embedded(target_gfe.values, target_flow, "target")
+    if method in ("fuse", "fuse_anchor"):
+        return MATCHERS[method](source, target, ode)
+    return MATCHERS[method](source, target)
+
+
+def _truth(source: Shape, target: Shape, truth_file: Path | None, mode: str) -> np.ndarray | None:
+    if mode not in TRUTH_MODES:
+        raise ConfigError(f"truth = {mode!r}; allowed: {', '.join(TRUTH_MODES)}")
+    if mode == "none":
+        return None
+    if truth_file is not None and mode == "auto":
+        from fusereg.dataset import load_ground_truth
+
+        return load_ground_truth(truth_file, len(source.points), len(target.points))
+    same = len(source.points) == len(target.points)
+    if mode == "index":
+        if not same:
+            raise FuseregError(f"truth = 'index': {source.name} has {len(source.points)} points, {target.name} {len(target.points)}")
+        return np.arange(len(source.points))
+    faces_s, faces_t = getattr(source, "faces", None), getattr(target, "faces", None)
+    if same and faces_s is not None and faces_t is not None and np.array_equal(faces_s, faces_t):
+        return np.arange(len(source.points))
+    return None
+
+
+def evaluate(
+    correspondence: Correspondence,
+    source: Shape,
+    target: Shape,
+    truth_file: Path | None = None,
+    *,
+    truth: str = "auto",
+    within: float = 0.05,
+) -> dict:
+    """Metrics of a map: coverage, smoothness and, with a known truth, its errors (see fusereg.metrics).
+
+    ``within`` is the error threshold, as a share of the target's largest extent, for
+    ``share_within``. Keys ``euclidean_*`` appear only when the true map is known.
+    """
+    from fusereg.metrics import coverage, dirichlet_energy, euclidean_errors
+
+    pred = correspondence.target_index
+    out = {
+        "method": correspondence.method,
+        "n_source": len(source.points),
+        "n_target": len(target.points),
+        "coverage": coverage(pred, len(target.points)),
+        "dirichlet": dirichlet_energy(pred, source, target.points),
+        "mean_match_distance": float(np.mean(correspondence.distance)),
+    }
+    gt = _truth(source, target, truth_file, truth)
+    if gt is not None:
+        known = gt >= 0
+        err = euclidean_errors(pred[known], gt[known], target.points)
+        out.update(
+            euclidean_mean=float(err.mean()),
+            euclidean_median=float(np.median(err)),
+            share_within=float(np.mean(err <= within)),
+            within=within,
+            truth_points=int(known.sum()),
+        )
+    return out
+
+
+def render_correspondence(
+    source: Shape,
+    target: Shape,
+    correspondence: Correspondence,
+    source_landmarks: Landmarks | None = None,
+    target_landmarks: Landmarks | None = None,
+    *,
+    title: str = "",
+) -> Picture:
+    """Picture of the map: target colours pulled back to the source, landmarks as spheres."""
+    from fusereg import viz
+
+    return viz.picture_of(
+        viz.render_correspondence,
+        source.points,
+        getattr(source, "faces", None),
+        target.points,
+        getattr(target, "faces", None),
+        correspondence.target_index,
+        landmarks_src=source_landmarks,
+        landmarks_tgt=target_landmarks,
+        title=title or f"{correspondence.method}: {source.name} -> {target.name}",
+    )
+
+
+def render_error_map(
+    correspondence: Correspondence,
+    source: Shape,
+    target: Shape,
+    truth_file: Path | None = None,
+    *,
+    truth: str = "auto",
+) -> Picture:
+    """Heat map on the source: each point's error when the truth is known, else its match distance."""
+    from fusereg import viz
+    from fusereg.metrics import euclidean_errors
+
+    gt = _truth(source, target, truth_file, truth)
+    if gt is None:
+        values, label = correspondence.distance, "match distance"
+    else:
+        values = np.full(len(gt), np.nan)
+        known = gt >= 0
+        values[known] = euclidean_errors(correspondence.target_index[known], gt[known], target.points)
+        label = "error / target extent"
+    return viz.picture_of(viz.render_error, source.points, getattr(source, "faces", None), values, title=f"{label}: {source.name}", label=label)
+
+
+#: name -> (function, output names, version). Bump a version when a stage's results change meaning.
+STAGES = {
+    "load_shape": (load_shape, ("shape",), 1),
+    "load_landmarks": (load_landmarks, ("landmarks",), 1),
+    "geodesic_embedding": (geodesic_embedding, ("gfe",), 1),
+    "train_flow": (train_flow, ("flow",), 1),
+    "match": (match, ("correspondence",), 1),
+    "evaluate": (evaluate, ("metrics",), 1),
+    "render_correspondence": (render_correspondence, ("picture",), 1),
+    "render_error_map": (render_error_map, ("picture",), 1),
+}
