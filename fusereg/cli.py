@@ -63,6 +63,18 @@ def cmd_bench_match(args) -> int:
     return 0
 
 
+def cmd_bench_pipeline(args) -> int:
+    from fusereg.bench.pipeline import format_pipeline_table, run_pipeline_benchmark
+    from fusereg.io import write_json
+
+    result = run_pipeline_benchmark(args.dataset, Path(args.run_dir), args.repeats, args.config)
+    print(format_pipeline_table(result))
+    if args.out:
+        write_json(args.out, result)
+        print(f"wrote {args.out}")
+    return 0
+
+
 def cmd_match(args) -> int:
     from fusereg.matching import match_files
 
@@ -270,6 +282,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-geodesic", action="store_true", help="skip geodesic errors (saves one heat solve per target point)")
     _add_common(p)
     p.set_defaults(func=cmd_bench_match)
+
+    p = bench.add_parser("pipeline", help="overhead of fusereg run: fresh run, unchanged reruns, one changed parameter")
+    p.add_argument("--dataset", required=True, help="folder of meshes with landmarks.json; its first two shapes are used")
+    p.add_argument("--run-dir", required=True, help="folder for the pipeline run (empty for a fresh first run)")
+    p.add_argument("--repeats", type=int, default=5, help="unchanged reruns to time (default 5)")
+    p.add_argument("--config", help="settings file for the graph (e.g. sample_configs/preview.yaml)")
+    p.add_argument("--out", help="results JSON")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_bench_pipeline)
     return parser
 
 

@@ -158,6 +158,7 @@ def render_correspondence(
     """Picture of the map: target colours pulled back to the source, landmarks as spheres."""
     from fusereg import viz
 
+    up, front = viz.body_view(target.points, target_landmarks) if target_landmarks is not None else (None, None)
     return viz.picture_of(
         viz.render_correspondence,
         source.points,
@@ -168,6 +169,8 @@ def render_correspondence(
         landmarks_src=source_landmarks,
         landmarks_tgt=target_landmarks,
         title=title or f"{correspondence.method}: {source.name} -> {target.name}",
+        up=up,
+        front=front,
     )
 
 
@@ -176,10 +179,14 @@ def render_error_map(
     source: Shape,
     target: Shape,
     truth_file: Path | None = None,
+    landmarks: Landmarks | None = None,
     *,
     truth: str = "auto",
 ) -> Picture:
-    """Heat map on the source: each point's error when the truth is known, else its match distance."""
+    """Heat map on the source: each point's error when the truth is known, else its match distance.
+
+    ``landmarks`` (the source's) orient the view of a human body (see :func:`fusereg.viz.body_view`).
+    """
     from fusereg import viz
     from fusereg.metrics import euclidean_errors
 
@@ -191,7 +198,9 @@ def render_error_map(
         known = gt >= 0
         values[known] = euclidean_errors(correspondence.target_index[known], gt[known], target.points)
         label = "error / target extent"
-    return viz.picture_of(viz.render_error, source.points, getattr(source, "faces", None), values, title=f"{label}: {source.name}", label=label)
+    up, front = viz.body_view(source.points, landmarks) if landmarks is not None else (None, None)
+    faces = getattr(source, "faces", None)
+    return viz.picture_of(viz.render_error, source.points, faces, values, title=f"{label}: {source.name}", label=label, up=up, front=front)
 
 
 #: name -> (function, output names, version). Bump a version when a stage's results change meaning.
@@ -202,6 +211,6 @@ STAGES = {
     "train_flow": (train_flow, ("flow",), 1),
     "match": (match, ("correspondence",), 1),
     "evaluate": (evaluate, ("metrics",), 1),
-    "render_correspondence": (render_correspondence, ("picture",), 1),
+    "render_correspondence": (render_correspondence, ("picture",), 2),  # 2: body-oriented view
     "render_error_map": (render_error_map, ("picture",), 1),
 }

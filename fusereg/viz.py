@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["Picture", "picture_of", "correspondence_colors", "pulled_back_colors", "render_correspondence", "render_error", "LANDMARK_COLORS"]
+__all__ = ["Picture", "picture_of", "body_view", "correspondence_colors", "pulled_back_colors", "render_correspondence", "render_error", "LANDMARK_COLORS"]
 
 # VTK's default X11 window fails without a display; EGL renders on the GPU or Mesa headless.
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
@@ -78,6 +78,27 @@ def _indices(landmarks) -> np.ndarray | None:
     if landmarks is None:
         return None
     return np.asarray(getattr(landmarks, "indices", landmarks), dtype=np.int64).ravel()
+
+
+def body_view(points: np.ndarray, landmarks) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(up, front) of a human body from its landmarks, or (None, None) when they are not there.
+
+    up runs from the feet to the head top; front is (left hand - right hand) x up, the side the
+    body faces (true for any body whose hands are not crossed). Better than the extent guess of
+    :func:`_frame`, which cannot tell front from back.
+    """
+    names = tuple(getattr(landmarks, "names", ()))
+    if not {"head_top", "left_hand", "right_hand"} <= set(names):
+        return None, None
+    p = {n: np.asarray(points, dtype=np.float64)[i] for n, i in zip(names, landmarks.indices)}
+    feet = [p[n] for n in ("left_foot", "right_foot") if n in p]
+    up = p["head_top"] - (np.mean(feet, axis=0) if feet else np.asarray(points).mean(axis=0))
+    up = up / np.linalg.norm(up)
+    front = np.cross(p["left_hand"] - p["right_hand"], up)
+    front = front - (front @ up) * up
+    if np.linalg.norm(front) < 1e-9:
+        return up, None
+    return up, front / np.linalg.norm(front)
 
 
 def _frame(points: np.ndarray, up=None, front=None) -> tuple[np.ndarray, np.ndarray]:

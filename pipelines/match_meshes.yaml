@@ -51,4 +51,4 @@ nodes:
     inputs: {source: source_shape, target: target_shape, correspondence: map, source_landmarks: source_landmarks, target_landmarks: target_landmarks}
   error_map:
     stage: render_error_map
-    inputs: {correspondence: map, source: source_shape, target: target_shape, truth_file: inputs.truth}
+    inputs: {correspondence: map, source: source_shape, target: target_shape, truth_file: inputs.truth, landmarks: source_landmarks}

@@ -105,3 +105,22 @@ def test_render_argument_errors(ellipsoid_mesh, tmp_path):
     with pytest.raises(ValueError, match="parallel"):
         render_error(pts, faces, np.zeros(n), tmp_path / "d.png", up=(0, 0, 1), front=(0, 0, 2))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_body_view_faces_the_way_the_body_does():
+    from fusereg.landmarks import HUMAN_LANDMARKS, Landmarks
+    from fusereg.viz import body_view
+
+    # A FAUST-like body: y up, facing +z, so its left hand is at +x.
+    pts = {"head_top": (0, 1.7, 0.05), "right_hand": (-0.8, 1.0, 0.1), "left_hand": (0.8, 1.0, 0.1), "right_foot": (-0.1, 0, 0.1), "left_foot": (0.1, 0, 0.1)}
+    points = np.array([pts[n] for n in HUMAN_LANDMARKS], dtype=float)
+    lm = Landmarks(HUMAN_LANDMARKS, np.arange(5))
+    up, front = body_view(points, lm)
+    np.testing.assert_allclose(up, [0, 1, 0], atol=0.05)
+    np.testing.assert_allclose(front, [0, 0, 1], atol=0.05)
+    assert abs(up @ front) < 1e-9
+    # Swapping the hands turns the body around.
+    swapped = points.copy()
+    swapped[[1, 4]] = swapped[[4, 1]]
+    assert body_view(swapped, lm)[1] @ [0, 0, 1] < -0.99
+    assert body_view(points, Landmarks(("a", "b"), [0, 1])) == (None, None)
