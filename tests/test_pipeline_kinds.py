@@ -1,0 +1,201 @@
+"""fusereg.pipeline.kinds: every kind's file round-trips its value exactly, and equal values give equal files."""
+
+import io
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from fusereg.correspondence import Correspondence
+from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
+from fusereg.engine import train_shape_flow
+from fusereg.errors import FuseregError
+from fusereg.flow.shape_flow import ShapeFlow
+from fusereg.landmarks import Landmarks
+from fusereg.pipeline.kinds import KINDS, file_hash, kind_of, port_types
+from fusereg.shapes import PointCloud, TriangleMesh
+from fusereg.viz import Picture
+
+
+def _png() -> bytes:
+    buf = io.BytesIO()
+    Image.fromarray(np.arange(48, dtype=np.uint8).reshape(4, 4, 3)).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+@pytest.fixture(scope="module")
+def capsule(make_capsule) -> TriangleMesh:
+    return make_capsule(0)
+
+
+@pytest.fixture(scope="module")
+def gfe(capsule, capsule_landmarks) -> GeodesicEmbedding:
+    return compute_gfe(capsule, capsule_landmarks, EmbeddingSpec())
+
+
+@pytest.fixture(scope="module")
+def flow(capsule, gfe, tiny_arch, tiny_train) -> ShapeFlow:
+    return train_shape_flow(capsule, gfe, tiny_arch, tiny_train, show_progress=False)
+
+
+@pytest.fixture(scope="module")
+def values(capsule, capsule_landmarks, gfe, flow) -> dict:
+    """kind -> [(label, value)], the values each kind's test round-trips."""
+    rng = np.random.default_rng(0)
+    pts = capsule.vertices
+    return {
+        "shape": [
+            ("mesh", capsule),
+            ("cloud", PointCloud(pts[:100], name="cloud")),
+            ("cloud_normals", PointCloud(pts[:100], rng.normal(size=(100, 3)), name="with_normals")),
+        ],
+        "landmarks": [("capsule", capsule_landmarks)],
+        "gfe": [("capsule", gfe), ("float32", GeodesicEmbedding(gfe.values.astype(np.float32), 0.1 + 1e-17, EmbeddingSpec(orientation_weight=0.0)))],
+        "flow": [("tiny", flow)],
+        "correspondence": [("map", Correspondence(rng.integers(0, 578, 578), rng.random(578), "knn", 0.123456789012345))],
+        "metrics": [("dict", {"method": "fuse", "coverage": 0.1 + 0.2, "n": 578, "nested": {"a": [1, 2.5, None]}, "ok": True})],
+        "picture": [("png", Picture(_png()))],
+        "array": [
+            ("float64", rng.normal(size=(7, 3))),
+            ("int64", np.arange(10, dtype=np.int64)),
+            ("float32", rng.normal(size=5).astype(np.float32)),
+            ("empty", np.zeros((0, 3))),
+        ],
+    }
+
+
+def _same(kind: str, a, b) -> None:
+    """Assert ``a`` and ``b`` are the same value of ``kind`` (arrays: same dtype and bits)."""
+
+    def arrays(x, y):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.dtype == y.dtype and x.shape == y.shape
+        np.testing.assert_array_equal(x, y)
+
+    assert type(a) is type(b)
+    if kind == "shape":
+        assert a.name == b.name
+        arrays(a.points, b.points)
+        if isinstance(a, TriangleMesh):
+            arrays(a.faces, b.faces)
+        elif a.normals is None:
+            assert b.normals is None
+        else:
+            arrays(a.normals, b.normals)
+    elif kind == "landmarks":
+        assert a.names == b.names
+        arrays(a.indices, b.indices)
+    elif kind == "gfe":
+        arrays(a.values, b.values)
+        assert a.scale == b.scale and a.spec == b.spec
+    elif kind == "flow":
+        assert a.dim == b.dim and a.meta == b.meta
+        z = np.random.default_rng(1).normal(size=(64, a.dim))
+        arrays(a.forward(z), b.forward(z))
+        arrays(a.inverse(z), b.inverse(z))
+    elif kind == "correspondence":
+        arrays(a.target_index, b.target_index)
+        arrays(a.distance, b.distance)
+        assert a.method == b.method and a.seconds == b.seconds
+    elif kind == "picture":
+        assert a.png == b.png
+    elif kind == "array":
+        arrays(a, b)
+    else:
+        assert a == b
+
+
+SAVED_KINDS = sorted(set(KINDS) - {"file"})
+
+
+def test_every_kind_is_tested(values):
+    assert sorted(values) == SAVED_KINDS
+
+
+@pytest.mark.parametrize("kind", SAVED_KINDS)
+def test_round_trip_is_exact(kind, values, tmp_path):
+    k = KINDS[kind]
+    for label, value in values[kind]:
+        assert isinstance(value, k.types)
+        path = tmp_path / f"{label}{k.suffix}"
+        k.save(value, path)
+        assert path.is_file()
+        assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]  # no temporary left
+        _same(kind, value, k.load(path))
+
+
+@pytest.mark.parametrize("kind", ["shape", "gfe", "correspondence", "array", "flow", "landmarks", "metrics", "picture"])
+def test_equal_values_give_byte_identical_files(kind, values, tmp_path):
+    # The pipeline's cache compares outputs by hash: saving a value twice, or saving what was loaded
+    # back, must give the same bytes.
+    k = KINDS[kind]
+    for label, value in values[kind]:
+        first, second, third = (tmp_path / f"{label}_{i}{k.suffix}" for i in range(3))
+        k.save(value, first)
+        k.save(value, second)
+        k.save(k.load(first), third)
+        assert file_hash(first) == file_hash(second) == file_hash(third), label
+
+
+def test_saving_a_different_value_changes_the_hash(values, tmp_path):
+    k = KINDS["shape"]
+    mesh = values["shape"][0][1]
+    moved = TriangleMesh(mesh.vertices + 1e-12, mesh.faces, name=mesh.name)
+    k.save(mesh, tmp_path / "a.npz")
+    k.save(moved, tmp_path / "b.npz")
+    assert file_hash(tmp_path / "a.npz") != file_hash(tmp_path / "b.npz")
+
+
+def test_file_hash_is_sha256_of_the_bytes(tmp_path):
+    import hashlib
+
+    path = tmp_path / "f.bin"
+    data = bytes(range(256)) * 5000  # over one read block
+    path.write_bytes(data)
+    assert file_hash(path) == hashlib.sha256(data).hexdigest()
+    assert file_hash(str(path)) == file_hash(path)
+
+
+def test_file_kind_is_for_graph_inputs_only(tmp_path):
+    k = KINDS["file"]
+    assert k.load(str(tmp_path)) == Path(tmp_path)
+    with pytest.raises(FuseregError, match="graph inputs"):
+        k.save(tmp_path, tmp_path / "x")
+
+
+def test_suffixes():
+    assert {n: k.suffix for n, k in KINDS.items()} == {
+        "file": "",
+        "shape": ".npz",
+        "landmarks": ".json",
+        "gfe": ".npz",
+        "flow": ".safetensors",
+        "correspondence": ".npz",
+        "metrics": ".json",
+        "picture": ".png",
+        "array": ".npy",
+    }
+
+
+# --- kinds of annotations ------------------------------------------------------------------------------
+
+
+def test_port_types():
+    assert port_types(TriangleMesh) == ((TriangleMesh,), False)
+    assert port_types(TriangleMesh | PointCloud) == ((TriangleMesh, PointCloud), False)
+    assert port_types(ShapeFlow | None) == ((ShapeFlow,), True)
+    assert port_types(dict[str, float]) == ((dict,), False)
+
+
+def test_kind_of():
+    assert kind_of((TriangleMesh,)).name == "shape"
+    assert kind_of((TriangleMesh, PointCloud)).name == "shape"
+    assert kind_of((Path,)).name == "file"
+    assert kind_of((Landmarks,)).name == "landmarks"
+    assert kind_of((dict,)).name == "metrics"
+    assert kind_of((np.ndarray,)).name == "array"
+    assert kind_of((TriangleMesh, Landmarks)) is None  # no single kind covers both
+    assert kind_of((int,)) is None
+    assert kind_of(()) is None
+    assert kind_of((None,)) is None
