@@ -30,6 +30,11 @@ def _coerce(value, typ, where: str):
         if type(value) is not typ:
             raise ConfigError(f"{where}: expected {typ.__name__}, got {type(value).__name__} {value!r}")
         return value
+    if origin is typing.Literal:
+        allowed = typing.get_args(typ)
+        if not any(value == a and type(value) is type(a) for a in allowed):  # True is not 1
+            raise ConfigError(f"{where}: {value!r} is not allowed; allowed: {', '.join(map(repr, allowed))}")
+        return value
     if origin is tuple:
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {type(value).__name__} {value!r}")

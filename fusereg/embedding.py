@@ -28,7 +28,7 @@ centroid) and costs no further solves. Set the weight to 0 for the paper's pure 
 from __future__ import annotations
 
 import dataclasses
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -104,7 +104,7 @@ class EmbeddingSpec:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "EmbeddingSpec":
+    def from_dict(cls, d: dict) -> EmbeddingSpec:
         from fusereg.config import build_dataclass
 
         return build_dataclass(cls, d, "embedding")

@@ -55,7 +55,7 @@ class FuseConfig:
         }
 
     @classmethod
-    def from_dict(cls, d: dict) -> "FuseConfig":
+    def from_dict(cls, d: dict) -> FuseConfig:
         """Build from plain data; unknown sections, keys or ill-typed values raise ConfigError."""
         from fusereg.config import build_dataclass
         from fusereg.errors import ConfigError

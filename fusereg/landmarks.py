@@ -46,7 +46,7 @@ class Landmarks:
         object.__setattr__(self, "names", tuple(self.names))
         object.__setattr__(self, "indices", idx)
 
-    def check(self, n_points: int, what: str = "shape") -> "Landmarks":
+    def check(self, n_points: int, what: str = "shape") -> Landmarks:
         """Raise LandmarkError unless every index lies in [0, n_points) and all are distinct."""
         bad = [(n, int(i)) for n, i in zip(self.names, self.indices) if not 0 <= i < n_points]
         if bad:
@@ -55,7 +55,7 @@ class Landmarks:
             raise LandmarkError(f"{what}: two landmarks fall on the same point: {dict(zip(self.names, self.indices.tolist()))}")
         return self
 
-    def reorder(self, names) -> "Landmarks":
+    def reorder(self, names) -> Landmarks:
         """The same landmarks in the order ``names``; raises if one is missing."""
         missing = [n for n in names if n not in self.names]
         if missing:

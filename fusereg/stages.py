@@ -9,6 +9,7 @@ listing and validating a graph stays fast.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
@@ -40,9 +41,11 @@ Shape = TriangleMesh | PointCloud
 #: given, else the shared vertex index when both shapes are meshes with identical faces (one
 #: connectivity, as in registrations); "index" insists on the shared index; "none" skips it.
 TRUTH_MODES = ("auto", "index", "none")
+Truth = Literal["auto", "index", "none"]
+Method = Literal["fuse", "fuse_anchor", "knn", "ot"]  # the keys of MATCHERS (a test keeps them equal)
 
 
-def load_shape(path: Path, *, kind: str = "auto") -> Shape:
+def load_shape(path: Path, *, kind: Literal["auto", "mesh", "cloud"] = "auto") -> Shape:
     """Read a mesh or point cloud file (see :func:`fusereg.shapes.load_shape`)."""
     from fusereg.shapes import load_shape as _load
 
@@ -74,7 +77,7 @@ def match(
     source_flow: ShapeFlow | None = None,
     target_flow: ShapeFlow | None = None,
     *,
-    method: str = "fuse",
+    method: Method = "fuse",
     ode: ODEConfig = ODEConfig(),
 ) -> Correspondence:
     """Map every source point to a target point: ``fuse``, ``fuse_anchor``, ``knn`` or ``ot``."""
@@ -113,7 +116,7 @@ def evaluate(
     target: Shape,
     truth_file: Path | None = None,
     *,
-    truth: str = "auto",
+    truth: Truth = "auto",
     within: float = 0.05,
 ) -> dict:
     """Metrics of a map: coverage, smoothness and, with a known truth, its errors (see fusereg.metrics).
@@ -124,6 +127,11 @@ def evaluate(
     from fusereg.metrics import coverage, dirichlet_energy, euclidean_errors
 
     pred = correspondence.target_index
+    if len(pred) != len(source.points) or (len(pred) and not 0 <= pred.min() <= pred.max() < len(target.points)):
+        raise FuseregError(
+            f"the map ({len(pred)} points, indices up to {pred.max(initial=-1)}) does not fit "
+            f"{source.name} ({len(source.points)} points) -> {target.name} ({len(target.points)} points)"
+        )
     out = {
         "method": correspondence.method,
         "n_source": len(source.points),
@@ -181,7 +189,7 @@ def render_error_map(
     truth_file: Path | None = None,
     landmarks: Landmarks | None = None,
     *,
-    truth: str = "auto",
+    truth: Truth = "auto",
 ) -> Picture:
     """Heat map on the source: each point's error when the truth is known, else its match distance.
 

@@ -205,3 +205,17 @@ def test_sample_configs_build(path):
         for key, value in values.items():
             got = getattr(getattr(config, section), key)
             assert got == (tuple(value) if isinstance(value, list) else value), (section, key)
+
+
+def test_literal_values_are_checked_against_the_allowed_ones():
+    from typing import Literal
+
+    from fusereg.config import _coerce
+
+    typ = Literal["fuse", "knn", 1]
+    assert _coerce("knn", typ, "m") == "knn"
+    assert _coerce(1, typ, "m") == 1
+    with pytest.raises(ConfigError, match=r"m: 'bogus' is not allowed; allowed: 'fuse', 'knn', 1"):
+        _coerce("bogus", typ, "m")
+    with pytest.raises(ConfigError, match="not allowed"):
+        _coerce(True, typ, "m")  # True == 1, but it is not the number 1

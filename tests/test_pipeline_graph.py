@@ -272,7 +272,7 @@ def test_wrong_type_in_graph_params():
     assert config_error(data) == f"{SOURCE}: flow.train: expected a mapping, got int"
     data["nodes"]["flow"]["params"] = {}
     data["nodes"]["shape"]["params"] = {"kind": 3}
-    assert config_error(data) == f"{SOURCE}: shape.kind: expected str, got int 3"
+    assert config_error(data) == f"{SOURCE}: shape.kind: 3 is not allowed; allowed: 'auto', 'mesh', 'cloud'"
 
 
 def test_wrong_type_in_a_config_mapping_names_its_origin():
@@ -297,7 +297,7 @@ def test_wrong_type_via_set_names_set():
     assert str(exc.value) == "--set: source_flow.train.steps: expected int, got str 'many'"
     with pytest.raises(ConfigError) as exc:
         match_graph(overrides=["map.method=3"])
-    assert str(exc.value) == "--set: map.method: expected str, got int 3"
+    assert str(exc.value) == "--set: map.method: 3 is not allowed; allowed: 'fuse', 'fuse_anchor', 'knn', 'ot'"
 
 
 def test_invalid_value_of_a_config_dataclass():

@@ -16,7 +16,13 @@ import numpy as np
 import pytest
 
 from fusereg.errors import ConfigError, FuseregError
-from fusereg.pipeline import NodeError, load_graph, parse_graph, register_stage, run_graph
+from fusereg.pipeline import (
+    NodeError,
+    load_graph,
+    parse_graph,
+    register_stage,
+    run_graph,
+)
 from fusereg.pipeline.kinds import KINDS
 from fusereg.shapes import PointCloud, TriangleMesh
 
@@ -233,7 +239,16 @@ def test_killed_run_resumes_from_the_last_finished_node(tmp_path, inputs):
 
 
 def test_nothing_half_written_when_a_stage_raises(tmp_path, inputs):
-    with pytest.raises(FuseregError):
-        run_graph(_graph(["map.method=no_such_matcher"]), inputs, tmp_path)
-    assert not (tmp_path / "nodes" / "map").exists()
+    def test_raises(shape: TriangleMesh | PointCloud) -> TriangleMesh:
+        raise FuseregError(f"{shape.name}: refused")
+
+    register_stage("test_raises", test_raises, "shape")
+    data = {
+        "inputs": {"source": {}},
+        "nodes": {"load": {"stage": "load_shape", "inputs": {"path": "inputs.source"}}, "bad": {"stage": "test_raises", "inputs": {"shape": "load"}}},
+    }
+    with pytest.raises(NodeError, match=r"node 'bad' \(stage test_raises\): capsule_0: refused"):
+        run_graph(parse_graph(data, "t.yaml"), {"source": inputs["source"]}, tmp_path)
+    assert (tmp_path / "nodes" / "load" / "manifest.json").is_file()
+    assert not (tmp_path / "nodes" / "bad").exists()
     assert not [p for p in (tmp_path / "nodes").iterdir() if p.name.startswith(".")]

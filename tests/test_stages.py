@@ -2,6 +2,7 @@
 
 import io
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -18,6 +19,8 @@ from fusereg.landmarks import Landmarks
 from fusereg.metrics import euclidean_errors
 from fusereg.shapes import PointCloud, TriangleMesh
 from fusereg.viz import Picture
+
+REPO = Path(__file__).resolve().parents[1]
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 TRUTH_KEYS = {"euclidean_mean", "euclidean_median", "share_within", "within", "truth_points"}
@@ -250,3 +253,20 @@ def test_render_error_map(tmp_path, shapes, self_knn, capsule_landmarks):
     assert with_truth.png != without.png  # error heat map vs match distances
     with pytest.raises(FuseregError):
         stages.render_error_map(self_knn, shapes[0], PointCloud(shapes[0].points[:100]), truth="index")
+
+
+def test_match_methods_are_exactly_the_matchers():
+    import typing
+
+    from fusereg.correspondence import MATCHERS
+    from fusereg.stages import Method
+
+    assert set(typing.get_args(Method)) == set(MATCHERS)
+
+
+def test_unknown_method_is_refused_when_the_graph_loads():
+    from fusereg.errors import ConfigError
+    from fusereg.pipeline import load_graph
+
+    with pytest.raises(ConfigError, match=r"--set: map.method: 'bogus' is not allowed; allowed: 'fuse'"):
+        load_graph(REPO / "pipelines" / "match_meshes.yaml", overrides=["map.method=bogus"])

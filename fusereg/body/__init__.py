@@ -7,7 +7,8 @@ is cheap: the model itself (torch, the model data) loads when it is first create
 
 from __future__ import annotations
 
-from typing import Mapping, Protocol
+from collections.abc import Mapping
+from typing import Protocol
 
 import numpy as np
 

@@ -27,7 +27,7 @@ from __future__ import annotations
 import functools
 import logging
 import time
-from typing import Mapping
+from collections.abc import Mapping
 
 import numpy as np
 
@@ -66,7 +66,7 @@ def _anny_cache_exists() -> bool:
     return root is not None and any((root / f"v{CURRENT_DATA_VERSION}").glob("build_compact_model_data_*.safetensors"))
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _anny_model(device: str = "cpu"):
     """The Anny model, built once per process (and once per machine by Anny's own cache)."""
     import anny  # lazy: heavy import (torch, roma)

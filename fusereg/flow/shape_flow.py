@@ -89,7 +89,7 @@ class ShapeFlow:
         return Path(path)
 
     @classmethod
-    def load(cls, path: str | Path) -> "ShapeFlow":
+    def load(cls, path: str | Path) -> ShapeFlow:
         from safetensors import SafetensorError, safe_open
 
         from fusereg.flow.model import VelocityMLP

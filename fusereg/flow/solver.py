@@ -6,7 +6,7 @@ same integration on a descending time grid. Methods form a registry of single-st
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import torch
 

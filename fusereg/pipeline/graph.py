@@ -97,10 +97,13 @@ class Graph:
                     todo.append(ref.node)
         return False
 
-    def subgraph(self, names) -> "Graph":
+    def subgraph(self, names) -> Graph:
         """The graph restricted to ``names`` (which must include every producer they read from)
         and to the graph inputs those nodes read."""
         keep = set(names)
+        unknown = sorted(keep - set(self.nodes))
+        if unknown:
+            raise ConfigError(f"{self.source}: no node(s) {unknown}; nodes: {list(self.nodes)}")
         for n in keep:
             missing = [str(r) for r in self.nodes[n].inputs.values() if r.node is not None and r.node not in keep]
             if missing:

@@ -20,7 +20,7 @@ import dataclasses
 import importlib
 import inspect
 import typing
-from typing import Callable
+from collections.abc import Callable
 
 from fusereg.errors import ConfigError
 
@@ -59,7 +59,11 @@ class Param:
 
     @property
     def type_name(self) -> str:
-        return getattr(self.type, "__name__", None) or str(self.type).replace("typing.", "")
+        if typing.get_origin(self.type) is typing.Literal:
+            return "one of " + "|".join(map(str, typing.get_args(self.type)))
+        if typing.get_origin(self.type) is not None:
+            return str(self.type).replace("typing.", "")
+        return getattr(self.type, "__name__", str(self.type))
 
 
 @dataclasses.dataclass(frozen=True)
