@@ -63,6 +63,39 @@ def cmd_bench_match(args) -> int:
     return 0
 
 
+def cmd_bench_scans(args) -> int:
+    from fusereg.bench.scans import ScanBenchOptions, format_scan_table, run_scan_benchmark
+    from fusereg.cleanup import CleanupConfig
+    from fusereg.config import apply_overrides, build_dataclass, load_config_file
+    from fusereg.dataset import load_dataset
+    from fusereg.engine import FuseConfig
+    from fusereg.io import write_json
+    from fusereg.landmark_detection import DetectorConfig
+
+    data = apply_overrides(load_config_file(args.config) if args.config else {}, args.set or [])
+    detector = build_dataclass(DetectorConfig, data.pop("detector", None) or {}, "detector")
+    cleanup = build_dataclass(CleanupConfig, data.pop("cleanup", None) or {}, "cleanup")
+    config = FuseConfig.from_dict(data)
+    profiles = tuple(p.strip() for p in args.profiles.split(",") if p.strip())
+    opts = ScanBenchOptions(profiles=profiles, seed=args.seed, max_shapes=args.shapes, large_scan=not args.no_large_scan)
+    t0 = time.perf_counter()
+    result = run_scan_benchmark(load_dataset(args.dataset), args.template, config, detector, cleanup, opts, show_progress=not args.quiet)
+    result["wall_s"] = time.perf_counter() - t0
+    print(format_scan_table(result))
+    if args.out:
+        write_json(args.out, result)
+        print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_landmarks_pick(args) -> int:
+    from fusereg.landmark_picking import pick_landmarks
+
+    path = pick_landmarks(args.scan, args.out)
+    print(f"wrote {path}")
+    return 0
+
+
 def cmd_bench_pipeline(args) -> int:
     from fusereg.bench.pipeline import format_pipeline_table, run_pipeline_benchmark
     from fusereg.io import write_json
@@ -282,6 +315,26 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-geodesic", action="store_true", help="skip geodesic errors (saves one heat solve per target point)")
     _add_common(p)
     p.set_defaults(func=cmd_bench_match)
+
+    p = bench.add_parser("scans", help="virtual scans of a dataset registered to a template (FUSE vs KNN, landmarks)")
+    p.add_argument("--dataset", required=True, help="meshes with the template's connectivity and landmarks.json (e.g. ../shared/data/faust)")
+    p.add_argument("--template", required=True, help="the template mesh (its landmarks come from the dataset's landmarks.json)")
+    p.add_argument("--profiles", default="body_scanner,depth_camera", help="comma-separated scanner profiles")
+    p.add_argument("--shapes", type=int, default=0, help="only the first N shapes (default: all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-large-scan", action="store_true", help="skip timing one ~100k-point raw scan")
+    p.add_argument("--config", help="YAML/JSON with sections embedding, arch, train, ode, detector, cleanup")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override one setting, e.g. cleanup.target_points=30000")
+    p.add_argument("--out", help="results JSON")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_bench_scans)
+
+    lm = sub.add_parser("landmarks", help="landmark tools").add_subparsers(dest="landmarks", required=True)
+    p = lm.add_parser("pick", help="pick a scan's landmarks by clicking (needs a screen)")
+    p.add_argument("scan", help="the scan or mesh")
+    p.add_argument("--out", required=True, help="landmarks JSON to write (positions, in the format of fusereg.landmarks)")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_landmarks_pick)
 
     p = bench.add_parser("pipeline", help="overhead of fusereg run: fresh run, unchanged reruns, one changed parameter")
     p.add_argument("--dataset", required=True, help="folder of meshes with landmarks.json; its first two shapes are used")

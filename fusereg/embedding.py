@@ -61,6 +61,9 @@ class EmbeddingSpec:
         landmarks: landmark names, in embedding-dimension order.
         normalization: one of ``NORMALIZATIONS`` (see module doc).
         t_coef: heat-method diffusion time coefficient.
+        cloud_normal_angle: on point clouds with normals, neighbours whose normals differ by
+            more than this (degrees) are not joined by the geodesic solver (180: off); see
+            :class:`~fusereg.geodesics.HeatGeodesicSolver`.
         orientation_weight: weight w of the front/back orientation channel (0: pure GFE).
         orientation_landmarks: the (up, right, left) landmarks that define it.
     """
@@ -68,6 +71,7 @@ class EmbeddingSpec:
     landmarks: tuple[str, ...] = ("head_top", "right_hand", "right_foot", "left_foot", "left_hand")
     normalization: str = "landmarks"
     t_coef: float = 1.0
+    cloud_normal_angle: float = 90.0
     orientation_weight: float = 0.2
     orientation_landmarks: tuple[str, str, str] = ("head_top", "right_hand", "left_hand")
 
@@ -79,6 +83,8 @@ class EmbeddingSpec:
             raise ConfigError("the GFE needs at least 2 landmarks with normalization 'landmarks' (1 otherwise)")
         if not self.t_coef > 0:
             raise ConfigError(f"t_coef must be > 0, got {self.t_coef}")
+        if not 0 < self.cloud_normal_angle <= 180:
+            raise ConfigError(f"cloud_normal_angle must lie in (0, 180] degrees, got {self.cloud_normal_angle}")
         object.__setattr__(self, "orientation_landmarks", tuple(self.orientation_landmarks))
         if self.orientation_weight < 0:
             raise ConfigError(f"orientation_weight must be >= 0, got {self.orientation_weight}")
@@ -88,6 +94,10 @@ class EmbeddingSpec:
                 raise ConfigError(
                     f"orientation_landmarks must name 3 of the landmarks {list(self.landmarks)}; got {list(self.orientation_landmarks)}"
                 )
+
+    def solver(self, shape) -> HeatGeodesicSolver:
+        """The heat-method solver these settings call for on ``shape``."""
+        return HeatGeodesicSolver(shape, self.t_coef, cloud_normal_angle=self.cloud_normal_angle)
 
     @property
     def dim(self) -> int:
@@ -99,6 +109,7 @@ class EmbeddingSpec:
             "landmarks": list(self.landmarks),
             "normalization": self.normalization,
             "t_coef": self.t_coef,
+            "cloud_normal_angle": self.cloud_normal_angle,
             "orientation_weight": self.orientation_weight,
             "orientation_landmarks": list(self.orientation_landmarks),
         }
@@ -142,7 +153,7 @@ def compute_gfe(
         has_orientation = set(EmbeddingSpec.orientation_landmarks) <= set(landmarks.names)
         spec = EmbeddingSpec(landmarks.names, orientation_weight=EmbeddingSpec.orientation_weight if has_orientation else 0.0)
     lm = landmarks.reorder(spec.landmarks).check(len(shape.points), getattr(shape, "name", "shape"))
-    solver = solver or HeatGeodesicSolver(shape, spec.t_coef)
+    solver = solver or spec.solver(shape)
     dist = solver.distances(lm.indices)
     scale = NORMALIZATIONS[spec.normalization](dist, lm.indices)
     if not scale > 0:

@@ -25,7 +25,7 @@ from fusereg.flow.shape_flow import ShapeFlow, train_flow
 from fusereg.geodesics import HeatGeodesicSolver
 from fusereg.landmarks import Landmarks
 
-__all__ = ["FuseConfig", "FlowCache", "PreparedShape", "embed_shape", "train_shape_flow", "default_cache_dir"]
+__all__ = ["FuseConfig", "FlowCache", "PreparedShape", "embed_shape", "flow_key", "train_shape_flow", "default_cache_dir"]
 
 log = logging.getLogger(__name__)
 
@@ -145,6 +145,21 @@ class PreparedShape:
         return Embedded(self.gfe.values, self.flow, getattr(self.shape, "name", "shape"))
 
 
+def flow_key(shape, gfe: GeodesicEmbedding, arch: ArchConfig, train: TrainConfig) -> str:
+    """Cache key of the flow :func:`train_shape_flow` makes: the shape, its embedding and the settings."""
+    from fusereg import __version__
+
+    h = hashlib.sha256()
+    h.update(np.ascontiguousarray(shape.points, dtype=np.float64).tobytes())
+    faces = getattr(shape, "faces", None)
+    if faces is not None:
+        h.update(np.ascontiguousarray(faces, dtype=np.int64).tobytes())
+    h.update(np.ascontiguousarray(gfe.values[:, : len(gfe.spec.landmarks)], dtype=np.float64).tobytes())
+    train_settings = {k: v for k, v in dataclasses.asdict(train).items() if k != "device"}
+    h.update(json.dumps({"arch": dataclasses.asdict(arch), "train": train_settings, "version": __version__}, sort_keys=True).encode())
+    return h.hexdigest()[:24]
+
+
 def train_shape_flow(shape, gfe: GeodesicEmbedding, arch: ArchConfig, train: TrainConfig, show_progress: bool = True) -> ShapeFlow:
     """Train ``shape``'s flow on its GFE at ``train.pool_size`` seeded surface samples.
 
@@ -172,7 +187,7 @@ def embed_shape(
     """
     name = getattr(shape, "name", "shape")
     t0 = time.perf_counter()
-    solver = HeatGeodesicSolver(shape, config.embedding.t_coef)
+    solver = config.embedding.solver(shape)
     gfe = compute_gfe(shape, landmarks, config.embedding, solver)
     geodesics_s = time.perf_counter() - t0
 

@@ -13,7 +13,7 @@ import numpy as np
 from fusereg.errors import ShapeError
 from fusereg.shapes import PointCloud, TriangleMesh
 
-__all__ = ["HeatGeodesicSolver", "geodesic_distances", "geodesic_diameter"]
+__all__ = ["HeatGeodesicSolver", "filtered_local_triangulation", "geodesic_distances", "geodesic_diameter"]
 
 log = logging.getLogger(__name__)
 
@@ -27,9 +27,16 @@ class HeatGeodesicSolver:
             ``t_coef``); larger is smoother and more robust to noise, smaller is more exact.
         robust: on meshes, use the intrinsic Delaunay / tufted-cover Laplacian, which tolerates
             non-manifold and badly shaped triangles.
+        cloud_normal_angle: on point clouds with normals, two neighbours whose normals differ by
+            more than this many degrees are not joined (180: no filter). potpourri3d's cloud
+            solver joins every point to its nearest neighbours, so surfaces that touch (a hand
+            on a thigh, legs together) become one and geodesics jump across; their normals point
+            at each other, which this filter detects. The cloud is then solved as the union of
+            its filtered local triangulations (potpourri3d's own construction) with the robust
+            mesh solver.
     """
 
-    def __init__(self, shape: TriangleMesh | PointCloud, t_coef: float = 1.0, robust: bool = True):
+    def __init__(self, shape: TriangleMesh | PointCloud, t_coef: float = 1.0, robust: bool = True, cloud_normal_angle: float = 180.0):
         import potpourri3d as pp3d  # lazy: compiled extension
 
         if not isinstance(shape, (TriangleMesh, PointCloud)):
@@ -39,6 +46,9 @@ class HeatGeodesicSolver:
         if isinstance(shape, TriangleMesh):
             _require_connected(shape)
             self._solver = pp3d.MeshHeatMethodDistanceSolver(shape.vertices, shape.faces, t_coef, robust)
+        elif shape.normals is not None and cloud_normal_angle < 180.0:
+            faces = filtered_local_triangulation(shape.points, shape.normals, cloud_normal_angle, shape.name)
+            self._solver = pp3d.MeshHeatMethodDistanceSolver(shape.points, faces, t_coef, True)
         else:
             self._solver = pp3d.PointCloudHeatSolver(shape.points, t_coef)
 
@@ -57,6 +67,50 @@ class HeatGeodesicSolver:
     def distances(self, sources) -> np.ndarray:
         """(N, L) distances from each of L point indices."""
         return np.stack([self.distance(s) for s in np.asarray(sources).ravel()], axis=1)
+
+
+def filtered_local_triangulation(points: np.ndarray, normals: np.ndarray, max_angle: float, name: str = "cloud") -> np.ndarray:
+    """(F, 3) triangles: each point's local Delaunay fan, without triangles whose corner normals
+    differ by more than ``max_angle`` degrees.
+
+    Points the filter cuts off from the main piece (orphans, thin islands) keep their whole fans;
+    when that still leaves pieces, the unfiltered fans are used (with a warning): a gap in the
+    geodesics is worse than a shortcut.
+    """
+    import potpourri3d as pp3d
+
+    tri = pp3d.PointCloudLocalTriangulation(np.ascontiguousarray(points, dtype=np.float64)).get_local_triangulation().reshape(-1, 3)
+    tri = tri[tri[:, 0] >= 0]
+    n = np.asarray(normals, dtype=np.float64)
+    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    cos_min = np.cos(np.radians(max_angle))
+    a, b, c = n[tri[:, 0]], n[tri[:, 1]], n[tri[:, 2]]
+    ok = (np.sum(a * b, 1) >= cos_min) & (np.sum(a * c, 1) >= cos_min) & (np.sum(b * c, 1) >= cos_min)
+    keep = ok.copy()
+    for _ in range(3):
+        # Points cut off from the main piece (orphans, small islands) get their own fans back.
+        labels = _components(tri[keep], len(points))
+        main = np.bincount(labels).argmax()
+        cut = labels != main
+        if not cut.any():
+            break
+        keep |= cut[tri[:, 0]]
+    if cut.any():
+        log.warning("%s: the normal filter (%.0f deg) splits the cloud; using unfiltered neighbourhoods", name, max_angle)
+        keep[:] = True
+    else:
+        log.debug("%s: normal filter dropped %.1f%% of local triangles", name, 100 * (1 - keep.mean()))
+    return np.unique(np.sort(tri[keep], axis=1), axis=0)
+
+
+def _components(faces: np.ndarray, n: int) -> np.ndarray:
+    """(n,) connected-component label of each point under the triangles (isolated points apart)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
+    graph = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    return connected_components(graph, directed=False)[1]
 
 
 def _require_connected(mesh: TriangleMesh) -> None:

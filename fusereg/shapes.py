@@ -146,6 +146,25 @@ class PointCloud:
         return SurfaceSamples(self.points[ids], ids[:, None], np.ones((n, 1)))
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class ColoredShape:
+    """A mesh or cloud with a colour per point, for files a person opens in a viewer.
+
+    Attributes:
+        shape: the mesh or cloud.
+        colors: (N, 3) RGB in [0, 1], one per point.
+    """
+
+    shape: TriangleMesh | PointCloud
+    colors: np.ndarray
+
+    def __post_init__(self):
+        c = np.asarray(self.colors, dtype=np.float64)
+        if c.shape != (len(self.shape.points), 3):
+            raise ShapeError(f"{self.shape.name}: colors {c.shape} do not match {len(self.shape.points)} points")
+        object.__setattr__(self, "colors", c)
+
+
 def load_shape(path: str | Path, kind: str = "auto") -> TriangleMesh | PointCloud:
     """Load a mesh (PLY, OBJ, OFF, STL) or a point cloud (PLY, PCD, XYZ, NPY).
 

@@ -8,18 +8,22 @@ listing and validating a graph stays fast.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 
+from fusereg.cleanup import CleanupConfig
 from fusereg.correspondence import MATCHERS, Correspondence, Embedded
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.flow.config import ArchConfig, ODEConfig, TrainConfig
 from fusereg.flow.shape_flow import ShapeFlow
+from fusereg.landmark_detection import DetectorConfig
 from fusereg.landmarks import Landmarks
-from fusereg.shapes import PointCloud, TriangleMesh
+from fusereg.shapes import ColoredShape, PointCloud, TriangleMesh
+from fusereg.template import TemplateCorrespondence
 from fusereg.viz import Picture
 
 __all__ = [
@@ -34,6 +38,8 @@ __all__ = [
     "render_error_map",
     "TRUTH_MODES",
 ]
+
+log = logging.getLogger(__name__)
 
 Shape = TriangleMesh | PointCloud
 
@@ -64,11 +70,23 @@ def geodesic_embedding(shape: Shape, landmarks: Landmarks, *, embedding: Embeddi
     return compute_gfe(shape, landmarks, embedding)
 
 
-def train_flow(shape: Shape, gfe: GeodesicEmbedding, *, arch: ArchConfig = ArchConfig(), train: TrainConfig = TrainConfig()) -> ShapeFlow:
-    """Train the shape's flow from the Gaussian anchor to its GFE distribution (seeded)."""
-    from fusereg.engine import train_shape_flow
+def train_flow(shape: Shape, gfe: GeodesicEmbedding, *, arch: ArchConfig = ArchConfig(), train: TrainConfig = TrainConfig(), cache: bool = True) -> ShapeFlow:
+    """Train the shape's flow from the Gaussian anchor to its GFE distribution (seeded).
 
-    return train_shape_flow(shape, gfe, arch, train)
+    With ``cache``, flows are also kept in the user's flow cache (``$FUSEREG_CACHE_DIR/flows``),
+    keyed by the shape, its embedding and the settings, so a template's flow is trained once
+    for every run and output folder.
+    """
+    from fusereg.engine import FlowCache, flow_key, train_shape_flow
+
+    store = FlowCache() if cache else None
+    key = flow_key(shape, gfe, arch, train) if cache else ""
+    flow = store.load(key) if store is not None else None
+    if flow is None:
+        flow = train_shape_flow(shape, gfe, arch, train)
+        if store is not None:
+            store.save(key, flow)
+    return flow
 
 
 def match(
@@ -211,6 +229,118 @@ def render_error_map(
     return viz.picture_of(viz.render_error, source.points, faces, values, title=f"{label}: {source.name}", label=label, up=up, front=front)
 
 
+def load_scan(path: Path) -> PointCloud:
+    """Read a raw scan as a point cloud; a mesh (often with holes and defects) gives its vertices.
+
+    Scans are handled as clouds throughout, so a mesh's defects (non-manifold edges, holes,
+    duplicate vertices) cannot break the geodesics; its vertex normals are kept.
+    """
+    from fusereg.shapes import load_shape as _load
+
+    shape = _load(path)
+    if isinstance(shape, PointCloud):
+        return shape
+    import trimesh
+
+    normals = trimesh.Trimesh(shape.vertices, shape.faces, process=False).vertex_normals
+    log.info("%s: mesh scan treated as a point cloud of its %d vertices", path, len(shape.vertices))
+    return PointCloud(shape.vertices, np.asarray(normals), name=shape.name)
+
+
+def clean_scan(scan: PointCloud, *, cleanup: CleanupConfig = CleanupConfig()) -> tuple[PointCloud, dict]:
+    """Scan cleanup (units, floor, clutter, outliers, downsampling, normals; see fusereg.cleanup)."""
+    from fusereg.cleanup import clean_point_cloud
+
+    cloud, report = clean_point_cloud(scan, cleanup)
+    log.info("%s", report.summary())
+    return cloud, report.to_dict()
+
+
+def detect_landmarks(
+    scan: Shape,
+    template: TriangleMesh,
+    template_landmarks: Landmarks,
+    landmarks_file: Path | None = None,
+    *,
+    detector: DetectorConfig = DetectorConfig(),
+    embedding: EmbeddingSpec = EmbeddingSpec(),
+) -> tuple[Landmarks, dict]:
+    """The scan's landmarks: from ``landmarks_file`` when given, else detected (fusereg.landmark_detection)."""
+    from fusereg import landmark_detection as ld
+    from fusereg.landmarks import load_landmarks as _load
+
+    if landmarks_file is not None:
+        lm = _load(landmarks_file, scan.points, shape_name=scan.name)
+        return lm, {"source": str(landmarks_file), "confidence": 1.0}
+    template_info = ld.template_landmarks(template, template_landmarks, embedding.solver(template), detector)
+    found = ld.detect_landmarks(scan, embedding.solver(scan), template_info, detector)
+    return found.landmarks, {"source": "detected", **found.to_dict()}
+
+
+def template_correspondence(
+    scan_gfe: GeodesicEmbedding,
+    template_gfe: GeodesicEmbedding,
+    template: TriangleMesh,
+    scan_flow: ShapeFlow | None = None,
+    template_flow: ShapeFlow | None = None,
+    *,
+    method: Literal["fuse", "knn"] = "fuse",
+    ode: ODEConfig = ODEConfig(),
+) -> TemplateCorrespondence:
+    """Every scan point's template surface point (triangle, barycentric), nearest vertex and confidence."""
+    from fusereg.template import match_to_template
+
+    return match_to_template(scan_gfe.values, template_gfe.values, template, scan_flow, template_flow, method, ode)
+
+
+def color_by_template(scan: Shape, template: TriangleMesh, correspondence: TemplateCorrespondence) -> ColoredShape:
+    """The scan painted with the colours of its template points (open it beside the template)."""
+    from fusereg.viz import correspondence_colors
+
+    lo_hi = correspondence_colors(np.vstack([template.vertices, correspondence.points]))
+    return ColoredShape(scan, lo_hi[len(template.vertices) :])
+
+
+def render_template_correspondence(
+    scan: Shape,
+    template: TriangleMesh,
+    correspondence: TemplateCorrespondence,
+    scan_landmarks: Landmarks | None = None,
+    template_landmarks: Landmarks | None = None,
+) -> Picture:
+    """Picture: the template in its colours, the scan in the colours of its template points."""
+    from fusereg import viz
+
+    up, front = viz.body_view(template.vertices, template_landmarks) if template_landmarks is not None else (None, None)
+    return viz.picture_of(
+        viz.render_correspondence,
+        scan.points,
+        getattr(scan, "faces", None),
+        template.vertices,
+        template.faces,
+        correspondence.vertex,
+        landmarks_src=scan_landmarks,
+        landmarks_tgt=template_landmarks,
+        title=f"{correspondence.method}: {scan.name} -> template {template.name}",
+        up=up,
+        front=front,
+    )
+
+
+def summarize_template_correspondence(correspondence: TemplateCorrespondence, template: TriangleMesh, *, low: float = 0.5) -> dict:
+    """Figures of a scan -> template map without ground truth: confidence and template coverage."""
+    conf = correspondence.confidence
+    return {
+        "method": correspondence.method,
+        "points": len(conf),
+        "mean_confidence": float(conf.mean()),
+        "share_low_confidence": float(np.mean(conf < low)),
+        "low": low,
+        "template_vertices_hit": float(len(np.unique(correspondence.vertex)) / len(template.vertices)),
+        "map_seconds": correspondence.seconds,
+    }
+
+
 #: name -> (function, output names, version). Bump a version when a stage's results change meaning.
 STAGES = {
     "load_shape": (load_shape, ("shape",), 1),
@@ -221,4 +351,11 @@ STAGES = {
     "evaluate": (evaluate, ("metrics",), 1),
     "render_correspondence": (render_correspondence, ("picture",), 2),  # 2: body-oriented view
     "render_error_map": (render_error_map, ("picture",), 1),
+    "load_scan": (load_scan, ("scan",), 1),
+    "clean_scan": (clean_scan, ("scan", "report"), 1),
+    "detect_landmarks": (detect_landmarks, ("landmarks", "report"), 1),
+    "template_correspondence": (template_correspondence, ("correspondence",), 1),
+    "color_by_template": (color_by_template, ("colored",), 1),
+    "render_template_correspondence": (render_template_correspondence, ("picture",), 1),
+    "summarize_template_correspondence": (summarize_template_correspondence, ("summary",), 1),
 }

@@ -11,6 +11,8 @@ fresh run would) and read back only when a consumer has to run.
     gfe             GeodesicEmbedding                    .npz  (values, scale, spec as JSON)
     flow            ShapeFlow                            .safetensors (see fusereg.flow)
     correspondence  Correspondence                       .npz  (target_index, distance, method, seconds)
+    template_map    TemplateCorrespondence               .npz  (triangle, barycentric, points, vertex, ...)
+    colored         ColoredShape                         .ply  (points or mesh with per-point colours; for viewing)
     metrics         dict (JSON data)                     .json
     picture         Picture                              .png
     array           numpy.ndarray                        .npy
@@ -34,7 +36,8 @@ from fusereg.errors import FuseregError
 from fusereg.flow.shape_flow import ShapeFlow
 from fusereg.io import atomic_path, read_json, write_json, write_npz
 from fusereg.landmarks import Landmarks, parse_landmarks
-from fusereg.shapes import PointCloud, TriangleMesh
+from fusereg.shapes import ColoredShape, PointCloud, TriangleMesh
+from fusereg.template import TemplateCorrespondence
 from fusereg.viz import Picture
 
 __all__ = ["Kind", "KINDS", "kind_of", "port_types", "file_hash"]
@@ -106,6 +109,37 @@ def _load_corr(path: Path) -> Correspondence:
     return Correspondence(d["target_index"], d["distance"], str(d["method"]), float(d["seconds"]))
 
 
+_TEMPLATE_ARRAYS = ("triangle", "barycentric", "points", "vertex", "distance", "confidence")
+
+
+def _save_template_map(c: TemplateCorrespondence, path: Path) -> None:
+    write_npz(path, **{k: getattr(c, k) for k in _TEMPLATE_ARRAYS}, method=np.array(c.method), seconds=np.float64(c.seconds))
+
+
+def _load_template_map(path: Path) -> TemplateCorrespondence:
+    d = _npz(path)
+    return TemplateCorrespondence(*(d[k] for k in _TEMPLATE_ARRAYS), str(d["method"]), float(d["seconds"]))
+
+
+def _save_colored(c: ColoredShape, path: Path) -> None:
+    from fusereg.shapes import save_shape
+
+    save_shape(c.shape, path, colors=c.colors)
+
+
+def _load_colored(path: Path) -> ColoredShape:
+    import trimesh
+
+    from fusereg.shapes import load_shape
+
+    shape = load_shape(path)
+    raw = trimesh.load(path, process=False)
+    colors = getattr(getattr(raw, "visual", None), "vertex_colors", None)
+    if colors is None:
+        colors = getattr(raw, "colors", None)
+    return ColoredShape(shape, np.asarray(colors, dtype=np.float64)[:, :3] / 255.0)
+
+
 def _save_array(a: np.ndarray, path: Path) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
@@ -125,6 +159,8 @@ KINDS: dict[str, Kind] = {
         Kind("gfe", (GeodesicEmbedding,), ".npz", _save_gfe, _load_gfe),
         Kind("flow", (ShapeFlow,), ".safetensors", lambda v, p: v.save(p), ShapeFlow.load),
         Kind("correspondence", (Correspondence,), ".npz", _save_corr, _load_corr),
+        Kind("template_map", (TemplateCorrespondence,), ".npz", _save_template_map, _load_template_map),
+        Kind("colored", (ColoredShape,), ".ply", _save_colored, _load_colored),
         Kind("metrics", (dict,), ".json", lambda v, p: write_json(p, v), read_json),
         Kind("picture", (Picture,), ".png", lambda v, p: v.save(p), lambda p: Picture(Path(p).read_bytes())),
         Kind("array", (np.ndarray,), ".npy", _save_array, lambda p: np.load(p, allow_pickle=False)),

@@ -1,0 +1,233 @@
+"""Scan -> template benchmark on virtual scans with exact ground truth.
+
+Every shape of a dataset (meshes sharing the template's connectivity, e.g. FAUST registrations)
+is scanned by :func:`fusereg.scanner.scan_mesh` in each profile (seeded), then run through the
+scan stages exactly as ``pipelines/scan_to_template.yaml`` does: cleanup, automatic landmarks,
+geodesic embedding, the scan's flow (the template's is trained once), and the map onto the
+template's surface by FUSE and by nearest neighbour on the same embedding.
+
+Truth: a scan hit (triangle, barycentric) on shape k is the same (triangle, barycentric) on the
+template. A cleaned point takes the truth of the raw hit nearest to it (cleanup moves points by
+less than its voxel size). Errors: Euclidean distance from each scan point's template point to
+its true template point, over the template's largest pairwise distance (as in ``bench match``);
+the share within 5 cm is in metres. Landmarks: distance from each detected landmark to the true
+one (the scanned shape's landmark vertex); left/right is right when each detected hand and foot
+is nearer its own side's true landmark than the other side's. A scan whose landmarks cannot be
+detected counts as wrong for both landmark figures and is left out of the error means (the count
+is reported).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import statistics
+import time
+
+import numpy as np
+
+from fusereg.cleanup import CleanupConfig, clean_point_cloud
+from fusereg.dataset import Dataset
+from fusereg.embedding import compute_gfe
+from fusereg.engine import FuseConfig
+from fusereg.errors import ConfigError, FuseregError
+from fusereg.landmark_detection import DetectorConfig, detect_landmarks, template_landmarks
+from fusereg.landmarks import load_landmarks
+from fusereg.metrics import max_pairwise_distance
+from fusereg.progress import progress
+from fusereg.template import match_to_template
+
+__all__ = ["ScanBenchOptions", "run_scan_benchmark", "format_scan_table"]
+
+log = logging.getLogger(__name__)
+
+_SIDES = ((1, 4), (4, 1), (2, 3), (3, 2))  # (landmark, its mirror) in HUMAN_LANDMARKS order
+
+
+@dataclasses.dataclass(frozen=True)
+class ScanBenchOptions:
+    """What the scan benchmark runs.
+
+    Attributes:
+        profiles: scanner profiles (see fusereg.scanner.PROFILES).
+        seed: scan seed (shape i is scanned with seed + i).
+        methods: "fuse" and/or "knn".
+        max_shapes: use the first N shapes only (0: all).
+        large_scan: also time one raw scan of about 100k points (floor and outliers on) from
+            cleanup to correspondence.
+    """
+
+    profiles: tuple[str, ...] = ("body_scanner", "depth_camera")
+    seed: int = 0
+    methods: tuple[str, ...] = ("fuse", "knn")
+    max_shapes: int = 0
+    large_scan: bool = True
+
+    def __post_init__(self):
+        from fusereg.scanner import PROFILES
+
+        bad = [p for p in self.profiles if p not in PROFILES]
+        if bad or not self.profiles:
+            raise ConfigError(f"profiles {bad or '()'}; allowed: {', '.join(PROFILES)}")
+        if not set(self.methods) <= {"fuse", "knn"} or not self.methods:
+            raise ConfigError(f"methods {list(self.methods)}; allowed: fuse, knn")
+
+
+def _landmark_report(found, truth: np.ndarray, points: np.ndarray) -> dict:
+    pos = points[found.indices]
+    err = np.linalg.norm(pos - truth, axis=1)
+    sides_ok = all(np.linalg.norm(pos[i] - truth[i]) < np.linalg.norm(pos[i] - truth[j]) for i, j in _SIDES)
+    return {"errors_m": err.tolist(), "within_5cm": (err <= 0.05).tolist(), "left_right_correct": bool(sides_ok)}
+
+
+def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, methods, scan_kw=None) -> dict:
+    from scipy.spatial import cKDTree
+
+    from fusereg.engine import train_shape_flow
+    from fusereg.scanner import scan_mesh
+
+    timings = {}
+    scan = scan_mesh(shape, profile, seed=seed, **(scan_kw or {}))
+    t0 = time.perf_counter()
+    cloud, report = clean_point_cloud(scan.to_point_cloud(shape.name), cleanup)
+    timings["cleanup"] = time.perf_counter() - t0
+    out = {"shape": shape.name, "profile": profile, "seed": seed, "raw_points": len(scan.points), "points": len(cloud.points)}
+
+    t0 = time.perf_counter()
+    solver = config.embedding.solver(cloud)
+    timings["geodesic_setup"] = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    try:
+        found = detect_landmarks(cloud, solver, tpl_info, detector)
+    except FuseregError as exc:
+        out.update(status="landmarks_failed", error=str(exc), timings_s=timings)
+        return out
+    timings["landmarks"] = time.perf_counter() - t0
+    out["landmarks"] = _landmark_report(found.landmarks, shape.points[true_lm.indices], cloud.points)
+    out["landmark_confidence"] = found.confidence
+
+    t0 = time.perf_counter()
+    gfe = compute_gfe(cloud, found.landmarks, config.embedding, solver)
+    timings["embedding"] = time.perf_counter() - t0
+    flow = None
+    if "fuse" in methods:
+        t0 = time.perf_counter()
+        flow = train_shape_flow(cloud, gfe, config.arch, config.train, show_progress=False)
+        timings["train"] = time.perf_counter() - t0
+
+    _, nearest_hit = cKDTree(scan.points).query(cloud.points)
+    truth = scan.truth_points(template.vertices, template.faces)[nearest_hit]
+    known = np.isfinite(truth[:, 0])
+    for method in methods:
+        corr = match_to_template(gfe.values, tpl_gfe.values, template, flow, tpl_flow, method, config.ode)
+        timings[f"map_{method}"] = corr.seconds
+        err = np.linalg.norm(corr.points[known] - truth[known], axis=1)
+        out[method] = {"eucl": float(err.mean() / diameter), "within_5cm": float(np.mean(err <= 0.05)), "mean_confidence": float(corr.confidence.mean())}
+    first = methods[0]
+    timings["total"] = sum(v for k, v in timings.items() if not k.startswith("map_")) + timings[f"map_{first}"]
+    out.update(status="ok", timings_s=timings, truth_points=int(known.sum()))
+    return out
+
+
+def run_scan_benchmark(
+    dataset: Dataset,
+    template_path,
+    config: FuseConfig = FuseConfig(),
+    detector: DetectorConfig = DetectorConfig(),
+    cleanup: CleanupConfig = CleanupConfig(),
+    opts: ScanBenchOptions = ScanBenchOptions(),
+    show_progress: bool = True,
+) -> dict:
+    """Run the benchmark (module doc) and return per-scan records and a ``summary``."""
+    from fusereg.engine import train_shape_flow
+    from fusereg.shapes import TriangleMesh, load_shape
+
+    template = load_shape(template_path, kind="mesh")
+    if not isinstance(template, TriangleMesh):
+        raise ConfigError(f"{template_path}: the template must be a mesh")
+    tpl_lm = load_landmarks(dataset.root / "landmarks.json", template.points, shape_name=template.name)
+    names = list(dataset.names[: opts.max_shapes] if opts.max_shapes else dataset.names)
+    shapes = []
+    for name in names:
+        shape, lm = dataset.load(name)
+        if not isinstance(shape, TriangleMesh) or not np.array_equal(shape.faces, template.faces):
+            raise ConfigError(f"{name}: the scan benchmark needs meshes with the template's connectivity (its truth is the shared triangle)")
+        shapes.append((shape, lm))
+
+    t0 = time.perf_counter()
+    tpl_solver = config.embedding.solver(template)
+    tpl_gfe = compute_gfe(template, tpl_lm, config.embedding, tpl_solver)
+    tpl_info = template_landmarks(template, tpl_lm, tpl_solver, detector)
+    tpl_flow = train_shape_flow(template, tpl_gfe, config.arch, config.train, show_progress=False) if "fuse" in opts.methods else None
+    template_s = time.perf_counter() - t0
+    diameter = max_pairwise_distance(template.points)
+
+    records = []
+    jobs = [(profile, i, shape, lm) for profile in opts.profiles for i, (shape, lm) in enumerate(shapes)]
+    for profile, i, shape, lm in progress(jobs, desc="scans", disable=not show_progress):
+        rec = _one_scan(shape, lm, profile, opts.seed + i, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts.methods)
+        records.append(rec)
+        log.info("%s %s: %s", profile, shape.name, rec.get("status"))
+
+    large = None
+    if opts.large_scan:
+        shape, lm = shapes[-1]
+        large = _one_scan(
+            shape, lm, "body_scanner", opts.seed + 1000, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts.methods[:1],
+            scan_kw={"floor": True, "outliers": 0.05},
+        )
+    return {"dataset": str(dataset.root), "template": str(template_path), "template_s": template_s, "scans": records, "large_scan": large,
+            "config": config.to_dict(), "summary": _summary(records, opts, large)}
+
+
+def _summary(records: list[dict], opts: ScanBenchOptions, large: dict | None) -> dict:
+    def mean_of(profile, method):
+        vals = [r[method]["eucl"] for r in records if r["profile"] == profile and r["status"] == "ok" and method in r]
+        return float(np.mean(vals)) if vals else None
+
+    lm_hits, lr = [], []
+    for r in records:
+        if r["status"] == "ok":
+            lm_hits += r["landmarks"]["within_5cm"]
+            lr.append(r["landmarks"]["left_right_correct"])
+        else:
+            lm_hits += [False] * 5
+            lr.append(False)
+    totals = [r["timings_s"]["total"] for r in records if r["status"] == "ok"]
+    out = {
+        "scanner_fuse_eucl": mean_of("body_scanner", "fuse"),
+        "scanner_knn_eucl": mean_of("body_scanner", "knn"),
+        "depth_fuse_eucl": mean_of("depth_camera", "fuse"),
+        "depth_knn_eucl": mean_of("depth_camera", "knn"),
+        "landmarks_within_5cm": float(np.mean(lm_hits)) if lm_hits else None,
+        "left_right_correct": float(np.mean(lr)) if lr else None,
+        "scan_total_s": statistics.median(totals) if totals else None,
+        "scans": len(records),
+        "landmarks_failed": sum(r["status"] != "ok" for r in records),
+    }
+    for profile in ("scanner", "depth"):
+        f, k = out[f"{profile}_fuse_eucl"], out[f"{profile}_knn_eucl"]
+        out[f"{profile}_fuse_over_knn"] = f / k if f is not None and k else None
+    if large is not None and large.get("status") == "ok":
+        out["large_scan_points"] = large["raw_points"]
+        out["large_scan_total_s"] = large["timings_s"]["total"]
+    return out
+
+
+def format_scan_table(result: dict) -> str:
+    s = result["summary"]
+
+    def f(v, fmt="{:.4f}"):
+        return "-" if v is None else fmt.format(v)
+
+    lines = [
+        "profile        FUSE      KNN       FUSE/KNN",
+        f"body_scanner   {f(s['scanner_fuse_eucl'])}    {f(s['scanner_knn_eucl'])}    {f(s['scanner_fuse_over_knn'], '{:.3f}')}",
+        f"depth_camera   {f(s['depth_fuse_eucl'])}    {f(s['depth_knn_eucl'])}    {f(s['depth_fuse_over_knn'], '{:.3f}')}",
+        f"landmarks within 5 cm {f(s['landmarks_within_5cm'], '{:.3f}')}, left/right correct {f(s['left_right_correct'], '{:.3f}')}, "
+        f"detection failed on {s['landmarks_failed']} of {s['scans']} scans",
+        f"scan total (cleanup to correspondence, median) {f(s['scan_total_s'], '{:.1f}')} s",
+    ]
+    if "large_scan_total_s" in s:
+        lines.append(f"raw scan of {s['large_scan_points']} points: {s['large_scan_total_s']:.1f} s cleanup to correspondence")
+    return "\n".join(lines)

@@ -1,0 +1,56 @@
+# A raw scan -> its corresponding point on a template body, for every scan point.
+#
+#   fusereg run scan_to_template --input scan=scan.ply --input template=template.ply \
+#       --input template_landmarks=template_landmarks.json --out out/scan
+#
+# The scan is cleaned (units, floor, clutter, outliers, downsampling, normals), its landmarks are
+# detected (or read from the optional scan_landmarks input), and FUSE maps it onto the template's
+# surface. The template's flow is kept in the flow cache, so each new scan costs one flow.
+name: scan_to_template
+description: Raw scan to template correspondence (cleanup, automatic landmarks, FUSE onto the template surface).
+inputs:
+  scan: {description: "the raw scan: point cloud (PLY, PCD, XYZ, NPY) or mesh (its vertices are used)"}
+  template: {description: the template body mesh}
+  template_landmarks: {description: "the template's landmarks JSON (head_top, right_hand, right_foot, left_foot, left_hand)"}
+  scan_landmarks: {description: "optional: the scan's landmarks JSON (indices or positions) instead of detecting them", optional: true}
+nodes:
+  raw_scan:
+    stage: load_scan
+    inputs: {path: inputs.scan}
+  cleaned:
+    stage: clean_scan
+    inputs: {scan: raw_scan}
+  template:
+    stage: load_shape
+    inputs: {path: inputs.template}
+    params: {kind: mesh}
+  template_landmarks:
+    stage: load_landmarks
+    inputs: {path: inputs.template_landmarks, shape: template}
+  scan_landmarks:
+    stage: detect_landmarks
+    inputs: {scan: cleaned.scan, template: template, template_landmarks: template_landmarks, landmarks_file: inputs.scan_landmarks}
+  scan_gfe:
+    stage: geodesic_embedding
+    inputs: {shape: cleaned.scan, landmarks: scan_landmarks.landmarks}
+  template_gfe:
+    stage: geodesic_embedding
+    inputs: {shape: template, landmarks: template_landmarks}
+  scan_flow:
+    stage: train_flow
+    inputs: {shape: cleaned.scan, gfe: scan_gfe}
+  template_flow:
+    stage: train_flow
+    inputs: {shape: template, gfe: template_gfe}
+  correspondence:
+    stage: template_correspondence
+    inputs: {scan_gfe: scan_gfe, template_gfe: template_gfe, template: template, scan_flow: scan_flow, template_flow: template_flow}
+  colored_scan:
+    stage: color_by_template
+    inputs: {scan: cleaned.scan, template: template, correspondence: correspondence}
+  picture:
+    stage: render_template_correspondence
+    inputs: {scan: cleaned.scan, template: template, correspondence: correspondence, scan_landmarks: scan_landmarks.landmarks, template_landmarks: template_landmarks}
+  summary:
+    stage: summarize_template_correspondence
+    inputs: {correspondence: correspondence, template: template}
