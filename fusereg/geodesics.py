@@ -73,34 +73,66 @@ def filtered_local_triangulation(points: np.ndarray, normals: np.ndarray, max_an
     """(F, 3) triangles: each point's local Delaunay fan, without triangles whose corner normals
     differ by more than ``max_angle`` degrees.
 
-    Points the filter cuts off from the main piece (orphans, thin islands) keep their whole fans;
-    when that still leaves pieces, the unfiltered fans are used (with a warning): a gap in the
-    geodesics is worse than a shortcut.
+    Points the filter cuts off from the main piece (orphans, thin islands: between facing
+    surfaces a point's whole fan may cross the gap) are joined back by a triangle with their two
+    nearest main-piece points whose normals agree with theirs (an island follows through its
+    joined points); points that still have no way in (patches of flipped normals) keep their
+    whole fans. When that still leaves pieces, the unfiltered fans are used (with a warning):
+    a gap in the geodesics is worse than a shortcut.
     """
     import potpourri3d as pp3d
+    from scipy.spatial import cKDTree
 
-    tri = pp3d.PointCloudLocalTriangulation(np.ascontiguousarray(points, dtype=np.float64)).get_local_triangulation().reshape(-1, 3)
+    points = np.ascontiguousarray(points, dtype=np.float64)
+    tri = pp3d.PointCloudLocalTriangulation(points).get_local_triangulation().reshape(-1, 3)
     tri = tri[tri[:, 0] >= 0]
     n = np.asarray(normals, dtype=np.float64)
     n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
     cos_min = np.cos(np.radians(max_angle))
     a, b, c = n[tri[:, 0]], n[tri[:, 1]], n[tri[:, 2]]
     ok = (np.sum(a * b, 1) >= cos_min) & (np.sum(a * c, 1) >= cos_min) & (np.sum(b * c, 1) >= cos_min)
-    keep = ok.copy()
+    faces, tree = tri[ok], None
     for _ in range(3):
-        # Points cut off from the main piece (orphans, small islands) get their own fans back.
-        labels = _components(tri[keep], len(points))
-        main = np.bincount(labels).argmax()
-        cut = labels != main
-        if not cut.any():
+        labels, cut = _cut_off(faces, len(points))
+        if not len(cut):
             break
-        keep |= cut[tri[:, 0]]
-    if cut.any():
-        log.warning("%s: the normal filter (%.0f deg) splits the cloud; using unfiltered neighbourhoods", name, max_angle)
-        keep[:] = True
+        # Restoring a cut point's own fan would bring back the very triangles that cross the gap.
+        if tree is None:
+            tree = cKDTree(points)
+        faces = np.vstack([faces, _bridges(tree, n, labels, cut, cos_min)])
+        labels, cut = _cut_off(faces, len(points))
+        if not len(cut):
+            break
+        still = np.zeros(len(points), dtype=bool)
+        still[cut] = True  # no neighbour to join facing their way (flipped normals): whole fans
+        faces = np.vstack([faces, tri[~ok & still[tri[:, 0]]]])
     else:
-        log.debug("%s: normal filter dropped %.1f%% of local triangles", name, 100 * (1 - keep.mean()))
-    return np.unique(np.sort(tri[keep], axis=1), axis=0)
+        labels, cut = _cut_off(faces, len(points))
+    if len(cut):
+        log.warning("%s: the normal filter (%.0f deg) splits the cloud; using unfiltered neighbourhoods", name, max_angle)
+        faces = tri
+    else:
+        log.debug("%s: normal filter dropped %.1f%% of local triangles", name, 100 * (1 - ok.mean()))
+    return np.unique(np.sort(faces, axis=1), axis=0)
+
+
+def _cut_off(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(component label of each point, indices of the points outside the largest component)."""
+    labels = _components(faces, n)
+    return labels, np.nonzero(labels != np.bincount(labels).argmax())[0]
+
+
+def _bridges(tree, normals: np.ndarray, labels: np.ndarray, cut: np.ndarray, cos_min: float, k: int = 16) -> np.ndarray:
+    """(B, 3) triangles joining cut-off points to their two nearest main-piece points among
+    ``k`` neighbours whose normals agree with theirs (and with each other)."""
+    main = np.bincount(labels).argmax()
+    _, nn = tree.query(tree.data[cut], k=min(k, tree.n))
+    agree = (labels[nn] == main) & (np.einsum("mkd,md->mk", normals[nn], normals[cut]) >= cos_min)
+    rows = np.arange(len(cut))
+    first, has_first = nn[rows, np.argmax(agree, axis=1)], agree.any(axis=1)
+    agree &= (nn != first[:, None]) & (np.einsum("mkd,md->mk", normals[nn], normals[first]) >= cos_min)
+    second = nn[rows, np.argmax(agree, axis=1)]
+    return np.column_stack([cut, first, second])[has_first & agree.any(axis=1)]
 
 
 def _components(faces: np.ndarray, n: int) -> np.ndarray:

@@ -3,7 +3,9 @@
 1. **Extremities.** Geodesic distance from the point nearest the centroid (on the torso); the
    extremities are its local maxima, taken from the farthest down, each at least
    ``suppression`` x (largest distance) from those already taken (a toe and its heel are one
-   extremity). The first five are the limb ends.
+   extremity) and not on the way to one: a local maximum c is dropped when the detour
+   centre -> c -> taken is under twice that radius longer than centre -> taken (noise makes
+   local maxima along the ridge at the back of a limb). The first five are the limb ends.
 2. **Which is which** (intrinsic, so pose does not matter). The head is the extremity with the
    smallest sum of geodesic distances to the other four (hands are about 1 m from it, feet about
    1.7 m, and hands and feet far from each other); the hands are the two extremities nearest the
@@ -16,8 +18,11 @@
    the elbow or the knee, which stays apart even when the hands meet) lies further that way.
 4. **Refinement.** Landmarks are defined by a template (a mesh with known landmarks: FAUST's
    hand landmark is a fingertip on one side and the wrist on the other), not by extremities:
-   each is moved to the scan point whose distances to the scan's extremities best match the
-   template landmark's distances to the template's extremities.
+   each hand and foot is moved to the scan point whose distances to the scan's extremities best
+   match the template landmark's distances to the template's extremities (the head top stays
+   the extremity, where the match is ill-conditioned). The embedding itself is best built on
+   the extremities of both shapes, whose definitions agree by construction (see
+   :attr:`LandmarkDetection.extremities` and :func:`template_extremities`).
 
 Each step reports a confidence in [0, 1]; a side decided on a margin too thin to mean anything
 is refused with a message that says how to pass landmarks by hand.
@@ -60,7 +65,8 @@ class DetectorConfig:
 
     Attributes:
         suppression: extremities closer than this share of the largest centre distance are one
-            extremity (geodesically).
+            extremity (geodesically), and so are those on the way to it with a detour under
+            twice that.
         neighbors: k of the k-nearest-neighbour test for a local maximum.
         candidates: how many extremities to collect; the five most spread out are used, the
             best of the others measures ambiguity.
@@ -74,6 +80,7 @@ class DetectorConfig:
     neighbors: int = 12
     candidates: int = 7
     ring: tuple[float, float] = (0.3, 0.4)
+    ridge: float = 1.0
     min_side_separation: float = 0.003
 
     def __post_init__(self):
@@ -125,7 +132,9 @@ def find_extremities(points: np.ndarray, solver, config: DetectorConfig = Detect
     radius = config.suppression * d0.max()
     taken, dist = [], []
     for c in order:
-        if dist and min(d[c] for d in dist) < radius:
+        # Near one already taken, or on the way to it: centre -> c -> taken barely longer than
+        # centre -> taken (a ridge along a limb).
+        if dist and min(min(d[c], 0.5 * (d0[c] + d[c] - d0[t]) / max(config.ridge, 1e-9)) for d, t in zip(dist, taken)) < radius:
             continue
         taken.append(int(c))
         dist.append(solver.distance(int(c)))
@@ -161,12 +170,13 @@ class TemplateLandmarks:
     Attributes:
         points: (M, 3) template points.
         landmarks: its landmarks (HUMAN_LANDMARKS).
-        embedding: (M, 5) normalized distances to its labelled extremities, in the order
-            head, right hand, right foot, left foot, left hand.
+        extremities: its geodesic extremities, named after the landmark nearest each.
+        embedding: (M, 5) normalized distances to those extremities (HUMAN_LANDMARKS order).
     """
 
     points: np.ndarray
     landmarks: Landmarks
+    extremities: Landmarks
     embedding: np.ndarray
 
 
@@ -186,7 +196,8 @@ def template_landmarks(shape, landmarks: Landmarks, solver, config: DetectorConf
     if len(set(near.tolist())) != 5:
         raise LandmarkError(f"{shape.name}: the template's landmarks do not sit on five distinct extremities ({near.tolist()})")
     order = near.tolist()  # extremity per landmark, in HUMAN_LANDMARKS order
-    return TemplateLandmarks(np.asarray(shape.points), lm, _extremity_embedding(ext, order))
+    extremities = Landmarks(HUMAN_LANDMARKS, ext.indices[order])
+    return TemplateLandmarks(np.asarray(shape.points), lm, extremities, _extremity_embedding(ext, order))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -300,6 +311,9 @@ def detect_landmarks(
     if template is not None:
         emb = _extremity_embedding(ext, order)
         _, refined = cKDTree(emb).query(template.embedding[template.landmarks.indices])
+        # The head top stays the extremity: around it the other distances barely change, so the
+        # match would wander on a ring round the tip instead of following the definition.
+        refined[0] = raw.indices[0]
         found = Landmarks(HUMAN_LANDMARKS, np.asarray(refined))
     else:
         found = raw

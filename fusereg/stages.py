@@ -264,17 +264,24 @@ def detect_landmarks(
     *,
     detector: DetectorConfig = DetectorConfig(),
     embedding: EmbeddingSpec = EmbeddingSpec(),
-) -> tuple[Landmarks, dict]:
-    """The scan's landmarks: from ``landmarks_file`` when given, else detected (fusereg.landmark_detection)."""
+) -> tuple[Landmarks, Landmarks, Landmarks, dict]:
+    """The scan's landmarks, and the landmarks both shapes are embedded with.
+
+    Outputs: ``landmarks`` (the scan's, in the template's definitions: from ``landmarks_file``
+    when given, else detected, see fusereg.landmark_detection), ``scan_embedding`` and
+    ``template_embedding`` (what the two GFEs are built on: detected, the labelled extremities of
+    both shapes, whose definitions agree by construction; from a file, the file's and the
+    template's landmarks) and ``report``.
+    """
     from fusereg import landmark_detection as ld
     from fusereg.landmarks import load_landmarks as _load
 
     if landmarks_file is not None:
         lm = _load(landmarks_file, scan.points, shape_name=scan.name)
-        return lm, {"source": str(landmarks_file), "confidence": 1.0}
+        return lm, lm, template_landmarks, {"source": str(landmarks_file), "confidence": 1.0}
     template_info = ld.template_landmarks(template, template_landmarks, embedding.solver(template), detector)
     found = ld.detect_landmarks(scan, embedding.solver(scan), template_info, detector)
-    return found.landmarks, {"source": "detected", **found.to_dict()}
+    return found.landmarks, found.extremities, template_info.extremities, {"source": "detected", **found.to_dict()}
 
 
 def template_correspondence(
@@ -353,7 +360,7 @@ STAGES = {
     "render_error_map": (render_error_map, ("picture",), 1),
     "load_scan": (load_scan, ("scan",), 1),
     "clean_scan": (clean_scan, ("scan", "report"), 1),
-    "detect_landmarks": (detect_landmarks, ("landmarks", "report"), 1),
+    "detect_landmarks": (detect_landmarks, ("landmarks", "scan_embedding", "template_embedding", "report"), 2),
     "template_correspondence": (template_correspondence, ("correspondence",), 1),
     "color_by_template": (color_by_template, ("colored",), 1),
     "render_template_correspondence": (render_template_correspondence, ("picture",), 1),

@@ -40,7 +40,7 @@ class TemplateCorrespondence:
         vertex: (N,) the nearest template vertex to each landing point.
         distance: (N,) embedding distance from the transported point to its landing (lower is
             closer).
-        confidence: (N,) in (0, 1], higher is surer (see module doc).
+        confidence: (N,) in [0, 1], higher is surer (see module doc; 0 only by underflow, far off).
         method: "fuse" or "knn".
         seconds: wall time of the map and the landing.
     """

@@ -32,10 +32,10 @@ nodes:
     inputs: {scan: cleaned.scan, template: template, template_landmarks: template_landmarks, landmarks_file: inputs.scan_landmarks}
   scan_gfe:
     stage: geodesic_embedding
-    inputs: {shape: cleaned.scan, landmarks: scan_landmarks.landmarks}
+    inputs: {shape: cleaned.scan, landmarks: scan_landmarks.scan_embedding}
   template_gfe:
     stage: geodesic_embedding
-    inputs: {shape: template, landmarks: template_landmarks}
+    inputs: {shape: template, landmarks: scan_landmarks.template_embedding}
   scan_flow:
     stage: train_flow
     inputs: {shape: cleaned.scan, gfe: scan_gfe}

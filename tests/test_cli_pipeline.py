@@ -105,3 +105,20 @@ def test_graph_prints_the_wiring(capsys):
     assert "map = match(source_gfe <- source_gfe.gfe" in out
     assert "method = 'knn'" in out
     assert "input truth (optional)" in out
+
+
+def test_picked_positions_become_a_landmarks_file(tmp_path):
+    from fusereg.errors import LandmarkError
+    from fusereg.landmark_picking import picks_to_table
+    from fusereg.landmarks import load_landmarks
+
+    import numpy as np
+
+    pts = np.random.default_rng(0).normal(size=(100, 3))
+    table = picks_to_table(pts[[3, 10, 20, 30, 40]] + 1e-3)
+    path = tmp_path / "lm.json"
+    path.write_text(json.dumps(table))
+    lm = load_landmarks(path, pts)
+    assert lm.indices.tolist() == [3, 10, 20, 30, 40]  # snapped to the nearest points
+    with pytest.raises(LandmarkError, match="picked 2 points, need 5"):
+        picks_to_table(pts[:2])

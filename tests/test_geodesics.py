@@ -5,7 +5,7 @@ import pytest
 import trimesh
 
 from fusereg.errors import ShapeError
-from fusereg.geodesics import HeatGeodesicSolver, geodesic_diameter, geodesic_distances
+from fusereg.geodesics import HeatGeodesicSolver, filtered_local_triangulation, geodesic_diameter, geodesic_distances
 from fusereg.shapes import PointCloud, TriangleMesh
 
 
@@ -101,3 +101,84 @@ def test_disconnected_mesh_is_refused():
     both = trimesh.util.concatenate([a, b])
     with pytest.raises(ShapeError, match="2 disconnected pieces"):
         HeatGeodesicSolver(TriangleMesh(both.vertices, both.faces))
+
+
+# --- point clouds whose surfaces face each other ------------------------------------------------
+
+FOLD_GAP, FOLD_LENGTH, FOLD_WIDTH = 0.01, 0.2, 0.05
+
+
+def _folded_strip(per_sheet: int, seed: int) -> PointCloud:
+    """Two parallel sheets 1 cm apart, joined by a half cylinder along one edge (a "U" in x-z).
+
+    Outward normals: -z under the bottom sheet, +z over the top one, radial on the fold, so the
+    sheets' facing points have opposite normals. Points 0 and 1 face each other at x = 0, far
+    from the fold; the true geodesic between them runs round it.
+    """
+    rng = np.random.default_rng(seed)
+    r = FOLD_GAP / 2
+    n_fold = int(per_sheet * np.pi * r / FOLD_LENGTH)  # the same density on the fold
+    bottom, top = (rng.random((per_sheet, 2)) * [FOLD_LENGTH, FOLD_WIDTH] for _ in range(2))
+    angle, y = (rng.random(n_fold) * s for s in (np.pi, FOLD_WIDTH))
+    points = np.vstack(
+        [
+            [[0.0, FOLD_WIDTH / 2, 0.0], [0.0, FOLD_WIDTH / 2, FOLD_GAP]],
+            np.column_stack([bottom, np.zeros(per_sheet)]),
+            np.column_stack([top, np.full(per_sheet, FOLD_GAP)]),
+            np.column_stack([FOLD_LENGTH + r * np.sin(angle), y, r - r * np.cos(angle)]),
+        ]
+    )
+    normals = np.vstack(
+        [
+            [[0.0, 0.0, -1.0], [0.0, 0.0, 1.0]],
+            np.tile([0.0, 0.0, -1.0], (per_sheet, 1)),
+            np.tile([0.0, 0.0, 1.0], (per_sheet, 1)),
+            np.column_stack([np.sin(angle), np.zeros(n_fold), -np.cos(angle)]),
+        ]
+    )
+    return PointCloud(points, normals, name="folded_strip")
+
+
+ROUND_THE_FOLD = 2 * FOLD_LENGTH + np.pi * FOLD_GAP / 2  # 0.4157 m
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_normal_filter_stops_geodesics_jumping_between_facing_sheets(seed):
+    strip = _folded_strip(600, seed)
+    jumped = HeatGeodesicSolver(strip, cloud_normal_angle=180.0).distance(0)[1]
+    assert jumped < 0.2 * ROUND_THE_FOLD  # the cloud solver joins the sheets across the gap
+    filtered = HeatGeodesicSolver(strip, cloud_normal_angle=90.0).distance(0)[1]
+    assert filtered == pytest.approx(ROUND_THE_FOLD, rel=0.1)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_filtered_local_triangulation_is_a_valid_mesh_on_every_point(seed):
+    strip = _folded_strip(600, seed)
+    faces = filtered_local_triangulation(strip.points, strip.normals, 90.0)
+    n = len(strip.points)
+    assert faces.ndim == 2 and faces.shape[1] == 3 and len(faces) > n
+    assert np.issubdtype(faces.dtype, np.integer)
+    assert faces.min() >= 0 and faces.max() < n
+    assert (faces[:, 0] != faces[:, 1]).all() and (faces[:, 1] != faces[:, 2]).all() and (faces[:, 0] != faces[:, 2]).all()
+    np.testing.assert_array_equal(np.unique(faces), np.arange(n))
+    # No triangle joins the sheets: every corner pair agrees within 90 degrees.
+    nrm = strip.normals[faces]
+    for i, j in ((0, 1), (1, 2), (0, 2)):
+        assert (np.einsum("fd,fd->f", nrm[:, i], nrm[:, j]) >= -1e-9).all()
+    # One piece, as the heat method needs.
+    TriangleMesh(strip.points, faces, name="filtered")  # valid shape
+    HeatGeodesicSolver(TriangleMesh(strip.points, faces))  # refuses disconnected meshes
+
+
+def test_filter_off_keeps_every_local_triangle():
+    strip = _folded_strip(300, 0)
+    all_faces = filtered_local_triangulation(strip.points, strip.normals, 180.0)
+    assert len(all_faces) > len(filtered_local_triangulation(strip.points, strip.normals, 90.0))
+
+
+def test_cloud_without_normals_ignores_the_normal_filter():
+    strip = _folded_strip(600, 0)
+    bare = PointCloud(strip.points, name="bare")
+    d90 = HeatGeodesicSolver(bare, cloud_normal_angle=90.0).distance(0)
+    np.testing.assert_array_equal(d90, HeatGeodesicSolver(bare).distance(0))
+    assert d90[1] < 0.2 * ROUND_THE_FOLD

@@ -1,4 +1,7 @@
-"""fusereg.pipeline.kinds: every kind's file round-trips its value exactly, and equal values give equal files."""
+"""fusereg.pipeline.kinds: every kind's file round-trips its value exactly, and equal values give equal files.
+
+The one lossy kind is ``colored``, a PLY for viewers: coordinates as float32, colours as bytes.
+"""
 
 import io
 from pathlib import Path
@@ -14,7 +17,8 @@ from fusereg.errors import FuseregError
 from fusereg.flow.shape_flow import ShapeFlow
 from fusereg.landmarks import Landmarks
 from fusereg.pipeline.kinds import KINDS, file_hash, kind_of, port_types
-from fusereg.shapes import PointCloud, TriangleMesh
+from fusereg.shapes import ColoredShape, PointCloud, TriangleMesh
+from fusereg.template import TemplateCorrespondence
 from fusereg.viz import Picture
 
 
@@ -22,6 +26,17 @@ def _png() -> bytes:
     buf = io.BytesIO()
     Image.fromarray(np.arange(48, dtype=np.uint8).reshape(4, 4, 3)).save(buf, format="PNG")
     return buf.getvalue()
+
+
+def _template_map(rng, template: TriangleMesh, n: int = 300) -> TemplateCorrespondence:
+    """A TemplateCorrespondence of ``n`` random scan points on ``template`` (consistent fields)."""
+    triangle = rng.integers(0, len(template.faces), n)
+    bary = rng.dirichlet(np.ones(3), n) if n else np.zeros((0, 3))
+    corners = template.faces[triangle]
+    points = np.einsum("nk,nkd->nd", bary, template.vertices[corners])
+    vertex = corners[np.arange(n), np.argmax(bary, axis=1)] if n else np.zeros(0, dtype=np.int64)
+    distance = rng.random(n)
+    return TemplateCorrespondence(triangle, bary, points, vertex, distance, np.exp(-distance), "fuse", 0.1 + 0.2)
 
 
 @pytest.fixture(scope="module")
@@ -54,6 +69,12 @@ def values(capsule, capsule_landmarks, gfe, flow) -> dict:
         "gfe": [("capsule", gfe), ("float32", GeodesicEmbedding(gfe.values.astype(np.float32), 0.1 + 1e-17, EmbeddingSpec(orientation_weight=0.0)))],
         "flow": [("tiny", flow)],
         "correspondence": [("map", Correspondence(rng.integers(0, 578, 578), rng.random(578), "knn", 0.123456789012345))],
+        "template_map": [("fuse", _template_map(rng, capsule)), ("empty", _template_map(rng, capsule, n=0))],
+        "colored": [
+            ("mesh", ColoredShape(capsule, rng.random((len(pts), 3)))),
+            ("cloud", ColoredShape(PointCloud(pts[:100], name="cloud"), rng.random((100, 3)))),
+            ("extremes", ColoredShape(PointCloud(pts[:4], name="extremes"), np.array([[0, 0, 0], [1, 1, 1], [1, 0, 0.5], [0.999, 0.001, 0.2]]))),
+        ],
         "metrics": [("dict", {"method": "fuse", "coverage": 0.1 + 0.2, "n": 578, "nested": {"a": [1, 2.5, None]}, "ok": True})],
         "picture": [("png", Picture(_png()))],
         "array": [
@@ -98,6 +119,19 @@ def _same(kind: str, a, b) -> None:
         arrays(a.target_index, b.target_index)
         arrays(a.distance, b.distance)
         assert a.method == b.method and a.seconds == b.seconds
+    elif kind == "template_map":
+        for field in ("triangle", "barycentric", "points", "vertex", "distance", "confidence"):
+            arrays(getattr(a, field), getattr(b, field))
+        assert a.method == b.method and a.seconds == b.seconds
+    elif kind == "colored":
+        assert type(a.shape) is type(b.shape)
+        # Coordinates are stored as float32 and come back as those values exactly.
+        arrays(a.shape.points.astype(np.float32).astype(np.float64), b.shape.points)
+        if isinstance(a.shape, TriangleMesh):
+            arrays(a.shape.faces, b.shape.faces)
+        assert b.colors.shape == a.colors.shape and b.colors.dtype == np.float64
+        assert np.abs(b.colors - a.colors).max() <= 1 / 255
+        assert b.colors.min() >= 0 and b.colors.max() <= 1
     elif kind == "picture":
         assert a.png == b.png
     elif kind == "array":
@@ -125,7 +159,7 @@ def test_round_trip_is_exact(kind, values, tmp_path):
         _same(kind, value, k.load(path))
 
 
-@pytest.mark.parametrize("kind", ["shape", "gfe", "correspondence", "array", "flow", "landmarks", "metrics", "picture"])
+@pytest.mark.parametrize("kind", ["shape", "gfe", "correspondence", "template_map", "colored", "array", "flow", "landmarks", "metrics", "picture"])
 def test_equal_values_give_byte_identical_files(kind, values, tmp_path):
     # The pipeline's cache compares outputs by hash: saving a value twice, or saving what was loaded
     # back, must give the same bytes.
@@ -145,6 +179,26 @@ def test_saving_a_different_value_changes_the_hash(values, tmp_path):
     k.save(mesh, tmp_path / "a.npz")
     k.save(moved, tmp_path / "b.npz")
     assert file_hash(tmp_path / "a.npz") != file_hash(tmp_path / "b.npz")
+
+
+def test_colored_keeps_exact_byte_colours(tmp_path):
+    # Colours that are whole bytes (what a loaded file holds) survive exactly, so a loaded
+    # colored shape saves to the same file.
+    rng = np.random.default_rng(2)
+    cloud = PointCloud(rng.normal(size=(50, 3)), name="bytes")
+    value = ColoredShape(cloud, rng.integers(0, 256, (50, 3)) / 255.0)
+    k = KINDS["colored"]
+    k.save(value, tmp_path / "c.ply")
+    np.testing.assert_allclose(k.load(tmp_path / "c.ply").colors, value.colors, atol=1e-12)
+
+
+def test_colored_shape_checks_its_colours(capsule):
+    from fusereg.errors import ShapeError
+
+    with pytest.raises(ShapeError, match="do not match"):
+        ColoredShape(capsule, np.zeros((len(capsule.vertices) - 1, 3)))
+    with pytest.raises(ShapeError, match="do not match"):
+        ColoredShape(capsule, np.zeros((len(capsule.vertices), 4)))
 
 
 def test_file_hash_is_sha256_of_the_bytes(tmp_path):
@@ -172,6 +226,8 @@ def test_suffixes():
         "gfe": ".npz",
         "flow": ".safetensors",
         "correspondence": ".npz",
+        "template_map": ".npz",
+        "colored": ".ply",
         "metrics": ".json",
         "picture": ".png",
         "array": ".npy",
@@ -195,6 +251,8 @@ def test_kind_of():
     assert kind_of((Landmarks,)).name == "landmarks"
     assert kind_of((dict,)).name == "metrics"
     assert kind_of((np.ndarray,)).name == "array"
+    assert kind_of((TemplateCorrespondence,)).name == "template_map"
+    assert kind_of((ColoredShape,)).name == "colored"
     assert kind_of((TriangleMesh, Landmarks)) is None  # no single kind covers both
     assert kind_of((int,)) is None
     assert kind_of(()) is None

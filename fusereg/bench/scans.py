@@ -81,6 +81,7 @@ def _landmark_report(found, truth: np.ndarray, points: np.ndarray) -> dict:
 
 
 def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, methods, scan_kw=None) -> dict:
+    """One virtual scan through the scan stages; the GFEs are built on both shapes' extremities."""
     from scipy.spatial import cKDTree
 
     from fusereg.engine import train_shape_flow
@@ -107,7 +108,7 @@ def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_in
     out["landmark_confidence"] = found.confidence
 
     t0 = time.perf_counter()
-    gfe = compute_gfe(cloud, found.landmarks, config.embedding, solver)
+    gfe = compute_gfe(cloud, found.extremities, config.embedding, solver)
     timings["embedding"] = time.perf_counter() - t0
     flow = None
     if "fuse" in methods:
@@ -156,8 +157,8 @@ def run_scan_benchmark(
 
     t0 = time.perf_counter()
     tpl_solver = config.embedding.solver(template)
-    tpl_gfe = compute_gfe(template, tpl_lm, config.embedding, tpl_solver)
     tpl_info = template_landmarks(template, tpl_lm, tpl_solver, detector)
+    tpl_gfe = compute_gfe(template, tpl_info.extremities, config.embedding, tpl_solver)
     tpl_flow = train_shape_flow(template, tpl_gfe, config.arch, config.train, show_progress=False) if "fuse" in opts.methods else None
     template_s = time.perf_counter() - t0
     diameter = max_pairwise_distance(template.points)
