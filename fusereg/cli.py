@@ -77,7 +77,7 @@ def cmd_bench_scans(args) -> int:
     cleanup = build_dataclass(CleanupConfig, data.pop("cleanup", None) or {}, "cleanup")
     config = FuseConfig.from_dict(data)
     profiles = tuple(p.strip() for p in args.profiles.split(",") if p.strip())
-    opts = ScanBenchOptions(profiles=profiles, seed=args.seed, max_shapes=args.shapes, large_scan=not args.no_large_scan)
+    opts = ScanBenchOptions(profiles=profiles, seed=args.seed, max_shapes=args.shapes, large_scan=not args.no_large_scan, finetune_steps=args.finetune_steps)
     t0 = time.perf_counter()
     result = run_scan_benchmark(load_dataset(args.dataset), args.template, config, detector, cleanup, opts, show_progress=not args.quiet)
     result["wall_s"] = time.perf_counter() - t0
@@ -323,6 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shapes", type=int, default=0, help="only the first N shapes (default: all)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-large-scan", action="store_true", help="skip timing one ~100k-point raw scan")
+    p.add_argument("--finetune-steps", type=int, default=500, help="scan flows fine-tune the template's for N steps (0: train afresh)")
     p.add_argument("--config", help="YAML/JSON with sections embedding, arch, train, ode, detector, cleanup")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override one setting, e.g. cleanup.target_points=30000")
     p.add_argument("--out", help="results JSON")

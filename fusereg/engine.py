@@ -145,8 +145,9 @@ class PreparedShape:
         return Embedded(self.gfe.values, self.flow, getattr(self.shape, "name", "shape"))
 
 
-def flow_key(shape, gfe: GeodesicEmbedding, arch: ArchConfig, train: TrainConfig) -> str:
-    """Cache key of the flow :func:`train_shape_flow` makes: the shape, its embedding and the settings."""
+def flow_key(shape, gfe: GeodesicEmbedding, arch: ArchConfig, train: TrainConfig, init: ShapeFlow | None = None) -> str:
+    """Cache key of the flow :func:`train_shape_flow` makes: the shape, its embedding, the
+    settings and the flow it starts from."""
     from fusereg import __version__
 
     h = hashlib.sha256()
@@ -155,13 +156,20 @@ def flow_key(shape, gfe: GeodesicEmbedding, arch: ArchConfig, train: TrainConfig
     if faces is not None:
         h.update(np.ascontiguousarray(faces, dtype=np.int64).tobytes())
     h.update(np.ascontiguousarray(gfe.values[:, : len(gfe.spec.landmarks)], dtype=np.float64).tobytes())
+    if init is not None:
+        for value in init.model.state_dict().values():
+            h.update(value.detach().cpu().numpy().tobytes())
+        h.update(init.mean.numpy().tobytes() + init.std.numpy().tobytes())
     train_settings = {k: v for k, v in dataclasses.asdict(train).items() if k != "device"}
     h.update(json.dumps({"arch": dataclasses.asdict(arch), "train": train_settings, "version": __version__}, sort_keys=True).encode())
     return h.hexdigest()[:24]
 
 
-def train_shape_flow(shape, gfe: GeodesicEmbedding, arch: ArchConfig, train: TrainConfig, show_progress: bool = True) -> ShapeFlow:
-    """Train ``shape``'s flow on its GFE at ``train.pool_size`` seeded surface samples.
+def train_shape_flow(
+    shape, gfe: GeodesicEmbedding, arch: ArchConfig, train: TrainConfig, show_progress: bool = True, init: ShapeFlow | None = None
+) -> ShapeFlow:
+    """Train ``shape``'s flow on its GFE at ``train.pool_size`` seeded surface samples
+    (fine-tuning ``init`` when given, see :func:`fusereg.flow.shape_flow.train_flow`).
 
     Flows carry the geodesic coordinates only; extra channels (orientation) ride along at match
     time (see :mod:`fusereg.correspondence`).
@@ -170,7 +178,7 @@ def train_shape_flow(shape, gfe: GeodesicEmbedding, arch: ArchConfig, train: Tra
     samples = shape.sample(train.pool_size, np.random.default_rng(train.seed))
     meta = {"embedding": gfe.spec.to_dict(), "shape": name, "gfe_scale": gfe.scale}
     data = gfe.at(samples)[:, : len(gfe.spec.landmarks)]
-    return train_flow(data, arch, train, meta, show_progress, desc=name)
+    return train_flow(data, arch, train, meta, show_progress, desc=name, init=init)
 
 
 def embed_shape(

@@ -70,20 +70,29 @@ def geodesic_embedding(shape: Shape, landmarks: Landmarks, *, embedding: Embeddi
     return compute_gfe(shape, landmarks, embedding)
 
 
-def train_flow(shape: Shape, gfe: GeodesicEmbedding, *, arch: ArchConfig = ArchConfig(), train: TrainConfig = TrainConfig(), cache: bool = True) -> ShapeFlow:
+def train_flow(
+    shape: Shape,
+    gfe: GeodesicEmbedding,
+    init: ShapeFlow | None = None,
+    *,
+    arch: ArchConfig = ArchConfig(),
+    train: TrainConfig = TrainConfig(),
+    cache: bool = True,
+) -> ShapeFlow:
     """Train the shape's flow from the Gaussian anchor to its GFE distribution (seeded).
 
+    ``init``: fine-tune this flow (e.g. the template's, for a scan) instead of starting afresh.
     With ``cache``, flows are also kept in the user's flow cache (``$FUSEREG_CACHE_DIR/flows``),
-    keyed by the shape, its embedding and the settings, so a template's flow is trained once
-    for every run and output folder.
+    keyed by the shape, its embedding, the settings and ``init``, so a template's flow is trained
+    once for every run and output folder.
     """
     from fusereg.engine import FlowCache, flow_key, train_shape_flow
 
     store = FlowCache() if cache else None
-    key = flow_key(shape, gfe, arch, train) if cache else ""
+    key = flow_key(shape, gfe, arch, train, init) if cache else ""
     flow = store.load(key) if store is not None else None
     if flow is None:
-        flow = train_shape_flow(shape, gfe, arch, train)
+        flow = train_shape_flow(shape, gfe, arch, train, init=init)
         if store is not None:
             store.save(key, flow)
     return flow
@@ -353,7 +362,7 @@ STAGES = {
     "load_shape": (load_shape, ("shape",), 1),
     "load_landmarks": (load_landmarks, ("landmarks",), 1),
     "geodesic_embedding": (geodesic_embedding, ("gfe",), 1),
-    "train_flow": (train_flow, ("flow",), 1),
+    "train_flow": (train_flow, ("flow",), 2),
     "match": (match, ("correspondence",), 1),
     "evaluate": (evaluate, ("metrics",), 1),
     "render_correspondence": (render_correspondence, ("picture",), 2),  # 2: body-oriented view

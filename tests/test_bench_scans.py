@@ -26,7 +26,7 @@ SUMMARY_KEYS = (
 @pytest.fixture(scope="module")
 def small_result(faust_dir):
     config = FuseConfig(arch=ArchConfig(width=32, depth=2, n_freqs=3, time_freqs=2), train=TrainConfig(steps=150, batch_size=256, pool_size=5000))
-    opts = ScanBenchOptions(max_shapes=2, large_scan=False)
+    opts = ScanBenchOptions(max_shapes=2, large_scan=False, finetune_steps=50)
     return run_scan_benchmark(load_dataset(faust_dir), faust_dir / "tr_reg_000.off", config, opts=opts, show_progress=False)
 
 
@@ -63,3 +63,8 @@ def test_options_are_checked():
 def test_meshes_of_another_connectivity_are_refused(tmp_path, faust_dir, capsule_dataset):
     with pytest.raises(ConfigError, match="connectivity"):
         run_scan_benchmark(load_dataset(capsule_dataset), faust_dir / "tr_reg_000.off", opts=ScanBenchOptions(max_shapes=1, large_scan=False))
+
+
+def test_finetune_options_are_checked():
+    with pytest.raises(ConfigError, match="finetune"):
+        ScanBenchOptions(finetune_steps=-1)

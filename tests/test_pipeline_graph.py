@@ -80,7 +80,7 @@ def test_mini_graph_parses():
     assert g.nodes["marks"].inputs["path"] == Ref(None, "landmarks")
     assert str(Ref(None, "mesh")) == "inputs.mesh" and str(Ref("gfe", "gfe")) == "gfe.gfe"
     # No settings: every parameter is the stage's default.
-    assert g.nodes["flow"].params == {"arch": ArchConfig(), "train": TrainConfig()}
+    assert g.nodes["flow"].params == {"arch": ArchConfig(), "train": TrainConfig(), "cache": True}
     assert g.nodes["shape"].params == {"kind": "auto"}
 
 
@@ -253,7 +253,7 @@ def test_unknown_parameter_lists_the_allowed_ones():
     data = mini()
     data["nodes"]["flow"]["params"] = {"trian": {"steps": 3}}
     msg = config_error(data)
-    assert msg == f"{SOURCE}: flow.trian: stage 'train_flow' has no parameter 'trian'; allowed: ['arch', 'train']"
+    assert msg == f"{SOURCE}: flow.trian: stage 'train_flow' has no parameter 'trian'; allowed: ['arch', 'train', 'cache']"
 
 
 def test_unknown_field_of_a_config_parameter():

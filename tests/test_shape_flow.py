@@ -268,3 +268,23 @@ def test_corrupt_header_values(saved, tmp_path, name, header):
     path = _rewrite(saved, tmp_path / f"{name}.safetensors", header)
     with pytest.raises(CheckpointError, match=f"{name}.safetensors"):
         ShapeFlow.load(path)
+
+
+def test_fine_tuning_starts_from_the_given_flow(flow2d, data2d, tiny_arch):
+    # One step at a negligible rate: the fine-tuned flow is the flow it started from.
+    tuned = train_flow(data2d + 0.5, tiny_arch, TrainConfig(steps=1, batch_size=64, lr=1e-12, ema=0.0, device="cpu"), init=flow2d)
+    torch.testing.assert_close(tuned.mean, flow2d.mean)  # the start's coordinates are kept
+    z = np.random.default_rng(1).normal(size=(100, 2))
+    np.testing.assert_allclose(tuned.forward(z), flow2d.forward(z), atol=1e-4)
+
+
+def test_fine_tuning_moves_towards_the_new_data(flow2d, data2d, tiny_arch, tiny_train):
+    shifted = data2d + np.array([0.7, 0.0])
+    tuned = train_flow(shifted, tiny_arch, dataclasses.replace(tiny_train, steps=200, lr=1e-3), init=flow2d)
+    before, after = flow2d.sample(4000, seed=3), tuned.sample(4000, seed=3)
+    assert np.linalg.norm(after.mean(0) - shifted.mean(0)) < 0.5 * np.linalg.norm(before.mean(0) - shifted.mean(0))
+
+
+def test_fine_tuning_needs_a_matching_flow(flow5d, data2d, tiny_arch, tiny_train):
+    with pytest.raises(ConfigError, match="init flow has dimension 5"):
+        train_flow(data2d, tiny_arch, tiny_train, init=flow5d)

@@ -7,7 +7,7 @@ geodesic embedding, the scan's flow (the template's is trained once), and the ma
 template's surface by FUSE and by nearest neighbour on the same embedding.
 
 Truth: a scan hit (triangle, barycentric) on shape k is the same (triangle, barycentric) on the
-template. A cleaned point takes the truth of the raw hit nearest to it (cleanup moves points by
+template. The scan's flow fine-tunes the template's (``finetune_steps``). A cleaned point takes the truth of the raw hit nearest to it (cleanup moves points by
 less than its voxel size). Errors: Euclidean distance from each scan point's template point to
 its true template point, over the template's largest pairwise distance (as in ``bench match``);
 the share within 5 cm is in metres. Landmarks: distance from each detected landmark to the true
@@ -55,6 +55,10 @@ class ScanBenchOptions:
         max_shapes: use the first N shapes only (0: all).
         large_scan: also time one raw scan of about 100k points (floor and outliers on) from
             cleanup to correspondence.
+        finetune_steps: the scan's flow fine-tunes the template's for this many steps at
+            ``finetune_lr`` (as ``pipelines/scan_to_template.yaml`` does); 0 trains it afresh with
+            the config's training settings.
+        finetune_lr: learning rate of the fine-tuning.
     """
 
     profiles: tuple[str, ...] = ("body_scanner", "depth_camera")
@@ -62,6 +66,8 @@ class ScanBenchOptions:
     methods: tuple[str, ...] = ("fuse", "knn")
     max_shapes: int = 0
     large_scan: bool = True
+    finetune_steps: int = 500
+    finetune_lr: float = 1e-3
 
     def __post_init__(self):
         from fusereg.scanner import PROFILES
@@ -71,6 +77,8 @@ class ScanBenchOptions:
             raise ConfigError(f"profiles {bad or '()'}; allowed: {', '.join(PROFILES)}")
         if not set(self.methods) <= {"fuse", "knn"} or not self.methods:
             raise ConfigError(f"methods {list(self.methods)}; allowed: fuse, knn")
+        if self.finetune_steps < 0 or not self.finetune_lr > 0:
+            raise ConfigError("finetune_steps must be >= 0 and finetune_lr > 0")
 
 
 def _landmark_report(found, truth: np.ndarray, points: np.ndarray) -> dict:
@@ -80,7 +88,7 @@ def _landmark_report(found, truth: np.ndarray, points: np.ndarray) -> dict:
     return {"errors_m": err.tolist(), "within_5cm": (err <= 0.05).tolist(), "left_right_correct": bool(sides_ok)}
 
 
-def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, methods, scan_kw=None) -> dict:
+def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, methods, scan_kw=None) -> dict:
     """One virtual scan through the scan stages; the GFEs are built on both shapes' extremities."""
     from scipy.spatial import cKDTree
 
@@ -113,7 +121,11 @@ def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_in
     flow = None
     if "fuse" in methods:
         t0 = time.perf_counter()
-        flow = train_shape_flow(cloud, gfe, config.arch, config.train, show_progress=False)
+        if opts.finetune_steps:
+            tune = dataclasses.replace(config.train, steps=opts.finetune_steps, lr=opts.finetune_lr)
+            flow = train_shape_flow(cloud, gfe, config.arch, tune, show_progress=False, init=tpl_flow)
+        else:
+            flow = train_shape_flow(cloud, gfe, config.arch, config.train, show_progress=False)
         timings["train"] = time.perf_counter() - t0
 
     _, nearest_hit = cKDTree(scan.points).query(cloud.points)
@@ -166,7 +178,7 @@ def run_scan_benchmark(
     records = []
     jobs = [(profile, i, shape, lm) for profile in opts.profiles for i, (shape, lm) in enumerate(shapes)]
     for profile, i, shape, lm in progress(jobs, desc="scans", disable=not show_progress):
-        rec = _one_scan(shape, lm, profile, opts.seed + i, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts.methods)
+        rec = _one_scan(shape, lm, profile, opts.seed + i, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, opts.methods)
         records.append(rec)
         log.info("%s %s: %s", profile, shape.name, rec.get("status"))
 
@@ -174,7 +186,7 @@ def run_scan_benchmark(
     if opts.large_scan:
         shape, lm = shapes[-1]
         large = _one_scan(
-            shape, lm, "body_scanner", opts.seed + 1000, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts.methods[:1],
+            shape, lm, "body_scanner", opts.seed + 1000, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, opts.methods[:1],
             scan_kw={"floor": True, "outliers": 0.05},
         )
     return {"dataset": str(dataset.root), "template": str(template_path), "template_s": template_s, "scans": records, "large_scan": large,

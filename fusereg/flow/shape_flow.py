@@ -14,7 +14,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from fusereg.errors import CheckpointError
+from fusereg.errors import CheckpointError, ConfigError
 from fusereg.flow.config import ArchConfig, ODEConfig, TrainConfig
 
 if TYPE_CHECKING:  # torch and the modules built on it are imported where they are used
@@ -131,13 +131,24 @@ def train_flow(
     meta: dict | None = None,
     show_progress: bool = True,
     desc: str = "flow",
+    init: ShapeFlow | None = None,
 ) -> ShapeFlow:
-    """Standardize ``data`` (n, dim) (``cfg.standardize``) and train a flow onto it."""
+    """Standardize ``data`` (n, dim) (``cfg.standardize``) and train a flow onto it.
+
+    ``init``: fine-tune this flow instead of starting afresh; its standardization is kept, so
+    the network sees the new data in the coordinates it was trained in.
+    """
     from fusereg import __version__
     from fusereg.flow.train import STANDARDIZERS, train_velocity
 
     data = np.asarray(data, dtype=np.float64)
-    mean, std = STANDARDIZERS[cfg.standardize](data)
-    model, stats = train_velocity((data - mean) / std, arch, cfg, show_progress, desc)
+    if init is not None:
+        if data.ndim != 2 or init.dim != data.shape[1]:
+            raise ConfigError(f"init flow has dimension {init.dim}; the data has shape {data.shape}")
+        mean, std = init.mean.numpy().astype(np.float64), init.std.numpy().astype(np.float64)
+        arch = init.model.arch
+    else:
+        mean, std = STANDARDIZERS[cfg.standardize](data)
+    model, stats = train_velocity((data - mean) / std, arch, cfg, show_progress, desc, init.model if init is not None else None)
     info = {"train": dataclasses.asdict(cfg), "stats": stats, "version": __version__, **(meta or {})}
     return ShapeFlow(model, mean, std, info)

@@ -98,8 +98,12 @@ def train_velocity(
     cfg: TrainConfig = TrainConfig(),
     show_progress: bool = True,
     desc: str = "flow",
+    init: VelocityMLP | None = None,
 ) -> tuple[VelocityMLP, dict]:
     """Train v(x, t) carrying N(0, I) to the empirical distribution ``data`` (n, dim), standardized.
+
+    ``init`` starts from another network's weights (same dimension and architecture): a flow of
+    a similar shape is most of the way there, so fewer steps at a lower rate fine-tune it.
 
     Returns the network holding the EMA weights (on the CPU, in eval mode) and a dict of training
     statistics (final loss, seconds).
@@ -111,6 +115,10 @@ def train_velocity(
     torch.manual_seed(cfg.seed)
     gen = torch.Generator(device=device).manual_seed(cfg.seed)
     model = VelocityMLP(data.shape[1], arch).to(device)
+    if init is not None:
+        if init.dim != data.shape[1] or init.arch != arch:
+            raise ConfigError(f"init flow has dimension {init.dim} and {init.arch}; this one needs {data.shape[1]} and {arch}")
+        model.load_state_dict(init.state_dict())
     ema = VelocityMLP(data.shape[1], arch).to(device)
     ema.load_state_dict(model.state_dict())
     ema.requires_grad_(False)
