@@ -108,11 +108,11 @@ def test_graph_prints_the_wiring(capsys):
 
 
 def test_picked_positions_become_a_landmarks_file(tmp_path):
+    import numpy as np
+
     from fusereg.errors import LandmarkError
     from fusereg.landmark_picking import picks_to_table
     from fusereg.landmarks import load_landmarks
-
-    import numpy as np
 
     pts = np.random.default_rng(0).normal(size=(100, 3))
     table = picks_to_table(pts[[3, 10, 20, 30, 40]] + 1e-3)
