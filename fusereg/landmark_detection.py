@@ -72,6 +72,9 @@ class DetectorConfig:
             best of the others measures ambiguity.
         ring: geodesic band, as shares of the body's geodesic height from a hand's or foot's
             tip, whose centre decides the limb's side (about the elbow and the knee).
+        ridge: scales that detour test (the limit is 2 x ``ridge`` x the suppression radius;
+            see step 1); 0 turns it off. Lower values
+            accept more poses (a raised hand by the head) at the risk of a wrong limb.
         min_side_separation: refuse when the two hands' and the two feet's limbs are both closer
             than this share of the height along the left-right axis (the side is a guess).
     """
@@ -90,6 +93,8 @@ class DetectorConfig:
             raise ConfigError("detector: neighbors >= 1 and candidates >= 5 are required")
         if len(self.ring) != 2 or not 0 <= self.ring[0] < self.ring[1] <= 1:
             raise ConfigError(f"detector.ring must be (low, high) with 0 <= low < high <= 1, got {self.ring}")
+        if self.ridge < 0:
+            raise ConfigError(f"detector.ridge must be >= 0, got {self.ridge}")
         if self.min_side_separation < 0:
             raise ConfigError(f"detector.min_side_separation must be >= 0, got {self.min_side_separation}")
 
