@@ -118,7 +118,7 @@ class CleanupConfig:
     floor_max_below: float = 0.05
     floor_min_area_ratio: float = 0.5
     keep_largest_cluster: bool = True
-    cluster_eps: float = 0.05
+    cluster_eps: float = 0.10  # one-view scans: an arm's occlusion shadow leaves gaps of several cm
     cluster_min_points: int = 10
     max_piece_share: float = 0.5
     statistical_outliers: bool = True
