@@ -258,6 +258,11 @@ def clean_point_cloud(cloud: PointCloud, config: CleanupConfig = CleanupConfig()
     return clean_scan(cloud.points, cloud.normals, config, name=cloud.name)
 
 
+def _take(points: np.ndarray, normals: np.ndarray | None, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+    """The kept rows of the points and, when there are any, of their normals."""
+    return points[keep], None if normals is None else normals[keep]
+
+
 def clean_scan(
     points: np.ndarray,
     normals: np.ndarray | None = None,
@@ -321,26 +326,24 @@ def clean_scan(
         t0, before = time.perf_counter(), len(pts)
         floor_plane, keep = _find_floor(o3d, pts, config, name)
         if floor_plane is not None:
-            pts, nrm = pts[keep], None if nrm is None else nrm[keep]
+            pts, nrm = _take(pts, nrm, keep)
         record("floor", before, len(pts), t0, "floor_distance (smaller), floor_min_share or floor_min_area_ratio (larger), or set remove_floor false")
 
     # Largest cluster and outliers.
     if config.keep_largest_cluster:
         t0, before = time.perf_counter(), len(pts)
         keep = _largest_cluster(o3d, pts, config, name)
-        pts, nrm = pts[keep], None if nrm is None else nrm[keep]
+        pts, nrm = _take(pts, nrm, keep)
         record("largest_cluster", before, len(pts), t0, "cluster_eps (larger) or cluster_min_points (smaller)")
     if config.statistical_outliers:
         t0, before = time.perf_counter(), len(pts)
         _, idx = _cloud(o3d, pts).remove_statistical_outlier(config.nb_neighbors, config.std_ratio)
-        idx = np.sort(np.asarray(idx, dtype=np.int64))
-        pts, nrm = pts[idx], None if nrm is None else nrm[idx]
+        pts, nrm = _take(pts, nrm, np.sort(np.asarray(idx, dtype=np.int64)))
         record("statistical_outliers", before, len(pts), t0, "std_ratio (larger), or set statistical_outliers false")
     if config.radius_outliers:
         t0, before = time.perf_counter(), len(pts)
         _, idx = _cloud(o3d, pts).remove_radius_outlier(config.min_neighbors, config.radius)
-        idx = np.sort(np.asarray(idx, dtype=np.int64))
-        pts, nrm = pts[idx], None if nrm is None else nrm[idx]
+        pts, nrm = _take(pts, nrm, np.sort(np.asarray(idx, dtype=np.int64)))
         record("radius_outliers", before, len(pts), t0, "radius (larger) or min_neighbors (smaller)")
 
     # Up axis (needs the cleaned points when it comes from the principal axis).

@@ -44,10 +44,20 @@ def _cache(args):
     return None if args.no_cache else FlowCache(args.cache)
 
 
+def _emit(result: dict, table: str, out: str | None) -> int:
+    """Print a benchmark's table and write its results JSON when asked."""
+    from fusereg.io import write_json
+
+    print(table)
+    if out:
+        write_json(out, result)
+        print(f"wrote {out}")
+    return 0
+
+
 def cmd_bench_match(args) -> int:
     from fusereg.bench.match import BenchOptions, format_table, run_match_benchmark
     from fusereg.dataset import load_dataset
-    from fusereg.io import write_json
 
     config = _fuse_config(args)
     dataset = load_dataset(args.dataset)
@@ -56,11 +66,7 @@ def cmd_bench_match(args) -> int:
     t0 = time.perf_counter()
     result = run_match_benchmark(dataset, config, opts, _cache(args), show_progress=not args.quiet)
     result["wall_s"] = time.perf_counter() - t0
-    print(format_table(result))
-    if args.out:
-        write_json(args.out, result)
-        print(f"wrote {args.out}")
-    return 0
+    return _emit(result, format_table(result), args.out)
 
 
 def cmd_bench_scans(args) -> int:
@@ -69,7 +75,6 @@ def cmd_bench_scans(args) -> int:
     from fusereg.config import apply_overrides, build_dataclass, load_config_file
     from fusereg.dataset import load_dataset
     from fusereg.engine import FuseConfig
-    from fusereg.io import write_json
     from fusereg.landmark_detection import DetectorConfig
 
     data = apply_overrides(load_config_file(args.config) if args.config else {}, args.set or [])
@@ -81,11 +86,7 @@ def cmd_bench_scans(args) -> int:
     t0 = time.perf_counter()
     result = run_scan_benchmark(load_dataset(args.dataset), args.template, config, detector, cleanup, opts, show_progress=not args.quiet)
     result["wall_s"] = time.perf_counter() - t0
-    print(format_scan_table(result))
-    if args.out:
-        write_json(args.out, result)
-        print(f"wrote {args.out}")
-    return 0
+    return _emit(result, format_scan_table(result), args.out)
 
 
 def cmd_landmarks_pick(args) -> int:
@@ -98,14 +99,9 @@ def cmd_landmarks_pick(args) -> int:
 
 def cmd_bench_pipeline(args) -> int:
     from fusereg.bench.pipeline import format_pipeline_table, run_pipeline_benchmark
-    from fusereg.io import write_json
 
     result = run_pipeline_benchmark(args.dataset, Path(args.run_dir), args.repeats, args.config)
-    print(format_pipeline_table(result))
-    if args.out:
-        write_json(args.out, result)
-        print(f"wrote {args.out}")
-    return 0
+    return _emit(result, format_pipeline_table(result), args.out)
 
 
 def cmd_match(args) -> int:

@@ -173,13 +173,11 @@ class TemplateLandmarks:
     """What the detector needs of a template: its extremity embedding and true landmarks.
 
     Attributes:
-        points: (M, 3) template points.
         landmarks: its landmarks (HUMAN_LANDMARKS).
         extremities: its geodesic extremities, named after the landmark nearest each.
         embedding: (M, 5) normalized distances to those extremities (HUMAN_LANDMARKS order).
     """
 
-    points: np.ndarray
     landmarks: Landmarks
     extremities: Landmarks
     embedding: np.ndarray
@@ -202,7 +200,7 @@ def template_landmarks(shape, landmarks: Landmarks, solver, config: DetectorConf
         raise LandmarkError(f"{shape.name}: the template's landmarks do not sit on five distinct extremities ({near.tolist()})")
     order = near.tolist()  # extremity per landmark, in HUMAN_LANDMARKS order
     extremities = Landmarks(HUMAN_LANDMARKS, ext.indices[order])
-    return TemplateLandmarks(np.asarray(shape.points), lm, extremities, _extremity_embedding(ext, order))
+    return TemplateLandmarks(lm, extremities, _extremity_embedding(ext, order))
 
 
 @dataclasses.dataclass(frozen=True, eq=False)

@@ -130,13 +130,12 @@ def _save_colored(c: ColoredShape, path: Path) -> None:
 def _load_colored(path: Path) -> ColoredShape:
     import trimesh
 
-    from fusereg.shapes import load_shape
-
-    shape = load_shape(path)
     raw = trimesh.load(path, process=False)
-    colors = getattr(getattr(raw, "visual", None), "vertex_colors", None)
-    if colors is None:
-        colors = getattr(raw, "colors", None)
+    faces = getattr(raw, "faces", None)
+    if faces is not None and len(faces):
+        shape, colors = TriangleMesh(raw.vertices, faces, name=path.stem), raw.visual.vertex_colors
+    else:
+        shape, colors = PointCloud(raw.vertices, name=path.stem), raw.colors
     return ColoredShape(shape, np.asarray(colors, dtype=np.float64)[:, :3] / 255.0)
 
 
