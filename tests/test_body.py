@@ -167,8 +167,9 @@ def test_pose_validation(anny_body):
 
 
 def test_registry(anny_body):
-    assert BODY_MODELS == {"anny": AnnyBody}
+    assert set(BODY_MODELS) == {"anny", "smplx"}
     body = create_body("anny")
     assert isinstance(body, AnnyBody) and body.n_vertices == anny_body.n_vertices
-    with pytest.raises(ConfigError, match=r"body model 'smpl' unknown; allowed: \['anny'\]"):
+    assert create_body("anny") is body  # built once per process and arguments
+    with pytest.raises(ConfigError, match=r"body model 'smpl' unknown; allowed: \['anny', 'smplx'\]"):
         create_body("smpl")

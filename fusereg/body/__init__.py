@@ -1,45 +1,54 @@
-"""Parametric body models behind one protocol, chosen by name from :data:`BODY_MODELS`.
+"""Parametric body models behind one interface (:class:`ParametricBody`), chosen by name.
 
-A body model turns a phenotype and a pose into a :class:`~fusereg.shapes.TriangleMesh` of a fixed
-topology, and names the :data:`~fusereg.landmarks.HUMAN_LANDMARKS` on it. Importing this package
-is cheap: the model itself (torch, the model data) loads when it is first created.
+``create_body("anny")`` (the default, nothing to download) or ``create_body("smplx",
+model_path=DIR)`` with the user's SMPL-X files. A body model turns a shape vector and a pose into
+a skinned :class:`~fusereg.shapes.TriangleMesh` of a fixed topology, and names the
+:data:`~fusereg.landmarks.HUMAN_LANDMARKS` on it. Importing this package is cheap: the model
+itself (torch, the model data) loads when it is first created.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from typing import Protocol
-
-import numpy as np
+import functools
 
 from fusereg.body.anny_model import PHENOTYPE_RANGES, AnnyBody, random_body
+from fusereg.body.model import NAMED_POSES, BodyOutput, BodyParams, ParametricBody
 from fusereg.errors import ConfigError
-from fusereg.landmarks import Landmarks
-from fusereg.shapes import TriangleMesh
 
-__all__ = ["BodyModel", "AnnyBody", "random_body", "PHENOTYPE_RANGES", "BODY_MODELS", "create_body"]
-
-
-class BodyModel(Protocol):
-    """What every body model provides."""
-
-    def generate(
-        self,
-        phenotype: Mapping[str, float] | None = None,
-        pose: Mapping[str, np.ndarray] | None = None,
-        seed: int = 0,
-        name: str | None = None,
-    ) -> TriangleMesh: ...
-
-    def landmarks(self, mesh: TriangleMesh | None = None) -> Landmarks: ...
+__all__ = [
+    "ParametricBody",
+    "BodyParams",
+    "BodyOutput",
+    "NAMED_POSES",
+    "AnnyBody",
+    "random_body",
+    "PHENOTYPE_RANGES",
+    "BODY_MODELS",
+    "create_body",
+]
 
 
-#: name -> body model class
-BODY_MODELS: dict[str, type] = {"anny": AnnyBody}
+def _smplx(**kwargs):
+    from fusereg.body.smplx_model import SMPLXBody  # lazy: imports smplx
+
+    return SMPLXBody(**kwargs)
 
 
-def create_body(name: str = "anny", **kwargs) -> BodyModel:
-    """The body model registered as ``name``, built with ``kwargs``."""
+#: name -> body model factory
+BODY_MODELS = {"anny": AnnyBody, "smplx": _smplx}
+
+
+@functools.cache
+def _create(name: str, items: tuple) -> ParametricBody:
+    return BODY_MODELS[name](**dict(items))
+
+
+def create_body(name: str = "anny", **kwargs) -> ParametricBody:
+    """The body model registered as ``name``, built with ``kwargs`` (once per process and arguments).
+
+    ``anny`` takes ``device``; ``smplx`` takes ``model_path`` (the SMPL-X model file or its folder),
+    ``gender`` and ``device``.
+    """
     if name not in BODY_MODELS:
         raise ConfigError(f"body model {name!r} unknown; allowed: {sorted(BODY_MODELS)}")
-    return BODY_MODELS[name](**kwargs)
+    return _create(name, tuple(sorted(kwargs.items())))

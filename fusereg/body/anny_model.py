@@ -28,11 +28,13 @@ import functools
 import logging
 import time
 from collections.abc import Mapping
+from typing import ClassVar
 
 import numpy as np
 
+from fusereg.body.model import ParametricBody
 from fusereg.errors import ConfigError
-from fusereg.landmarks import HUMAN_LANDMARKS, Landmarks
+from fusereg.landmarks import HUMAN_LANDMARKS
 from fusereg.shapes import TriangleMesh
 
 __all__ = ["AnnyBody", "random_body", "PHENOTYPE_RANGES"]
@@ -56,6 +58,12 @@ _HAND_BONES = ("wrist", "finger", "metacarpal")
 _FOOT_BONES = ("foot", "toe")
 _FORWARD = np.array([0.0, -1.0, 0.0])  # Anny bodies face -y
 _SIDE = {"L": np.array([1.0, 0.0, 0.0]), "R": np.array([-1.0, 0.0, 0.0])}  # outwards, per side
+
+# The joints a body fit poses: spine, neck, head and limbs down to wrists and feet. Fingers, toes,
+# eyes and twist bones are left in the rest pose: a scan rarely shows them well enough.
+_FIT_JOINTS = ("spine05", "spine04", "spine03", "spine02", "spine01", "neck01", "neck02", "head") + tuple(
+    f"{bone}.{s}" for s in ("L", "R") for bone in ("clavicle", "shoulder01", "upperarm01", "lowerarm01", "wrist", "upperleg01", "lowerleg01", "foot")
+)
 
 
 def _anny_cache_exists() -> bool:
@@ -91,8 +99,13 @@ def _largest_component(faces: np.ndarray, n: int) -> np.ndarray:
     return np.flatnonzero(label == np.bincount(label).argmax())
 
 
-class AnnyBody:
+class AnnyBody(ParametricBody):
     """Anny bodies of any phenotype and pose as :class:`TriangleMesh`, one shared topology.
+
+    A :class:`~fusereg.body.model.ParametricBody`: the shape vector is the phenotype (values in
+    [0, 1], in ``phenotype_labels`` order) and the pose one axis-angle per bone (``bone_labels``
+    order, the convention of the module doc). The rest pose is Anny's: arms about 48 degrees
+    below horizontal.
 
     Args:
         device: torch device of the model ("cpu" or "cuda").
@@ -110,11 +123,21 @@ class AnnyBody:
             (``upperarm01.*``) or thigh (``upperleg01.*``) sideways, away from the body.
     """
 
+    name = "anny"
+    up = np.array([0.0, 0.0, 1.0])
+    left = np.array([1.0, 0.0, 0.0])
+    arm_joints: ClassVar[dict[str, tuple[str, str]]] = {"L": ("upperarm01.L", "lowerarm01.L"), "R": ("upperarm01.R", "lowerarm01.R")}
+    fit_joints = _FIT_JOINTS
+
     def __init__(self, device: str = "cpu"):
         self.device = device
         self._model = _anny_model(device)
         self.bone_labels: tuple[str, ...] = tuple(self._model.bone_labels)
         self.phenotype_labels: tuple[str, ...] = tuple(self._model.phenotype_labels)
+        self.joint_names = self.bone_labels
+        self.shape_labels = self.phenotype_labels
+        self.shape_default = np.full(len(self.shape_labels), 0.5)
+        self.shape_bounds = (np.zeros(len(self.shape_labels)), np.ones(len(self.shape_labels)))
         faces = self._model.faces.detach().cpu().numpy().astype(np.int64)
         n_template = int(self._model.template_vertices.shape[0])
         self.vertex_ids = _largest_component(faces, n_template)
@@ -122,13 +145,29 @@ class AnnyBody:
         remap[self.vertex_ids] = np.arange(len(self.vertex_ids))
         keep = (remap[faces] >= 0).all(axis=1)
         self.faces = remap[faces[keep]]
+        self.weights = self._model.dense_vertex_bone_weights.detach().cpu().numpy().astype(np.float64)[self.vertex_ids]
         neutral, heads = self._forward({}, {})
         self._choose_landmarks(neutral, heads)
         self._choose_axes(heads)
 
-    @property
-    def n_vertices(self) -> int:
-        return len(self.vertex_ids)
+    def _forward_model(self, shape, pose):
+        import roma
+        import torch
+
+        model = self._model
+        deltas = torch.zeros(1, len(self.bone_labels), 4, 4, dtype=model.dtype, device=model.device)
+        deltas[0, :, :3, :3] = roma.rotvec_to_rotmat(pose.to(model.dtype))
+        deltas[0, :, 3, 3] = 1.0
+        out = model(pose_parameters=deltas, phenotype_kwargs=shape.to(model.dtype)[None])
+        posed, rest_poses = out["bone_poses"][0], out["rest_bone_poses"][0]
+        # Skinning transform of bone j: its rest pose undone, then its posed pose (rigid inverse).
+        r_inv = rest_poses[:, :3, :3].transpose(1, 2)
+        inv = torch.zeros_like(rest_poses)
+        inv[:, :3, :3] = r_inv
+        inv[:, :3, 3] = -(r_inv @ rest_poses[:, :3, 3:]).squeeze(-1)
+        inv[:, 3, 3] = 1.0
+        ids = torch.as_tensor(self.vertex_ids, device=model.device)
+        return out["rest_vertices"][0][ids], posed @ inv, posed[:, :3, 3]
 
     # -- forward --------------------------------------------------------------------------------
 
@@ -226,18 +265,6 @@ class AnnyBody:
             part = self._part(_FOOT_BONES, side)
             picks[f"{word}_foot"] = int(part[np.argmax(neutral[part] @ axis)])
         self.landmark_indices: dict[str, int] = {name: picks[name] for name in HUMAN_LANDMARKS}
-
-    def landmarks(self, mesh: TriangleMesh | None = None) -> Landmarks:
-        """:data:`HUMAN_LANDMARKS` of a body from :meth:`generate` (the same vertices on all).
-
-        Raises ValueError when ``mesh`` does not have this model's N vertices.
-        """
-        if mesh is not None and len(mesh.points) != self.n_vertices:
-            raise ValueError(
-                f"{getattr(mesh, 'name', 'mesh')}: has {len(mesh.points)} vertices, an Anny body from "
-                f"AnnyBody.generate has {self.n_vertices}"
-            )
-        return Landmarks(HUMAN_LANDMARKS, np.array([self.landmark_indices[n] for n in HUMAN_LANDMARKS]))
 
     # -- joint axes -----------------------------------------------------------------------------
 
