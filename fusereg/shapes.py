@@ -172,16 +172,23 @@ def load_shape(path: str | Path, kind: str = "auto") -> TriangleMesh | PointClou
     FileNotFoundError or ShapeError with the file name and the problem.
     """
     path = Path(path)
+    try:
+        return _read_shape(path, kind)
+    except ShapeError as exc:
+        # Checks inside the shape classes know only the shape's name; say which file it was.
+        if str(path) in str(exc):
+            raise
+        raise ShapeError(f"{path}: {exc}") from None
+
+
+def _read_shape(path: Path, kind: str) -> TriangleMesh | PointCloud:
     if kind not in ("auto", "mesh", "cloud"):
         raise ValueError(f"kind must be 'auto', 'mesh' or 'cloud', got {kind!r}")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES + CLOUD_SUFFIXES:
-        raise ShapeError(
-            f"{path}: unsupported format {suffix!r}; meshes: {', '.join(MESH_SUFFIXES)}; "
-            f"point clouds: {', '.join(CLOUD_SUFFIXES)}"
-        )
+        raise ShapeError(f"{path}: unsupported format {suffix!r}; meshes: {', '.join(MESH_SUFFIXES)}; point clouds: {', '.join(CLOUD_SUFFIXES)}")
     if path.stat().st_size == 0:
         raise ShapeError(f"{path}: file is empty")
     name = path.stem
