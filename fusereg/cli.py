@@ -1,11 +1,11 @@
 """The ``fusereg`` command line: parse, validate, call the library.
 
-    fusereg match SOURCE TARGET [--landmarks F] [--target-landmarks F] --out DIR
-    fusereg bench match --dataset DIR --out results.json [--pairs N]
-    fusereg demo [--out DIR]
-    fusereg run PIPELINE [--config F] [--set K=V] [--input NAME=PATH ...] --out DIR
-    fusereg batch PIPELINE --inputs GLOB [--vary NAME] [--input NAME=PATH ...] --out DIR
-    fusereg stages | fusereg graph PIPELINE
+fusereg match SOURCE TARGET [--landmarks F] [--target-landmarks F] --out DIR
+fusereg bench match --dataset DIR --out results.json [--pairs N]
+fusereg demo [--out DIR]
+fusereg run PIPELINE [--config F] [--set K=V] [--input NAME=PATH ...] --out DIR
+fusereg batch PIPELINE --inputs GLOB [--vary NAME] [--input NAME=PATH ...] --out DIR
+fusereg stages | fusereg graph PIPELINE
 """
 
 from __future__ import annotations
@@ -89,6 +89,17 @@ def cmd_bench_scans(args) -> int:
     return _emit(result, format_scan_table(result), args.out)
 
 
+def cmd_bench_body(args) -> int:
+    from fusereg.bench.body import BodyBenchOptions, format_body_table, run_body_benchmark
+
+    profiles = tuple(p.strip() for p in args.profiles.split(",") if p.strip())
+    opts = BodyBenchOptions(anny_bodies=args.anny, profiles=profiles, max_faust=args.shapes, seed=args.seed)
+    t0 = time.perf_counter()
+    result = run_body_benchmark(args.dataset, opts, args.work, tuple(args.set or ()))
+    result["wall_s"] = time.perf_counter() - t0
+    return _emit(result, format_body_table(result), args.out)
+
+
 def cmd_landmarks_pick(args) -> int:
     from fusereg.landmark_picking import pick_landmarks
 
@@ -131,11 +142,45 @@ def _print_summary(summary: dict, out: Path) -> None:
 
 
 def cmd_demo(args) -> int:
+    if not args.match:
+        from fusereg.scan_demo import run_scan_demo
+
+        summary = run_scan_demo(Path(args.out), seed=args.seed, pose=args.pose, config=args.config, overrides=tuple(args.set or ()))
+        e = summary["truth_errors"]
+        print(
+            f"demo: fitted vs true body {e['v2v_mm']:.1f} mm; re-posed scan to the true {args.pose}-pose body: "
+            f"skinning {e['repose_lbs_mm']:.1f} mm, offsets {e['repose_offsets_mm']:.1f} mm; {summary['seconds']:.0f} s"
+        )
+        print(f"report: {Path(args.out) / 'report.md'}")
+        return 0
     from fusereg.demo import run_demo
 
     config = _fuse_config(args)
     summary = run_demo(Path(args.out), config, seed=args.seed, cache=_cache(args))
     _print_summary(summary, Path(args.out))
+    return 0
+
+
+def cmd_register(args) -> int:
+    from fusereg.registration import register_scan
+
+    reg = register_scan(
+        args.scan,
+        Path(args.out),
+        body=args.body,
+        model_path=args.model_path,
+        gender=args.gender,
+        pose=args.pose,
+        landmarks=args.landmarks,
+        config=args.config,
+        overrides=tuple(args.set or ()),
+        threads=args.threads,
+    )
+    s = reg.summary["scan_to_surface_mm"]
+    print(
+        f"register: {reg.summary['model']} fitted in {reg.summary['fit_seconds']:.1f} s; scan to fitted surface {s['mean']:.1f} mm mean, {s['median']:.1f} median"
+    )
+    print(f"results: {reg.out_dir}   report: {reg.out_dir / 'report.md'}")
     return 0
 
 
@@ -266,11 +311,27 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_match)
 
-    p = sub.add_parser("demo", help="FUSE match between two generated Anny bodies, with a picture")
+    p = sub.add_parser("demo", help="the main job on a known body: Anny body -> virtual scan -> fitted body and re-posed scan")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pose", default="T", help="target pose of the re-posed scan: T, A, rest (default T)")
+    p.add_argument("--match", action="store_true", help="instead: FUSE between two generated Anny bodies (the correspondence demo)")
     _add_common(p)
     p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("register", help="fit a body model to a scan and re-pose the scan (the scan_to_body pipeline)")
+    p.add_argument("scan", help="the raw scan: point cloud (PLY, PCD, XYZ, NPY) or mesh")
+    p.add_argument("--out", required=True, help="output folder (results under readable names, run/ keeps the pipeline's nodes)")
+    p.add_argument("--body", default="anny", choices=("anny", "smplx"), help="body model (default anny: needs nothing)")
+    p.add_argument("--model-path", help="SMPL-X model folder or SMPLX_*.npz file (for --body smplx)")
+    p.add_argument("--gender", default="neutral", choices=("neutral", "male", "female"), help="SMPL-X model gender")
+    p.add_argument("--pose", default="T", help="target pose: T, A, rest, or a pose JSON file (default T)")
+    p.add_argument("--landmarks", help="the scan's landmarks JSON instead of detecting them")
+    p.add_argument("--config", help="settings file for the graph's nodes (as for fusereg run)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="NODE.PARAM=VALUE or PARAM=VALUE (repeatable), e.g. fit.refine_rounds=2")
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_register)
 
     p = sub.add_parser("run", help="run a pipeline graph (cached, resumable)")
     _add_graph_args(p)
@@ -325,6 +386,18 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_bench_scans)
+
+    p = bench.add_parser("body", help="fusereg register on virtual scans of known bodies (Anny, FAUST): fit and re-posing errors")
+    p.add_argument("--dataset", help="folder of FAUST-like meshes to scan too (body-scanner profile)")
+    p.add_argument("--anny", type=int, default=5, help="number of seeded Anny bodies (default 5)")
+    p.add_argument("--profiles", default="body_scanner,depth_camera", help="profiles of the Anny scans")
+    p.add_argument("--shapes", type=int, default=0, help="use the first N dataset shapes (default all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--work", help="keep every case's registration here (default: a temporary folder)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="graph settings, as for fusereg register (repeatable)")
+    p.add_argument("--out", help="results JSON")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_bench_body)
 
     lm = sub.add_parser("landmarks", help="landmark tools").add_subparsers(dest="landmarks", required=True)
     p = lm.add_parser("pick", help="pick a scan's landmarks by clicking (needs a screen)")

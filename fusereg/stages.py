@@ -18,6 +18,7 @@ from fusereg.cleanup import CleanupConfig
 from fusereg.correspondence import MATCHERS, Correspondence, Embedded
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
 from fusereg.errors import ConfigError, FuseregError
+from fusereg.fitting import BodyFit, FitConfig
 from fusereg.flow.config import ArchConfig, ODEConfig, TrainConfig
 from fusereg.flow.shape_flow import ShapeFlow
 from fusereg.landmark_detection import DetectorConfig
@@ -357,6 +358,135 @@ def summarize_template_correspondence(correspondence: TemplateCorrespondence, te
     }
 
 
+# -- body models ----------------------------------------------------------------------------------
+
+BodyName = Literal["anny", "smplx"]
+Gender = Literal["neutral", "male", "female"]
+
+
+def _body(body: str, model_file: Path | None, gender: str):
+    """The body model (built once per process); SMPL-X needs the user's model file."""
+    from fusereg.body import create_body
+
+    if body == "smplx":
+        if model_file is None:
+            raise ConfigError(
+                "the smplx body needs its model file: pass --input body_model=DIR/SMPLX_NEUTRAL.npz (SMPL-X npz "
+                "files come from https://smpl-x.is.tue.mpg.de after registration); body=anny needs nothing"
+            )
+        return create_body("smplx", model_path=str(model_file), gender=gender)
+    return create_body(body)
+
+
+def body_template(model_file: Path | None = None, *, body: BodyName = "anny", gender: Gender = "neutral") -> tuple[TriangleMesh, Landmarks]:
+    """The body model's template (its mean body in the rest pose) and the template's landmarks."""
+    model = _body(body, model_file, gender)
+    template = model.template()
+    return template, model.landmarks(template)
+
+
+def fit_body(
+    scan: Shape,
+    correspondence: TemplateCorrespondence,
+    model_file: Path | None = None,
+    *,
+    body: BodyName = "anny",
+    gender: Gender = "neutral",
+    fit: FitConfig = FitConfig(),
+) -> BodyFit:
+    """Fit the body model to the scan by MSE on its template correspondences (see fusereg.fitting)."""
+    from fusereg.fitting import fit_body as fit_to_scan
+
+    model = _body(body, model_file, gender)
+    c = correspondence
+    return fit_to_scan(model, scan.points, c.triangle, c.barycentric, c.confidence, fit)
+
+
+def repose_scan(
+    scan: Shape,
+    correspondence: TemplateCorrespondence,
+    fit: BodyFit,
+    model_file: Path | None = None,
+    pose_file: Path | None = None,
+    *,
+    body: BodyName = "anny",
+    gender: Gender = "neutral",
+    pose: Literal["rest", "T", "A"] = "T",  # fusereg.body.NAMED_POSES
+    method: Literal["lbs", "offsets"] = "lbs",
+    attach: Literal["fitted_surface", "correspondence"] = "fitted_surface",
+) -> ColoredShape:
+    """The scan moved into a target pose (``pose_file`` wins over the named ``pose``); see fusereg.reposing.
+
+    ``attach``: each scan point follows the body at its nearest point on the fitted surface
+    (default: within millimetres of the scan, so it picks the right body part far more often than
+    the dense map, whose points can be centimetres off) or at its template correspondence.
+    Coloured by the body point each scan point follows.
+    """
+    from fusereg.fitting import closest_surface
+    from fusereg.reposing import repose_scan as repose
+    from fusereg.viz import correspondence_colors
+
+    model = _body(body, model_file, gender)
+    target = model.load_pose(pose_file) if pose_file is not None else model.named_pose(pose)
+    if attach == "fitted_surface":
+        tri, bary, _ = closest_surface(fit.vertices, fit.faces, scan.points)
+    else:
+        tri, bary = correspondence.triangle, correspondence.barycentric
+    moved = repose(model, fit.params, scan.points, tri, bary, target, method)
+    colors = correspondence_colors(np.vstack([moved.body.vertices, moved.points]))[len(moved.body.vertices) :]
+    return ColoredShape(PointCloud(moved.points, name=f"{scan.name}_{method}"), colors)
+
+
+def render_body_fit(scan: Shape, fit: BodyFit, scan_landmarks: Landmarks | None = None) -> Picture:
+    """Picture: the fitted body (grey) with the scan points over it, front and back."""
+    from fusereg import viz
+
+    up, front = viz.body_view(scan.points, scan_landmarks) if scan_landmarks is not None else (None, None)
+    title = f"{fit.params.model} fit: mean scan-to-surface {1000 * fit.surface_distance.mean():.1f} mm"
+    return viz.picture_of(viz.render_overlay, fit.vertices, fit.faces, scan.points, title=title, up=up, front=front)
+
+
+def render_fit_residuals(scan: Shape, fit: BodyFit, scan_landmarks: Landmarks | None = None) -> Picture:
+    """Heat map on the scan: each point's distance to the fitted surface, in mm."""
+    from fusereg import viz
+
+    up, front = viz.body_view(scan.points, scan_landmarks) if scan_landmarks is not None else (None, None)
+    values = 1000 * fit.surface_distance
+    return viz.picture_of(viz.render_error, scan.points, None, values, title=f"scan to fitted surface (mm): {scan.name}", label="mm", up=up, front=front)
+
+
+def render_reposed(reposed: ColoredShape, template: TriangleMesh, template_landmarks: Landmarks | None = None) -> Picture:
+    """Picture of a re-posed scan (in template colours), viewed like the template body."""
+    from fusereg import viz
+
+    up, front = viz.body_view(template.vertices, template_landmarks) if template_landmarks is not None else (None, None)
+    return viz.picture_of(
+        viz.render_overlay, None, None, reposed.shape.points, colors=reposed.colors, title=f"re-posed scan: {reposed.shape.name}", up=up, front=front
+    )
+
+
+def summarize_body_fit(
+    fit: BodyFit, correspondence: TemplateCorrespondence, model_file: Path | None = None, *, body: BodyName = "anny", gender: Gender = "neutral"
+) -> dict:
+    """Figures of a fit without ground truth (mm): residuals, scan-to-surface distances, time, parameters."""
+    model = _body(body, model_file, gender)
+    mm = lambda a: round(float(1000 * a), 3)
+    return {
+        "model": fit.params.model,
+        "points": len(fit.residual),
+        "correspondence_residual_mm": {"mean": mm(fit.residual.mean()), "median": mm(np.median(fit.residual))},
+        "scan_to_surface_mm": {
+            "mean": mm(fit.surface_distance.mean()),
+            "median": mm(np.median(fit.surface_distance)),
+            "p95": mm(np.percentile(fit.surface_distance, 95)),
+        },
+        "share_downweighted": float(np.mean(fit.weight < 0.5 * correspondence.confidence)),
+        "fit_seconds": round(fit.seconds, 2),
+        "losses": fit.losses,
+        "params": fit.params.to_dict(model),
+    }
+
+
 #: name -> (function, output names, version). Bump a version when a stage's results change meaning.
 STAGES = {
     "load_shape": (load_shape, ("shape",), 1),
@@ -374,4 +504,11 @@ STAGES = {
     "color_by_template": (color_by_template, ("colored",), 1),
     "render_template_correspondence": (render_template_correspondence, ("picture",), 1),
     "summarize_template_correspondence": (summarize_template_correspondence, ("summary",), 1),
+    "body_template": (body_template, ("template", "landmarks"), 1),
+    "fit_body": (fit_body, ("fit",), 1),
+    "repose_scan": (repose_scan, ("reposed",), 1),
+    "render_body_fit": (render_body_fit, ("picture",), 1),
+    "render_fit_residuals": (render_fit_residuals, ("picture",), 1),
+    "render_reposed": (render_reposed, ("picture",), 1),
+    "summarize_body_fit": (summarize_body_fit, ("summary",), 1),
 }

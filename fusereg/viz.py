@@ -52,6 +52,8 @@ def picture_of(render, *args, **kwargs) -> Picture:
     with tempfile.TemporaryDirectory(prefix="fusereg-render-") as tmp:
         path = render(*args, path=Path(tmp) / "picture.png", **kwargs)
         return Picture(Path(path).read_bytes())
+
+
 _BACKGROUND = "white"
 
 
@@ -279,6 +281,51 @@ def render_error(
             show_scalar_bar=col == 1,
             scalar_bar_args={"title": label, "color": "black", "vertical": True, "fmt": "%.3f"},
         )
+        plotter.add_text("front" if col == 0 else "back", position="lower_edge", font_size=10, color="black")
+        if title and col == 0:
+            plotter.add_text(title, position="upper_left", font_size=12, color="black")
+        plotter.view_vector(-look, viewup=up)
+        plotter.reset_camera()
+    return _screenshot(plotter, path)
+
+
+def render_overlay(
+    mesh_points: np.ndarray | None,
+    mesh_faces: np.ndarray | None,
+    points: np.ndarray,
+    path: str | Path,
+    title: str | None = None,
+    colors: np.ndarray | None = None,
+    *,
+    up=None,
+    front=None,
+) -> Path:
+    """PNG of points over a grey mesh (e.g. a scan over its fitted body), front and back.
+
+    Args:
+        mesh_points, mesh_faces: the mesh (None: points only).
+        points: (N, 3) the points, drawn small; ``colors`` (N, 3) in [0, 1] (default: blue).
+        path: the PNG to write; title: text at the top.
+        up, front: optional (3,) view directions, as in :func:`render_correspondence`.
+    """
+    import pyvista as pv
+
+    pts = np.asarray(points, dtype=np.float64)
+    both = pts if mesh_points is None else np.vstack([pts, mesh_points])
+    centre = 0.5 * (both.min(axis=0) + both.max(axis=0))
+    up, front = _frame(both - centre, up, front)
+    plotter = pv.Plotter(off_screen=True, window_size=_WINDOW, shape=(1, 2), border=False)
+    plotter.set_background(_BACKGROUND)
+    for col, look in enumerate((-front, front)):
+        plotter.subplot(0, col)
+        if mesh_points is not None:
+            plotter.add_mesh(_polydata(np.asarray(mesh_points) - centre, mesh_faces), color="lightgrey", smooth_shading=True)
+        cloud = _polydata(pts - centre, None)
+        if colors is not None:
+            cloud.point_data["rgb"] = (np.clip(colors, 0, 1) * 255).astype(np.uint8)
+            plotter.add_mesh(cloud, scalars="rgb", rgb=True, render_points_as_spheres=True, point_size=3)
+        else:
+            plotter.add_mesh(cloud, color="royalblue", render_points_as_spheres=True, point_size=3)
         plotter.add_text("front" if col == 0 else "back", position="lower_edge", font_size=10, color="black")
         if title and col == 0:
             plotter.add_text(title, position="upper_left", font_size=12, color="black")

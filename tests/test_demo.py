@@ -12,7 +12,7 @@ TINY = ["--set", "train.steps=50", "--set", "train.pool_size=20000"]
 
 def test_demo_writes_its_report(anny_body, tmp_path, capsys):
     out = tmp_path / "demo"
-    code = main(["demo", "--out", str(out), "--seed", "1", "--cache", str(tmp_path / "cache"), "-q", *TINY])
+    code = main(["demo", "--match", "--out", str(out), "--seed", "1", "--cache", str(tmp_path / "cache"), "-q", *TINY])
     assert code == 0
     names = {p.name for p in out.iterdir()}
     bodies = {"source.ply", "target.ply", "landmarks.json"}

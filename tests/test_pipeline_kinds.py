@@ -10,10 +10,12 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from fusereg.body.model import BodyParams
 from fusereg.correspondence import Correspondence
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
 from fusereg.engine import train_shape_flow
 from fusereg.errors import FuseregError
+from fusereg.fitting import BodyFit
 from fusereg.flow.shape_flow import ShapeFlow
 from fusereg.landmarks import Landmarks
 from fusereg.pipeline.kinds import KINDS, file_hash, kind_of, port_types
@@ -37,6 +39,14 @@ def _template_map(rng, template: TriangleMesh, n: int = 300) -> TemplateCorrespo
     vertex = corners[np.arange(n), np.argmax(bary, axis=1)] if n else np.zeros(0, dtype=np.int64)
     distance = rng.random(n)
     return TemplateCorrespondence(triangle, bary, points, vertex, distance, np.exp(-distance), "fuse", 0.1 + 0.2)
+
+
+def _body_fit(rng, n: int = 50) -> BodyFit:
+    """A BodyFit of consistent shapes (values random; the kind stores, it does not check fits)."""
+    params = BodyParams("anny", rng.random(6), rng.normal(size=(104, 3)), rng.normal(size=3), rng.normal(size=3), 1.0 + 1e-12)
+    return BodyFit(
+        params, rng.normal(size=(30, 3)), rng.integers(0, 30, (40, 3)), rng.random(n), rng.random(n), rng.random(n), {"global": 0.1 + 0.2, "pose": 1e-300}, 7.25
+    )
 
 
 @pytest.fixture(scope="module")
@@ -70,6 +80,7 @@ def values(capsule, capsule_landmarks, gfe, flow) -> dict:
         "flow": [("tiny", flow)],
         "correspondence": [("map", Correspondence(rng.integers(0, 578, 578), rng.random(578), "knn", 0.123456789012345))],
         "template_map": [("fuse", _template_map(rng, capsule)), ("empty", _template_map(rng, capsule, n=0))],
+        "body_fit": [("fit", _body_fit(rng))],
         "colored": [
             ("mesh", ColoredShape(capsule, rng.random((len(pts), 3)))),
             ("cloud", ColoredShape(PointCloud(pts[:100], name="cloud"), rng.random((100, 3)))),
@@ -123,6 +134,10 @@ def _same(kind: str, a, b) -> None:
         for field in ("triangle", "barycentric", "points", "vertex", "distance", "confidence"):
             arrays(getattr(a, field), getattr(b, field))
         assert a.method == b.method and a.seconds == b.seconds
+    elif kind == "body_fit":
+        for field in ("vertices", "faces", "residual", "surface_distance", "weight"):
+            arrays(getattr(a, field), getattr(b, field))
+        assert a.params.to_dict() == b.params.to_dict() and a.losses == b.losses and a.seconds == b.seconds
     elif kind == "colored":
         assert type(a.shape) is type(b.shape)
         # Coordinates are stored as float32 and come back as those values exactly.
@@ -159,7 +174,7 @@ def test_round_trip_is_exact(kind, values, tmp_path):
         _same(kind, value, k.load(path))
 
 
-@pytest.mark.parametrize("kind", ["shape", "gfe", "correspondence", "template_map", "colored", "array", "flow", "landmarks", "metrics", "picture"])
+@pytest.mark.parametrize("kind", ["shape", "gfe", "correspondence", "template_map", "body_fit", "colored", "array", "flow", "landmarks", "metrics", "picture"])
 def test_equal_values_give_byte_identical_files(kind, values, tmp_path):
     # The pipeline's cache compares outputs by hash: saving a value twice, or saving what was loaded
     # back, must give the same bytes.
@@ -227,6 +242,7 @@ def test_suffixes():
         "flow": ".safetensors",
         "correspondence": ".npz",
         "template_map": ".npz",
+        "body_fit": ".npz",
         "colored": ".ply",
         "metrics": ".json",
         "picture": ".png",

@@ -12,6 +12,7 @@ fresh run would) and read back only when a consumer has to run.
     flow            ShapeFlow                            .safetensors (see fusereg.flow)
     correspondence  Correspondence                       .npz  (target_index, distance, method, seconds)
     template_map    TemplateCorrespondence               .npz  (triangle, barycentric, points, vertex, ...)
+    body_fit        BodyFit                              .npz  (parameters as JSON, fitted vertices, residuals, ...)
     colored         ColoredShape                         .ply  (points or mesh with per-point colours; for viewing)
     metrics         dict (JSON data)                     .json
     picture         Picture                              .png
@@ -30,9 +31,11 @@ from pathlib import Path
 
 import numpy as np
 
+from fusereg.body.model import BodyParams
 from fusereg.correspondence import Correspondence
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding
 from fusereg.errors import FuseregError
+from fusereg.fitting import BodyFit
 from fusereg.flow.shape_flow import ShapeFlow
 from fusereg.io import atomic_path, read_json, write_json, write_npz
 from fusereg.landmarks import Landmarks, parse_landmarks
@@ -121,6 +124,21 @@ def _load_template_map(path: Path) -> TemplateCorrespondence:
     return TemplateCorrespondence(*(d[k] for k in _TEMPLATE_ARRAYS), str(d["method"]), float(d["seconds"]))
 
 
+_FIT_ARRAYS = ("vertices", "faces", "residual", "surface_distance", "weight")
+
+
+def _save_body_fit(f: BodyFit, path: Path) -> None:
+    meta = {"params": f.params.to_dict(), "losses": f.losses, "seconds": f.seconds}
+    write_npz(path, **{k: getattr(f, k) for k in _FIT_ARRAYS}, meta=np.array(json.dumps(meta, sort_keys=True)))
+
+
+def _load_body_fit(path: Path) -> BodyFit:
+    d = _npz(path)
+    meta = json.loads(str(d["meta"]))
+    arrays = {k: d[k] for k in _FIT_ARRAYS}
+    return BodyFit(BodyParams.from_dict(meta["params"], what=str(path)), losses=meta["losses"], seconds=meta["seconds"], **arrays)
+
+
 def _save_colored(c: ColoredShape, path: Path) -> None:
     from fusereg.shapes import save_shape
 
@@ -133,9 +151,9 @@ def _load_colored(path: Path) -> ColoredShape:
     raw = trimesh.load(path, process=False)
     faces = getattr(raw, "faces", None)
     if faces is not None and len(faces):
-        shape, colors = TriangleMesh(raw.vertices, faces, name=path.stem), raw.visual.vertex_colors
+        shape, colors = TriangleMesh(raw.vertices, faces, name=Path(path).stem), raw.visual.vertex_colors
     else:
-        shape, colors = PointCloud(raw.vertices, name=path.stem), raw.colors
+        shape, colors = PointCloud(raw.vertices, name=Path(path).stem), raw.colors
     return ColoredShape(shape, np.asarray(colors, dtype=np.float64)[:, :3] / 255.0)
 
 
@@ -159,6 +177,7 @@ KINDS: dict[str, Kind] = {
         Kind("flow", (ShapeFlow,), ".safetensors", lambda v, p: v.save(p), ShapeFlow.load),
         Kind("correspondence", (Correspondence,), ".npz", _save_corr, _load_corr),
         Kind("template_map", (TemplateCorrespondence,), ".npz", _save_template_map, _load_template_map),
+        Kind("body_fit", (BodyFit,), ".npz", _save_body_fit, _load_body_fit),
         Kind("colored", (ColoredShape,), ".ply", _save_colored, _load_colored),
         Kind("metrics", (dict,), ".json", lambda v, p: write_json(p, v), read_json),
         Kind("picture", (Picture,), ".png", lambda v, p: v.save(p), lambda p: Picture(Path(p).read_bytes())),

@@ -1,0 +1,137 @@
+"""``fusereg demo``: the main job end to end on a body whose truth is known.
+
+An Anny body of seeded random phenotype and pose is scanned by the virtual body scanner (depth
+noise, 2 % outliers, a floor), and the scan goes through ``fusereg register`` (the scan_to_body
+graph: cleanup, automatic landmarks, FUSE onto Anny's template, MSE fit, re-posing to a T-pose).
+Since the body is known, the report scores every step against it:
+
+- fitted vs true body: mean vertex distance (same topology) and mean surface distance;
+- the re-posed scan (both variants) against the true body in the T-pose;
+- the detected landmarks against the true ones.
+
+Writes ``OUT/truth/`` (the true body, its parameters, the raw scan and its truth) beside the
+files of :mod:`fusereg.registration`, and a ``report.md`` with both.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from pathlib import Path
+
+import numpy as np
+
+__all__ = ["run_scan_demo", "truth_errors"]
+
+log = logging.getLogger(__name__)
+
+
+def truth_errors(body, true_params, fit_vertices: np.ndarray, reposed: dict[str, np.ndarray], target_pose: np.ndarray) -> dict:
+    """Errors against a known body, in mm: fitted vertices, and re-posed points vs the true body in ``target_pose``."""
+    from fusereg.fitting import closest_surface
+    from fusereg.reposing import target_params
+
+    truth = body.forward(true_params)
+    out = {"v2v_mm": float(1000 * np.linalg.norm(fit_vertices - truth.vertices, axis=1).mean())}
+    out["fit_to_true_surface_mm"] = float(1000 * closest_surface(truth.vertices, body.faces, fit_vertices)[2].mean())
+    posed = body.forward(target_params(true_params, target_pose))
+    for method, points in reposed.items():
+        out[f"repose_{method}_mm"] = float(1000 * closest_surface(posed.vertices, body.faces, points)[2].mean())
+    return out
+
+
+def run_scan_demo(
+    out_dir: str | Path,
+    seed: int = 0,
+    pose: str = "T",
+    threads: int | None = None,
+    config: str | Path | dict | None = None,
+    overrides: tuple[str, ...] = (),
+) -> dict:
+    """Generate, scan, register and score one Anny body (module doc); returns the summary.
+
+    ``config`` and ``overrides`` set the scan_to_body graph's parameters, as for ``fusereg run``.
+    """
+    from fusereg.body import create_body, random_body
+    from fusereg.io import read_json, write_json
+    from fusereg.pipeline.kinds import KINDS
+    from fusereg.registration import _write_report, register_scan
+    from fusereg.scanner import PROFILES, save_scan, scan_mesh
+    from fusereg.shapes import save_shape
+
+    out_dir = Path(out_dir)
+    t0 = time.perf_counter()
+    if not _anny_ready():
+        log.warning("building the Anny body model once (a few minutes; cached in ~/.cache/anny or $ANNY_CACHE_DIR)")
+    body = create_body("anny")
+    phenotype, pose_dict = random_body(seed, body)
+    true_pose = np.zeros((body.n_joints, 3))
+    true_pose[body.joint_index(list(pose_dict))] = np.array(list(pose_dict.values()))
+    true_params = body.params(shape=[phenotype[k] for k in body.shape_labels], pose=true_pose)
+    truth_mesh = body.forward(true_params).mesh(f"anny_{seed}")
+    # 3.2 m instead of the profile's 2.5: tall Anny bodies with arms forward leave a 2.5 m frame.
+    profile = dataclasses.replace(PROFILES["body_scanner"], distance=3.2)
+    scan = scan_mesh(truth_mesh, profile, seed=seed, floor=True, outliers=0.02)
+    truth_dir = out_dir / "truth"
+    save_shape(truth_mesh, truth_dir / "true_body.ply")
+    write_json(truth_dir / "true_params.json", true_params.to_dict(body))
+    scan_path = save_scan(scan, truth_dir / "scan.ply")
+    log.info("demo: Anny body %d scanned: %d points (floor and outliers included)", seed, len(scan.points))
+
+    reg = register_scan(scan_path, out_dir, pose=pose, threads=threads, config=config, overrides=tuple(overrides))
+    run = reg.run
+    fit = KINDS["body_fit"].load(run.output("body_fit"))
+    reposed = {m: KINDS["colored"].load(run.output(f"reposed_{m}")).shape.points for m in ("lbs", "offsets")}
+    errors = truth_errors(body, true_params, fit.vertices, reposed, body.pose(pose))
+    cleaned = KINDS["shape"].load(run.output("cleaned", "scan"))
+    found = KINDS["landmarks"].load(run.output("scan_landmarks", "landmarks"))
+    true_lm = truth_mesh.vertices[body.landmarks().indices]
+    lm_err = np.linalg.norm(cleaned.points[found.reorder(body.landmarks().names).indices] - true_lm, axis=1)
+    errors["landmark_error_mm"] = {n: round(float(1000 * e), 1) for n, e in zip(body.landmarks().names, lm_err)}
+    seconds = time.perf_counter() - t0
+    summary = {
+        "truth_errors": errors,
+        "fit": read_json(run.output("summary")),
+        "true_phenotype": phenotype,
+        "seed": seed,
+        "pose": pose,
+        "scan_points": len(scan.points),
+        "seconds": round(seconds, 1),
+    }
+    write_json(out_dir / "demo_summary.json", summary)
+    _write_report(out_dir / "report.md", reg.summary, run, extra=_truth_section(errors, phenotype, fit.params, body, seconds))
+    return summary
+
+
+def _truth_section(errors: dict, phenotype: dict, fitted, body, seconds: float) -> str:
+    rows = "\n".join(f"| {k} | {phenotype[k]:.2f} | {v:.2f} |" for k, v in zip(body.shape_labels, fitted.shape))
+    lm = ", ".join(f"{k} {v:.0f}" for k, v in errors["landmark_error_mm"].items())
+    return f"""A seeded Anny body, scanned by the virtual body scanner (noise, outliers, floor), registered
+by `fusereg register` and scored against the known body. Whole demo: {seconds:.0f} s.
+
+## Against the truth
+
+| figure | mm |
+|---|---|
+| fitted vs true body, mean vertex distance | {errors["v2v_mm"]:.1f} |
+| fitted body to the true surface, mean | {errors["fit_to_true_surface_mm"]:.1f} |
+| re-posed scan (skinning) to the true body in the target pose, mean | {errors["repose_lbs_mm"]:.1f} |
+| re-posed scan (offsets) to the true body in the target pose, mean | {errors["repose_offsets_mm"]:.1f} |
+
+Detected landmarks vs true (mm): {lm}.
+
+| phenotype | true | fitted |
+|---|---|---|
+{rows}
+
+"""
+
+
+def _anny_ready() -> bool:
+    from fusereg.body.anny_model import _anny_cache_exists
+
+    try:
+        return _anny_cache_exists()
+    except Exception:
+        return False

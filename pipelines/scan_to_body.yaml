@@ -1,0 +1,75 @@
+# A raw scan -> a fitted parametric body, and the scan itself re-posed (T-pose by default).
+#
+#   fusereg run scan_to_body --input scan=scan.ply --out out/body
+#   fusereg run scan_to_body --input scan=scan.ply --input body_model=models/SMPLX_NEUTRAL.npz \
+#       --set body=smplx --out out/body
+#
+# (``fusereg register SCAN --out DIR`` runs this graph and gathers its results under readable
+# names.) The scan is cleaned, its landmarks detected (or read from scan_landmarks), FUSE maps it
+# onto the body model's template (its mean body at rest), the model is fitted to those
+# correspondences by MSE, and the scan is re-posed both ways: inverse-then-forward skinning
+# (reposed_lbs) and the paper's offsets (reposed_offsets). ``--set pose=A`` or the pose_file
+# input picks another target pose.
+name: scan_to_body
+description: Raw scan to a fitted body model and the re-posed scan (cleanup, landmarks, FUSE onto the template, MSE fit, re-posing).
+inputs:
+  scan: {description: "the raw scan: point cloud (PLY, PCD, XYZ, NPY) or mesh (its vertices are used)"}
+  scan_landmarks: {description: "optional: the scan's landmarks JSON (indices or positions) instead of detecting them", optional: true}
+  body_model: {description: "the SMPL-X model file (SMPLX_NEUTRAL.npz) when body=smplx; Anny needs none", optional: true}
+  pose_file: {description: "optional: target pose JSON (see fusereg.body.model) instead of the named pose", optional: true}
+nodes:
+  raw_scan:
+    stage: load_scan
+    inputs: {path: inputs.scan}
+  cleaned:
+    stage: clean_scan
+    inputs: {scan: raw_scan}
+  template:
+    stage: body_template
+    inputs: {model_file: inputs.body_model}
+  scan_landmarks:
+    stage: detect_landmarks
+    inputs: {scan: cleaned.scan, template: template.template, template_landmarks: template.landmarks, landmarks_file: inputs.scan_landmarks}
+  scan_gfe:
+    stage: geodesic_embedding
+    inputs: {shape: cleaned.scan, landmarks: scan_landmarks.scan_embedding}
+  template_gfe:
+    stage: geodesic_embedding
+    inputs: {shape: template.template, landmarks: scan_landmarks.template_embedding}
+  template_flow:
+    stage: train_flow
+    inputs: {shape: template.template, gfe: template_gfe}
+  scan_flow:
+    # Fine-tunes the template's flow (see scan_to_template.yaml).
+    stage: train_flow
+    inputs: {shape: cleaned.scan, gfe: scan_gfe, init: template_flow}
+    params: {train: {steps: 500, lr: 1.0e-3}}
+  correspondence:
+    stage: template_correspondence
+    inputs: {scan_gfe: scan_gfe, template_gfe: template_gfe, template: template.template, scan_flow: scan_flow, template_flow: template_flow}
+  body_fit:
+    stage: fit_body
+    inputs: {scan: cleaned.scan, correspondence: correspondence, model_file: inputs.body_model}
+  reposed_lbs:
+    stage: repose_scan
+    inputs: {scan: cleaned.scan, correspondence: correspondence, fit: body_fit, model_file: inputs.body_model, pose_file: inputs.pose_file}
+    params: {method: lbs}
+  reposed_offsets:
+    stage: repose_scan
+    inputs: {scan: cleaned.scan, correspondence: correspondence, fit: body_fit, model_file: inputs.body_model, pose_file: inputs.pose_file}
+    params: {method: offsets}
+  correspondence_picture:
+    stage: render_template_correspondence
+    inputs: {scan: cleaned.scan, template: template.template, correspondence: correspondence, scan_landmarks: scan_landmarks.landmarks, template_landmarks: template.landmarks}
+  fit_picture:
+    stage: render_body_fit
+    inputs: {scan: cleaned.scan, fit: body_fit, scan_landmarks: scan_landmarks.landmarks}
+  residual_picture:
+    stage: render_fit_residuals
+    inputs: {scan: cleaned.scan, fit: body_fit, scan_landmarks: scan_landmarks.landmarks}
+  reposed_picture:
+    stage: render_reposed
+    inputs: {reposed: reposed_lbs, template: template.template, template_landmarks: template.landmarks}
+  summary:
+    stage: summarize_body_fit
+    inputs: {fit: body_fit, correspondence: correspondence, model_file: inputs.body_model}

@@ -1,0 +1,197 @@
+"""fusereg.registration (``fusereg register``): a saved virtual scan of a known Anny body -> the files
+the module doc promises, a body near the truth, a cached rerun, and clear refusals.
+
+One end-to-end run (about 25 s on one CPU thread), shared by the module: flows of 300 steps, a
+low-resolution scanner (about 18k raw points with floor and outliers) cleaned down to about 3000,
+one nearest-surface round in the fit.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+import trimesh
+from PIL import Image
+
+from fusereg.body import BodyParams, random_body
+from fusereg.cli import main
+from fusereg.errors import ConfigError, FuseregError
+from fusereg.fitting import closest_surface
+from fusereg.pipeline.kinds import KINDS
+from fusereg.registration import register_scan
+from fusereg.reposing import target_params
+from fusereg.scanner import PROFILES, save_scan, scan_mesh
+from fusereg.shapes import load_shape
+
+FAST = ("train.steps=300", "cleaned.cleanup.target_points=3000", "fit.refine_rounds=1")
+SCANNER = dataclasses.replace(PROFILES["body_scanner"], name="small_body_scanner", width=64, height=96, distance=3.2)
+
+# Every file of the fusereg.registration module doc.
+FILES = (
+    "params.json",
+    "params.npz",
+    "fitted_body.ply",
+    "scan_cleaned.ply",
+    "reposed_lbs.ply",
+    "reposed_offsets.ply",
+    "correspondence.npz",
+    "residuals.npy",
+    "correspondence.png",
+    "fit.png",
+    "residuals.png",
+    "reposed.png",
+    "summary.json",
+    "report.md",
+)
+
+
+@pytest.fixture(scope="module")
+def truth(anny_body, tmp_path_factory):
+    """A seeded Anny body and its saved virtual scan (floor and 2 % outliers, as a real booth gives)."""
+    phenotype, pose_dict = random_body(1, anny_body)
+    pose = np.zeros((anny_body.n_joints, 3))
+    pose[anny_body.joint_index(list(pose_dict))] = np.array(list(pose_dict.values()))
+    params = anny_body.params(shape=[phenotype[k] for k in anny_body.shape_labels], pose=pose)
+    mesh = anny_body.forward(params).mesh("anny_1")
+    scan = scan_mesh(mesh, SCANNER, seed=1, floor=True, outliers=0.02)
+    path = save_scan(scan, tmp_path_factory.mktemp("scan") / "anny_1_scan.ply")
+    return {"params": params, "vertices": mesh.vertices, "scan": path}
+
+
+@pytest.fixture(scope="module")
+def registered(truth, tmp_path_factory):
+    out = tmp_path_factory.mktemp("registered")
+    return register_scan(truth["scan"], out, overrides=FAST)
+
+
+def test_register_writes_every_documented_file(anny_body, registered):
+    out = registered.out_dir
+    assert sorted(registered.files) == sorted(FILES)
+    for name in FILES:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+        assert registered.files[name] == out / name
+
+    fit = KINDS["body_fit"].load(registered.run.output("body_fit"))
+    params = BodyParams.from_dict(json.loads((out / "params.json").read_text()), what="params.json")
+    anny_body.check_params(params)
+    for field in ("shape", "pose", "rotation", "translation"):
+        np.testing.assert_array_equal(getattr(params, field), getattr(fit.params, field), err_msg=field)
+    with np.load(out / "params.npz") as npz:
+        np.testing.assert_array_equal(npz["shape"], params.shape)
+        np.testing.assert_array_equal(npz["pose"], params.pose)
+        assert str(npz["model"]) == "anny" and float(npz["scale"]) == params.scale
+
+    body = load_shape(out / "fitted_body.ply", kind="mesh")
+    assert body.vertices.shape == (anny_body.n_vertices, 3)
+    np.testing.assert_array_equal(body.faces, anny_body.faces)
+    np.testing.assert_allclose(body.vertices, anny_body.forward(params).vertices, atol=1e-5)
+
+    cleaned = KINDS["shape"].load(registered.run.output("cleaned", "scan"))
+    n = len(cleaned.points)
+    assert 1000 < n < 5000
+    for name in ("scan_cleaned.ply", "reposed_lbs.ply", "reposed_offsets.ply"):
+        assert len(trimesh.load(out / name, process=False).vertices) == n, name
+    with np.load(out / "correspondence.npz") as npz:
+        assert len(npz["triangle"]) == len(npz["barycentric"]) == len(npz["confidence"]) == n
+    residuals = np.load(out / "residuals.npy")
+    np.testing.assert_array_equal(residuals, fit.surface_distance)
+    assert residuals.shape == (n,)
+
+    for name in ("correspondence.png", "fit.png", "residuals.png", "reposed.png"):
+        with Image.open(out / name) as image:
+            assert image.format == "PNG" and min(image.size) > 50, name
+
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary == registered.summary and summary["points"] == n and summary["model"] == "anny"
+    report = (out / "report.md").read_text()
+    s = summary["scan_to_surface_mm"]
+    assert f"{s['mean']:.1f} / {s['median']:.1f} / {s['p95']:.1f}" in report
+    assert f"| scan points | {n} |" in report
+    for picture in ("fit.png", "residuals.png", "correspondence.png", "reposed.png"):
+        assert f"({picture})" in report
+
+
+def test_registered_body_is_near_the_truth(anny_body, truth, registered):
+    fit = KINDS["body_fit"].load(registered.run.output("body_fit"))
+    v2v = 1000 * np.linalg.norm(fit.vertices - truth["vertices"], axis=1).mean()
+    to_true_surface = 1000 * closest_surface(truth["vertices"], anny_body.faces, fit.vertices)[2].mean()
+    # Measured with these settings on seeds 0, 1, 2, 5: 38-44 mm mean vertex error, 7.7-8.3 mm to the true surface.
+    assert v2v < 60.0
+    assert to_true_surface < 15.0
+    assert registered.summary["scan_to_surface_mm"]["mean"] < 15.0  # measured 7.8
+    # The re-posed scan lies on the true body in the T-pose (measured 9 mm skinning, 10 mm offsets).
+    t_body = anny_body.forward(target_params(truth["params"], anny_body.named_pose("T")))
+    for method in ("lbs", "offsets"):
+        points = KINDS["colored"].load(registered.run.output(f"reposed_{method}")).shape.points
+        assert 1000 * closest_surface(t_body.vertices, anny_body.faces, points)[2].mean() < 20.0, method
+
+
+def test_rerun_reuses_every_node(truth, registered):
+    before = (registered.out_dir / "params.json").read_bytes()
+    again = register_scan(truth["scan"], registered.out_dir, overrides=FAST)
+    assert again.run.executed == []
+    assert {r.status for r in again.run.nodes.values()} == {"cached"}
+    assert (registered.out_dir / "params.json").read_bytes() == before
+    assert again.summary == registered.summary
+
+
+def test_another_target_pose_reruns_only_the_reposing(truth, registered, tmp_path):
+    out = tmp_path / "copy"
+    shutil.copytree(registered.out_dir, out)
+    again = register_scan(truth["scan"], out, pose="A", overrides=FAST)
+    assert sorted(again.run.executed) == ["reposed_lbs", "reposed_offsets", "reposed_picture"]
+    first = trimesh.load(registered.out_dir / "reposed_lbs.ply", process=False).vertices
+    assert np.abs(trimesh.load(out / "reposed_lbs.ply", process=False).vertices - first).max() > 0.05
+
+
+@pytest.mark.parametrize(
+    "name, content",
+    [
+        ("scan_with_nan.xyz", "0 0 0\n1 0 0\nnan 1 0\n0 0 1\n"),
+        ("empty_scan.ply", ""),
+    ],
+)
+def test_a_broken_scan_file_is_refused_naming_it(tmp_path, name, content):
+    path = tmp_path / name
+    path.write_text(content)
+    out = tmp_path / "out"
+    with pytest.raises(FuseregError) as info:
+        register_scan(path, out, overrides=FAST)
+    assert not (out / "params.json").exists()
+    assert name in str(info.value)
+
+
+def test_a_scan_with_nan_is_refused_before_any_result(tmp_path):
+    path = tmp_path / "scan.xyz"
+    path.write_text("0 0 0\n1 0 0\nnan 1 0\n0 0 1\n")
+    with pytest.raises(FuseregError, match="NaN or Inf"):
+        register_scan(path, tmp_path / "out", overrides=FAST)
+    assert not list((tmp_path / "out").glob("*.json")) and not list((tmp_path / "out").glob("*.ply"))
+
+
+def test_bad_settings_are_refused(truth, tmp_path):
+    with pytest.raises(ConfigError, match="'nonexistent': neither a named pose"):
+        register_scan(truth["scan"], tmp_path / "a", pose="nonexistent")
+    with pytest.raises(ConfigError, match="model-path is for --body smplx"):
+        register_scan(truth["scan"], tmp_path / "b", body="anny", model_path="x")
+    with pytest.raises(ConfigError, match=r"smpl-x\.is\.tue\.mpg\.de"):
+        register_scan(truth["scan"], tmp_path / "c", body="smplx")
+    for d in "abc":
+        assert not (tmp_path / d / "params.json").exists()
+
+
+def test_cli_register(tmp_path, capsys):
+    with pytest.raises(SystemExit) as info:
+        main(["register", "--help"])
+    assert info.value.code == 0
+    help_text = capsys.readouterr().out
+    for option in ("--out", "--body", "--model-path", "--pose", "--set"):
+        assert option in help_text
+    assert main(["register", str(tmp_path / "missing.ply"), "--out", str(tmp_path / "D")]) == 2
+    captured = capsys.readouterr()
+    assert "missing.ply" in captured.err and "error" in captured.err
+    assert not (tmp_path / "D" / "params.json").exists()
