@@ -16,12 +16,16 @@ Stages, each started where the previous one stopped (L-BFGS by default):
 
 1. closed form: the similarity (rigid, or with scale) from template points to scan points
    (:func:`fusereg.alignment.umeyama`), weighted by confidence;
-2. ``global``: rotation and translation (and scale) refined;
-3. ``pose``: the model's ``fit_joints`` added;
+2. ``global``: rotation and translation (and scale) refined, with a wide sigma (``sigma_start``);
+3. ``pose``: the model's ``fit_joints`` added, sigma shrinking from ``sigma_start`` to ``sigma``
+   (graduated non-convexity: with a 5 cm kernel from the start, raised arms 60 cm from the
+   template's lowered ones would not pull at all; FAUST tr_reg_003 went from 35 to 8 mm);
 4. ``shape``: the shape vector added;
 5. ``refine`` (optional): rounds that replace each scan point's correspondence by its nearest point
-   on the current fitted surface (Open3D), with a tighter sigma, to fit detail the template map
-   blurs.
+   on the current fitted surface (Open3D), with a tighter sigma, plus each model vertex's nearest
+   scan point. The dense map is centimetres off along the surface; each round slides the body a
+   little towards the scan, so many short rounds beat few long ones (on two Anny scans: 4 x 40
+   iterations 38 mm vertex error, 20 x 20 30 mm).
 """
 
 from __future__ import annotations
@@ -57,6 +61,8 @@ class FitConfig:
         lbfgs_iter: L-BFGS iterations per restart (the shape bounds are enforced between restarts).
         lr: Adam's learning rate (radians, metres and shape units alike).
         sigma: Geman-McClure scale of the correspondence stages.
+        sigma_start: the scale the ``global`` stage uses and the ``pose`` stage starts from,
+            shrinking geometrically to ``sigma`` over its L-BFGS restarts (or Adam steps).
         refine_sigma: the same for the nearest-surface rounds.
         pose_prior, shape_prior: weights of the priors (module doc).
         model_to_scan: weight, in the refine rounds, of each model vertex's distance to its
@@ -68,14 +74,15 @@ class FitConfig:
     """
 
     global_steps: int = 20
-    pose_steps: int = 60
+    pose_steps: int = 100
     shape_steps: int = 100
-    refine_rounds: int = 4
-    refine_steps: int = 40
+    refine_rounds: int = 20
+    refine_steps: int = 20
     optimizer: Literal["lbfgs", "adam"] = "lbfgs"
     lbfgs_iter: int = 20
     lr: float = 0.02
     sigma: float = 0.05
+    sigma_start: float = 0.5
     refine_sigma: float = 0.02
     pose_prior: float = 0.01
     shape_prior: float = 0.01
@@ -88,7 +95,7 @@ class FitConfig:
         for name in ("global_steps", "pose_steps", "shape_steps", "refine_rounds", "refine_steps"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"fit.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("lr", "sigma", "refine_sigma"):
+        for name in ("lr", "sigma", "sigma_start", "refine_sigma"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"fit.{name} must be > 0, got {getattr(self, name)}")
         for name in ("pose_prior", "shape_prior"):
@@ -129,6 +136,11 @@ class BodyFit:
 
     def mesh(self, name: str = "fitted_body") -> TriangleMesh:
         return TriangleMesh(self.vertices, self.faces, name=name)
+
+
+def _anneal(start: float, end: float, k: int, n: int) -> float:
+    """Step k of n on a geometric schedule from ``start`` to ``end`` (``start`` when n is 1)."""
+    return start if n <= 1 else start * (end / start) ** (k / (n - 1))
 
 
 def surface_points(vertices: np.ndarray, faces: np.ndarray, triangle: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
@@ -268,8 +280,13 @@ def fit_body(
             if config.optimizer == "lbfgs":
 
                 # Restarts of at most lbfgs_iter iterations; the shape is clamped between them.
-                for start in range(0, steps, config.lbfgs_iter):
+                starts = list(range(0, steps, config.lbfgs_iter))
+                for r, start in enumerate(starts):
                     n = min(config.lbfgs_iter, steps - start)
+                    if name in ("global", "pose"):
+                        # Graduated non-convexity: a wide kernel first, so that limbs far from
+                        # their scan points (arms raised, the template's down) still pull.
+                        sigma = _anneal(config.sigma_start, config.sigma, r, len(starts) if name == "pose" else 1)
                     opt = torch.optim.LBFGS(variables, lr=1.0, max_iter=n, history_size=20, line_search_fn="strong_wolfe")
 
                     def closure(opt=opt, tri_t=tri_t, bary_t=bary_t, sigma=sigma, nearest_scan=nearest_scan):
@@ -284,7 +301,9 @@ def fit_body(
                     pbar.update(n)
             else:
                 opt = torch.optim.Adam(variables, lr=config.lr)
-                for _ in range(steps):
+                for k in range(steps):
+                    if name in ("global", "pose"):
+                        sigma = _anneal(config.sigma_start, config.sigma, k, steps if name == "pose" else 1)
                     opt.zero_grad()
                     loss = loss_of(posed(), tri_t, bary_t, sigma, nearest_scan)
                     loss.backward()

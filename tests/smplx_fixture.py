@@ -6,6 +6,12 @@ each running from its joint to its main child (or to a tip), metres, y up, facin
 body's left, about 1.74 m tall and in SMPL-X's T-pose. Each joint's regressor row averages the
 first ring of its own box, so joints regress exactly to where they were placed; skinning weights
 stay mostly (0.8 or more) on the box's joint.
+
+:func:`write_smplx_fixture_from_anny` writes the same format around a CONNECTED humanoid (the
+scan pipeline needs one: geodesics refuse a mesh in 55 pieces): Anny's neutral rest body turned
+into SMPL-X's frame, its 55 joints placed at the matching Anny bone heads, its skinning weights
+Anny's, summed onto those joints. Its rest pose is Anny's A-pose (arms about 48 degrees below
+horizontal, elbows a little bent, hands a little forward), not SMPL-X's T-pose.
 """
 
 from __future__ import annotations
@@ -14,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["JOINTS", "SMPLX_PARENTS", "write_smplx_fixture"]
+__all__ = ["ANNY_BONES", "JOINTS", "JOINT_NAMES", "SMPLX_PARENTS", "write_smplx_fixture", "write_smplx_fixture_from_anny"]
 
 #: SMPL-X's kinematic tree: parent of each of the 55 joints (root: -1).
 SMPLX_PARENTS = np.array(
@@ -128,27 +134,16 @@ def _smooth(v: np.ndarray, rng) -> np.ndarray:
     return 0.003 * np.sin(v @ k + phase)
 
 
-def write_smplx_fixture(path, gender: str = "neutral", n_shape: int = 20, omit=(), pickled=(), seed: int = 0) -> Path:
-    """Write an SMPL-X-format .npz; returns its path.
-
-    Args:
-        path: a folder (the file is ``SMPLX_<GENDER>.npz`` in it) or a file path.
-        gender: names the file in a folder.
-        n_shape: shape components stored (SMPL-X v1.0: 20 = 10 betas + 10 expressions).
-        omit: keys to leave out.
-        pickled: keys stored as object arrays (readable only by unpickling).
-        seed: for the shape and pose-corrective directions.
-    """
+def _folder_or_file(path, gender: str) -> Path:
     path = Path(path)
     if path.suffix != ".npz":
         path.mkdir(parents=True, exist_ok=True)
         path = path / f"SMPLX_{gender.upper()}.npz"
-    rng = np.random.default_rng(seed)
-    v, f, regressor, weights = _mesh()
-    n = len(v)
-    shapedirs = np.stack([_smooth(v, rng) for _ in range(n_shape)], axis=-1)
-    shapedirs[:, 1, 0] = 0.04 * v[:, 1]  # beta0: height
-    shapedirs[:, :, 1] = 0.02 * v * [1.0, 0.0, 1.0]  # beta1: girth
+    return path
+
+
+def _save(path: Path, v, f, shapedirs, posedirs, regressor, weights, omit=(), pickled=(), compressed=False) -> Path:
+    """Write the SMPL-X .npz keys around a mesh, its directions, regressor and weights."""
     kintree = np.stack([SMPLX_PARENTS, np.arange(55)]).astype(np.int64)
     kintree[0, 0] = 2**32 - 1  # as in the real files
     lmk_faces = np.arange(5) * 7
@@ -156,7 +151,7 @@ def write_smplx_fixture(path, gender: str = "neutral", n_shape: int = 20, omit=(
         "v_template": v,
         "f": f.astype(np.uint32),
         "shapedirs": shapedirs,
-        "posedirs": (rng.normal(size=(n, 3, 486)) * 2e-4).astype(np.float32),
+        "posedirs": posedirs,
         "J_regressor": regressor,
         "kintree_table": kintree,
         "weights": weights,
@@ -174,5 +169,175 @@ def write_smplx_fixture(path, gender: str = "neutral", n_shape: int = 20, omit=(
     }
     for key in pickled:
         data[key] = np.array({"array": data[key]}, dtype=object)
-    np.savez(path, **{k: a for k, a in data.items() if k not in omit})
+    (np.savez_compressed if compressed else np.savez)(path, **{k: a for k, a in data.items() if k not in omit})
     return path
+
+
+def write_smplx_fixture(path, gender: str = "neutral", n_shape: int = 20, omit=(), pickled=(), seed: int = 0) -> Path:
+    """Write an SMPL-X-format .npz of boxes; returns its path.
+
+    Args:
+        path: a folder (the file is ``SMPLX_<GENDER>.npz`` in it) or a file path.
+        gender: names the file in a folder.
+        n_shape: shape components stored (SMPL-X v1.0: 20 = 10 betas + 10 expressions).
+        omit: keys to leave out.
+        pickled: keys stored as object arrays (readable only by unpickling).
+        seed: for the shape and pose-corrective directions.
+    """
+    path = _folder_or_file(path, gender)
+    rng = np.random.default_rng(seed)
+    v, f, regressor, weights = _mesh()
+    n = len(v)
+    shapedirs = np.stack([_smooth(v, rng) for _ in range(n_shape)], axis=-1)
+    shapedirs[:, 1, 0] = 0.04 * v[:, 1]  # beta0: height
+    shapedirs[:, :, 1] = 0.02 * v * [1.0, 0.0, 1.0]  # beta1: girth
+    posedirs = (rng.normal(size=(n, 3, 486)) * 2e-4).astype(np.float32)
+    return _save(path, v, f, shapedirs, posedirs, regressor, weights, omit, pickled)
+
+
+# --- a connected humanoid from Anny --------------------------------------------------------------
+
+#: SMPL-X's 55 joint names (``smplx.joint_names.JOINT_NAMES[:55]``).
+_BODY_JOINTS = ("pelvis", "left_hip", "right_hip", "spine1", "left_knee", "right_knee", "spine2", "left_ankle", "right_ankle", "spine3")
+_BODY_JOINTS += ("left_foot", "right_foot", "neck", "left_collar", "right_collar", "head", "left_shoulder", "right_shoulder")
+_BODY_JOINTS += ("left_elbow", "right_elbow", "left_wrist", "right_wrist", "jaw", "left_eye_smplhf", "right_eye_smplhf")
+JOINT_NAMES = _BODY_JOINTS + tuple(
+    f"{side}_{finger}{i}" for side in ("left", "right") for finger in ("index", "middle", "pinky", "ring", "thumb") for i in (1, 2, 3)
+)
+
+_ANNY_FINGER = {"thumb": 1, "index": 2, "middle": 3, "ring": 4, "pinky": 5}  # Anny's finger1..5
+_FINGER_OF = {k: name for name, k in _ANNY_FINGER.items()}
+
+
+def _anny_bones() -> dict[str, tuple[str, ...]]:
+    """SMPL-X joint -> the Anny bone(s) whose head (or mean head) is the joint's position."""
+    m = {"pelvis": ("root",), "spine1": ("spine03",), "spine2": ("spine02",), "spine3": ("spine01",)}
+    m.update({"neck": ("neck01",), "head": ("head",), "jaw": ("head",), "left_eye_smplhf": ("eye.L",), "right_eye_smplhf": ("eye.R",)})
+    for side, s in (("left", "L"), ("right", "R")):
+        m[f"{side}_hip"] = (f"upperleg01.{s}",)
+        m[f"{side}_knee"] = (f"lowerleg01.{s}",)
+        m[f"{side}_ankle"] = (f"foot.{s}",)
+        m[f"{side}_foot"] = tuple(f"toe{t}-1.{s}" for t in range(1, 6))  # the toe base
+        m[f"{side}_collar"] = (f"clavicle.{s}",)
+        m[f"{side}_shoulder"] = (f"upperarm01.{s}",)
+        m[f"{side}_elbow"] = (f"lowerarm01.{s}",)
+        m[f"{side}_wrist"] = (f"wrist.{s}",)
+        for finger, k in _ANNY_FINGER.items():
+            for i in (1, 2, 3):
+                m[f"{side}_{finger}{i}"] = (f"finger{k}-{i}.{s}",)
+    return {name: m[name] for name in JOINT_NAMES}
+
+
+#: SMPL-X joint -> the Anny bone(s) placing it (spine1..3 at spine03..01: at about the heights of
+#: SMPL-X's, and spine01 is the parent of Anny's clavicles and neck as spine3 is in SMPL-X).
+ANNY_BONES = _anny_bones()
+
+
+def _skinning_joint(bone: str) -> str:
+    """The SMPL-X joint an Anny bone's skinning weight goes to (by the bone's name)."""
+    if bone in ("root", "spine05", "spine04") or bone.startswith("pelvis."):
+        return "pelvis"
+    if bone.startswith("neck"):
+        return "neck"
+    if bone in ("head", "eye.L", "eye.R"):
+        return {"head": "head", "eye.L": "left_eye_smplhf", "eye.R": "right_eye_smplhf"}[bone]
+    if bone.startswith("spine"):
+        return {"spine03": "spine1", "spine02": "spine2", "spine01": "spine3"}[bone]
+    stem, s = bone.split(".")
+    side = {"L": "left", "R": "right"}[s]
+    if stem.startswith("finger"):
+        k, i = stem[len("finger") :].split("-")
+        return f"{side}_{_FINGER_OF[int(k)]}{i}"
+    for prefix, joint in (
+        ("clavicle", "collar"),
+        ("shoulder", "collar"),
+        ("upperarm", "shoulder"),
+        ("lowerarm", "elbow"),
+        ("wrist", "wrist"),
+        ("metacarpal", "wrist"),
+        ("upperleg", "hip"),
+        ("lowerleg", "knee"),
+        ("foot", "ankle"),
+        ("toe", "foot"),
+    ):
+        if stem.startswith(prefix):
+            return f"{side}_{joint}"
+    raise KeyError(f"no SMPL-X joint for Anny bone {bone!r}")
+
+
+def _anny_to_smplx(x: np.ndarray) -> np.ndarray:
+    """Anny's frame (z up, facing -y) -> SMPL-X's (y up, facing +z); x (the body's left) kept."""
+    x = np.asarray(x, dtype=np.float64)
+    return np.stack([x[..., 0], x[..., 2], -x[..., 1]], axis=-1)
+
+
+def _regressor_row(v: np.ndarray, target: np.ndarray, ks=(16, 32, 64, 128, 256, 512), tol: float = 0.002) -> np.ndarray:
+    """(N,) nonnegative weights summing to 1 over vertices near ``target`` whose mean (the
+    weighted one) lands on it: a non-negative least-squares fit over the k nearest vertices (k
+    grown until within ``tol`` metres), slightly regularised towards spreading the weight."""
+    from scipy.optimize import nnls
+
+    d = np.linalg.norm(v - target, axis=1)
+    order = np.argsort(d)
+    best = None
+    for k in ks:
+        idx = order[:k]
+        ridge = 0.05 * d[idx] / max(d[idx].mean(), 1e-6)  # near vertices cost less
+        a = np.vstack([v[idx].T, 10.0 * np.ones(k), np.diag(ridge) * 0.01])
+        b = np.concatenate([target, [10.0], np.zeros(k)])
+        w, _ = nnls(a, b, maxiter=50 * k)
+        w /= w.sum()
+        err = np.linalg.norm(w @ v[idx] - target)
+        if best is None or err < best[0]:
+            best = (err, idx, w)
+        if err < tol:
+            break
+    row = np.zeros(len(v))
+    row[best[1]] = best[2]
+    return row
+
+
+def write_smplx_fixture_from_anny(path, anny_body, gender: str = "neutral", n_shape: int = 20, seed: int = 0) -> Path:
+    """Write an SMPL-X-format .npz around Anny's neutral rest body (module doc); returns its path.
+
+    Mesh: Anny's neutral rest body (``anny_body.template()``, the largest connected piece: one
+    piece), in SMPL-X's frame ((x, y, z)_smplx = (x, z, -y)_anny), moved so the pelvis joint is at
+    the origin. Joints: at the Anny bone heads of :data:`ANNY_BONES`; each ``J_regressor`` row is
+    a nonnegative weighting (summing to 1) of nearby vertices that reproduces its joint within a
+    few millimetres. Skinning weights: each Anny bone's weight summed onto one SMPL-X joint (its
+    own, or the joint of the part it moves: twist bones to their limb, toes to the foot,
+    metacarpals to the wrist; rows sum to 1). Shape: beta0 scales the height about the pelvis
+    (4 % a unit), beta1 the width and depth (2 %), the rest are small smooth fields; no pose
+    correctives (posedirs are zero); hand components the identity. The rest pose is Anny's
+    A-pose, not SMPL-X's T-pose.
+
+    Args:
+        path: a folder (the file is ``SMPLX_<GENDER>.npz`` in it) or a file path.
+        anny_body: a :class:`fusereg.body.AnnyBody`.
+        gender: names the file in a folder.
+        n_shape: shape components stored.
+        seed: for the small shape directions.
+    """
+    path = _folder_or_file(path, gender)
+    template = anny_body.template()
+    _, heads = anny_body._forward({}, {})
+    bone = {label: j for j, label in enumerate(anny_body.bone_labels)}
+    joints = _anny_to_smplx(np.array([heads[[bone[b] for b in ANNY_BONES[name]]].mean(axis=0) for name in JOINT_NAMES]))
+    origin = joints[0].copy()
+    joints -= origin
+    v = _anny_to_smplx(template.vertices) - origin
+    f = np.asarray(template.faces)
+    regressor = np.stack([_regressor_row(v, p) for p in joints])
+    index = {name: j for j, name in enumerate(JOINT_NAMES)}
+    to_joint = np.zeros((len(anny_body.bone_labels), 55))
+    for b, label in enumerate(anny_body.bone_labels):
+        to_joint[b, index[_skinning_joint(label)]] = 1.0
+    weights = np.asarray(anny_body.weights, dtype=np.float64) @ to_joint
+    weights /= weights.sum(axis=1, keepdims=True)
+    rng = np.random.default_rng(seed)
+    shapedirs = np.stack([_smooth(v, rng) for _ in range(n_shape)], axis=-1)
+    shapedirs[:, :, 0] = 0.0
+    shapedirs[:, 1, 0] = 0.04 * v[:, 1]  # beta0: height, about the pelvis
+    shapedirs[:, :, 1] = 0.02 * v * [1.0, 0.0, 1.0]  # beta1: width and depth
+    posedirs = np.zeros((len(v), 3, 9 * 54), dtype=np.float32)
+    return _save(path, v, f, shapedirs, posedirs, regressor, weights, compressed=True)
