@@ -109,7 +109,6 @@ def register_scan(
 
 def _export(run, out_dir: Path) -> Registration:
     """Gather the run's results under readable names (module doc)."""
-    from fusereg.body import create_body
     from fusereg.pipeline.kinds import KINDS
     from fusereg.shapes import save_shape
 
@@ -117,8 +116,8 @@ def _export(run, out_dir: Path) -> Registration:
     summary = read_json(run.output("summary"))
     files = {}
     params = fit.params
-    model = create_body("anny") if params.model == "anny" else None
-    files["params.json"] = write_json(out_dir / "params.json", params.to_dict(model))
+    # The summary's copy also names shape values and joints (the summary stage built the model).
+    files["params.json"] = write_json(out_dir / "params.json", summary["params"])
     files["params.npz"] = write_npz(
         out_dir / "params.npz",
         shape=params.shape,
