@@ -25,7 +25,11 @@ Stages, each started where the previous one stopped (L-BFGS by default):
    on the current fitted surface (Open3D), with a tighter sigma, plus each model vertex's nearest
    scan point. The dense map is centimetres off along the surface; each round slides the body a
    little towards the scan, so many short rounds beat few long ones (on two Anny scans: 4 x 40
-   iterations 38 mm vertex error, 20 x 20 30 mm).
+   iterations 38 mm vertex error, 20 x 20 30 mm). Given the scan's GFE and a way to compute the
+   fitted body's, the last rounds match in (position, GFE) space instead: once the body has the
+   scan's pose and shape, the two embeddings agree far better than the scan's and the mean
+   template's, and they tell where along the surface a point belongs (three Anny scans: 26 ->
+   17 mm vertex error).
 """
 
 from __future__ import annotations
@@ -33,6 +37,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
+from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -67,6 +72,12 @@ class FitConfig:
         pose_prior, shape_prior: weights of the priors (module doc).
         model_to_scan: weight, in the refine rounds, of each model vertex's distance to its
             nearest scan point (0: off), which the scan -> model term alone does not see.
+        feature_scale: metres per feature unit in the refine rounds' matching, when features
+            are given (0: plain nearest surface point).
+        feature_every: refine rounds between recomputations of the body's features.
+        feature_start: the refine round from which features are used (the first rounds bring
+            the body close enough for its own features to be worth comparing).
+        final_surface_rounds: the last rounds go back to the plain nearest surface point.
         fit_scale: estimate a global scale too (off: the scan is in metres, the model's shape
             carries its size).
         min_confidence: correspondences below it are left out.
@@ -76,7 +87,7 @@ class FitConfig:
     global_steps: int = 20
     pose_steps: int = 100
     shape_steps: int = 100
-    refine_rounds: int = 20
+    refine_rounds: int = 32
     refine_steps: int = 20
     optimizer: Literal["lbfgs", "adam"] = "lbfgs"
     lbfgs_iter: int = 20
@@ -87,6 +98,10 @@ class FitConfig:
     pose_prior: float = 0.01
     shape_prior: float = 0.01
     model_to_scan: float = 1.0
+    feature_scale: float = 1.0
+    feature_every: int = 5
+    feature_start: int = 20
+    final_surface_rounds: int = 2
     fit_scale: bool = False
     min_confidence: float = 0.0
     seed: int = 0
@@ -101,6 +116,8 @@ class FitConfig:
         for name in ("pose_prior", "shape_prior"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"fit.{name} must be >= 0, got {getattr(self, name)}")
+        if self.feature_scale < 0 or self.feature_every < 1 or self.feature_start < 0:
+            raise ConfigError(f"fit.feature_scale must be >= 0 and fit.feature_every >= 1, got {self.feature_scale}, {self.feature_every}")
         if self.optimizer not in ("lbfgs", "adam"):
             raise ConfigError(f"fit.optimizer must be 'lbfgs' or 'adam', got {self.optimizer!r}")
         if self.lbfgs_iter < 1:
@@ -164,6 +181,19 @@ def closest_surface(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray)
     return tri, bary, dist
 
 
+def _feature_nearest(vertices, faces, points, f_scan, f_body, scale):
+    """Each point's nearest body vertex in (position, scale x feature) space, as (triangle, one-hot barycentric)."""
+    from scipy.spatial import cKDTree
+
+    tree = cKDTree(np.hstack([vertices, scale * f_body]))
+    _, k = tree.query(np.hstack([points, scale * np.asarray(f_scan, dtype=np.float64)]))
+    order = np.argsort(faces.ravel(), kind="stable")
+    slot = order[np.searchsorted(faces.ravel()[order], k)]  # a corner of some face holding vertex k
+    bary = np.zeros((len(k), 3))
+    bary[np.arange(len(k)), slot % 3] = 1.0
+    return slot // 3, bary
+
+
 def _check_inputs(points, triangle, barycentric, confidence, body: ParametricBody):
     x = np.asarray(points, dtype=np.float64)
     tri = np.asarray(triangle, dtype=np.int64).ravel()
@@ -190,6 +220,8 @@ def fit_body(
     confidence: np.ndarray | None = None,
     config: FitConfig = FitConfig(),
     progress: bool = True,
+    scan_features: np.ndarray | None = None,
+    body_features: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> BodyFit:
     """Fit ``body`` to scan ``points`` given their template surface points (module doc).
 
@@ -200,6 +232,12 @@ def fit_body(
         confidence: (P,) in [0, 1] (default 1): weight of each correspondence.
         config: :class:`FitConfig`.
         progress: show a progress bar.
+        scan_features, body_features: optional (P, D) features of the scan points (their GFE)
+            and a function giving the same features for a body's (N, 3) vertices (the GFE of
+            the fitted body). With both, the refine rounds match each scan point to the body
+            vertex nearest in (position, ``config.feature_scale`` x feature) space from round
+            ``config.feature_start`` on, the body's features computed on the fitted body then
+            and again every ``config.feature_every`` rounds.
     """
     import torch
 
@@ -270,7 +308,19 @@ def fit_body(
             if name.startswith("refine"):
                 with torch.no_grad():
                     v = posed().numpy()
-                near_tri, near_bary, _ = closest_surface(v, body.faces, x)
+                k = int(name[len("refine") :]) - 1
+                use_features = (
+                    scan_features is not None
+                    and body_features is not None
+                    and config.feature_scale > 0
+                    and config.feature_start <= k < config.refine_rounds - config.final_surface_rounds
+                )
+                if use_features:
+                    if (k - config.feature_start) % config.feature_every == 0:
+                        f_body = np.asarray(body_features(v), dtype=np.float64)
+                    near_tri, near_bary = _feature_nearest(v, body.faces, x, scan_features, f_body, config.feature_scale)
+                else:
+                    near_tri, near_bary, _ = closest_surface(v, body.faces, x)
                 tri_t, bary_t, sigma = torch.as_tensor(near_tri), torch.as_tensor(near_bary, dtype=dt), config.refine_sigma
                 if config.model_to_scan > 0:
                     nearest_scan = torch.as_tensor(scan_tree.query(v)[1])

@@ -389,17 +389,29 @@ def fit_body(
     scan: Shape,
     correspondence: TemplateCorrespondence,
     model_file: Path | None = None,
+    scan_gfe: GeodesicEmbedding | None = None,
+    template_landmarks: Landmarks | None = None,
     *,
     body: BodyName = "anny",
     gender: Gender = "neutral",
     fit: FitConfig = FitConfig(),
 ) -> BodyFit:
-    """Fit the body model to the scan by MSE on its template correspondences (see fusereg.fitting)."""
+    """Fit the body model to the scan by MSE on its template correspondences (see fusereg.fitting).
+
+    With the scan's GFE and the template landmarks it was matched with, the last refine rounds
+    also compare the scan's GFE with the fitted body's (same landmarks, same settings).
+    """
     from fusereg.fitting import fit_body as fit_to_scan
 
     model = _body(body, model_file, gender)
     c = correspondence
-    return fit_to_scan(model, scan.points, c.triangle, c.barycentric, c.confidence, fit)
+    features = None
+    if scan_gfe is not None and template_landmarks is not None:
+
+        def features(vertices: np.ndarray) -> np.ndarray:
+            return compute_gfe(TriangleMesh(vertices, model.faces, name="fitted_body"), template_landmarks, scan_gfe.spec).values
+
+    return fit_to_scan(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, scan_features=None if scan_gfe is None else scan_gfe.values, body_features=features)
 
 
 def repose_scan(
@@ -505,7 +517,7 @@ STAGES = {
     "render_template_correspondence": (render_template_correspondence, ("picture",), 1),
     "summarize_template_correspondence": (summarize_template_correspondence, ("summary",), 1),
     "body_template": (body_template, ("template", "landmarks"), 1),
-    "fit_body": (fit_body, ("fit",), 1),
+    "fit_body": (fit_body, ("fit",), 2),  # 2: GFE-guided refine rounds
     "repose_scan": (repose_scan, ("reposed",), 1),
     "render_body_fit": (render_body_fit, ("picture",), 1),
     "render_fit_residuals": (render_fit_residuals, ("picture",), 1),

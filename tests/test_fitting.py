@@ -182,3 +182,34 @@ def test_body_fit_kind_round_trips_exactly(tmp_path, fitted):
     again = tmp_path / f"again{kind.suffix}"
     kind.save(back, again)
     assert file_hash(again) == file_hash(path)
+
+
+def test_feature_guided_rounds_undo_a_slide_along_the_surface(anny_body, known):
+    # Correspondences all slid 4 cm up the template's surface: the fit lands on the scan's surface
+    # but slid along it. Features that tell where each point belongs (here the exact template
+    # position: an ideal GFE) let the refine rounds undo the slide (measured: 18.3 -> 6.0 mm).
+    from fusereg.fitting import closest_surface
+
+    template = anny_body.template()
+    true_points = surface_points(template.vertices, anny_body.faces, known["triangle"], known["barycentric"])
+    slid_tri, slid_bary, _ = closest_surface(template.vertices, anny_body.faces, true_points + [0.0, 0.0, 0.04])
+    config = FitConfig(refine_rounds=8, feature_start=2, feature_every=2, feature_scale=1.0, final_surface_rounds=0)
+    plain = fit_body(anny_body, known["points"], slid_tri, slid_bary, config=config, progress=False)
+    guided = fit_body(
+        anny_body,
+        known["points"],
+        slid_tri,
+        slid_bary,
+        config=config,
+        progress=False,
+        scan_features=true_points,
+        body_features=lambda vertices: template.vertices,
+    )
+    plain_mm, guided_mm = _v2v_mm(plain.vertices, known["vertices"]), _v2v_mm(guided.vertices, known["vertices"])
+    assert guided_mm < 10.0 and guided_mm < 0.7 * plain_mm, (plain_mm, guided_mm)
+
+
+def test_feature_settings_are_checked():
+    for bad in ({"feature_scale": -1.0}, {"feature_every": 0}, {"feature_start": -1}):
+        with pytest.raises(ConfigError, match="feature"):
+            FitConfig(**bad)
