@@ -245,6 +245,8 @@ def fit_body(
 
     t0 = time.perf_counter()
     x, tri, bary, conf = _check_inputs(points, triangle, barycentric, confidence, body)
+    if scan_features is not None and (np.ndim(scan_features) != 2 or len(scan_features) != len(x)):
+        raise FuseregError(f"fit: {len(x)} scan points but scan_features of shape {np.shape(scan_features)}; expected ({len(x)}, D)")
     conf = np.where(conf >= config.min_confidence, conf, 0.0)
     if np.count_nonzero(conf) < 10:
         raise FuseregError(f"fit: only {np.count_nonzero(conf)} correspondences above confidence {config.min_confidence}")
