@@ -240,6 +240,8 @@ def fit_body(
             and again every ``config.feature_every`` rounds.
     """
     import torch
+    from scipy.spatial import cKDTree
+    from scipy.spatial.transform import Rotation
 
     from fusereg.progress import progress as bar
 
@@ -256,7 +258,6 @@ def fit_body(
     # 1. Closed form, from the template (the mean body at rest) to the scan.
     template = body.forward(body.params())
     init = umeyama(surface_points(template.vertices, body.faces, tri, bary), x, conf, with_scale=config.fit_scale)
-    from scipy.spatial.transform import Rotation
 
     fit_idx = torch.as_tensor(body.joint_index(body.fit_joints))
     rotation = torch.tensor(Rotation.from_matrix(init.rotation).as_rotvec(), dtype=dt, requires_grad=True)
@@ -300,8 +301,6 @@ def fit_body(
     total = sum(s[1] for s in stages)
     losses: dict[str, float] = {}
     tri_t, bary_t = torch.as_tensor(tri), torch.as_tensor(bary, dtype=dt)
-    from scipy.spatial import cKDTree
-
     scan_tree = cKDTree(x)
     with bar(total=total, desc=f"fitting {body.name}", disable=not progress) as pbar:
         nearest_scan = None

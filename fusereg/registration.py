@@ -26,7 +26,7 @@ from fusereg.body.model import NAMED_POSES
 from fusereg.errors import ConfigError
 from fusereg.io import atomic_path, read_json, write_json, write_npz
 
-__all__ = ["Registration", "register_scan", "GRAPH"]
+__all__ = ["Registration", "register_scan", "write_report", "GRAPH"]
 
 #: The graph ``register`` runs.
 GRAPH = Path(__file__).resolve().parents[1] / "pipelines" / "scan_to_body.yaml"
@@ -111,6 +111,7 @@ def _export(run, out_dir: Path) -> Registration:
     """Gather the run's results under readable names (module doc)."""
     from fusereg.pipeline.kinds import KINDS
     from fusereg.shapes import save_shape
+    from fusereg.stages import color_by_template
 
     fit = KINDS["body_fit"].load(run.output("body_fit"))
     summary = read_json(run.output("summary"))
@@ -132,11 +133,9 @@ def _export(run, out_dir: Path) -> Registration:
         files[name] = _copy(run.output(node), out_dir / name)
     cleaned = KINDS["shape"].load(run.output("cleaned", "scan"))
     corr = KINDS["template_map"].load(run.output("correspondence"))
-    from fusereg.viz import correspondence_colors
-
     template = KINDS["shape"].load(run.output("template", "template"))
-    colors = correspondence_colors(np.vstack([template.vertices, corr.points]))[len(template.vertices) :]
-    files["scan_cleaned.ply"] = save_shape(cleaned, out_dir / "scan_cleaned.ply", colors=colors)
+    colored = color_by_template(cleaned, template, corr)
+    files["scan_cleaned.ply"] = save_shape(colored.shape, out_dir / "scan_cleaned.ply", colors=colored.colors)
     files["correspondence.npz"] = _copy(run.output("correspondence"), out_dir / "correspondence.npz")
     with atomic_path(out_dir / "residuals.npy") as tmp:
         with open(tmp, "wb") as fh:
@@ -145,11 +144,11 @@ def _export(run, out_dir: Path) -> Registration:
     for node, name in _PICTURES.items():
         files[name] = _copy(run.output(node), out_dir / name)
     files["summary.json"] = write_json(out_dir / "summary.json", summary)
-    files["report.md"] = _write_report(out_dir / "report.md", summary, run)
+    files["report.md"] = write_report(out_dir / "report.md", summary, run)
     return Registration(out_dir, files, summary, run)
 
 
-def _write_report(path: Path, summary: dict, run, extra: str = "") -> Path:
+def write_report(path: Path, summary: dict, run, extra: str = "") -> Path:
     s = summary["scan_to_surface_mm"]
     r = summary["correspondence_residual_mm"]
     times = "\n".join(f"| {name} | {res.status} | {res.seconds:.2f} |" for name, res in run.nodes.items())

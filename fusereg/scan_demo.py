@@ -22,9 +22,13 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["run_scan_demo", "truth_errors"]
+__all__ = ["run_scan_demo", "truth_errors", "SCAN_DISTANCE"]
 
 log = logging.getLogger(__name__)
+
+#: Camera distance of the demo's (and ``bench body``'s) scans, metres: 3.2 instead of the
+#: body-scanner profile's 2.5, which tall Anny bodies with arms forward overflow.
+SCAN_DISTANCE = 3.2
 
 
 def truth_errors(body, true_params, fit_vertices: np.ndarray, reposed: dict[str, np.ndarray], target_pose: np.ndarray) -> dict:
@@ -56,22 +60,17 @@ def run_scan_demo(
     from fusereg.body import create_body, random_body
     from fusereg.io import read_json, write_json
     from fusereg.pipeline.kinds import KINDS
-    from fusereg.registration import _write_report, register_scan
+    from fusereg.registration import write_report, register_scan
     from fusereg.scanner import PROFILES, save_scan, scan_mesh
     from fusereg.shapes import save_shape
 
     out_dir = Path(out_dir)
     t0 = time.perf_counter()
-    if not _anny_ready():
-        log.warning("building the Anny body model once (a few minutes; cached in ~/.cache/anny or $ANNY_CACHE_DIR)")
     body = create_body("anny")
     phenotype, pose_dict = random_body(seed, body)
-    true_pose = np.zeros((body.n_joints, 3))
-    true_pose[body.joint_index(list(pose_dict))] = np.array(list(pose_dict.values()))
-    true_params = body.params(shape=[phenotype[k] for k in body.shape_labels], pose=true_pose)
+    true_params = body.params_of(phenotype, pose_dict)
     truth_mesh = body.forward(true_params).mesh(f"anny_{seed}")
-    # 3.2 m instead of the profile's 2.5: tall Anny bodies with arms forward leave a 2.5 m frame.
-    profile = dataclasses.replace(PROFILES["body_scanner"], distance=3.2)
+    profile = dataclasses.replace(PROFILES["body_scanner"], distance=SCAN_DISTANCE)
     scan = scan_mesh(truth_mesh, profile, seed=seed, floor=True, outliers=0.02)
     truth_dir = out_dir / "truth"
     save_shape(truth_mesh, truth_dir / "true_body.ply")
@@ -100,7 +99,7 @@ def run_scan_demo(
         "seconds": round(seconds, 1),
     }
     write_json(out_dir / "demo_summary.json", summary)
-    _write_report(out_dir / "report.md", reg.summary, run, extra=_truth_section(errors, phenotype, fit.params, body, seconds))
+    write_report(out_dir / "report.md", reg.summary, run, extra=_truth_section(errors, phenotype, fit.params, body, seconds))
     return summary
 
 
@@ -127,11 +126,3 @@ Detected landmarks vs true (mm): {lm}.
 
 """
 
-
-def _anny_ready() -> bool:
-    from fusereg.body.anny_model import _anny_cache_exists
-
-    try:
-        return _anny_cache_exists()
-    except Exception:
-        return False

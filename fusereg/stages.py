@@ -194,7 +194,7 @@ def render_correspondence(
     """Picture of the map: target colours pulled back to the source, landmarks as spheres."""
     from fusereg import viz
 
-    up, front = viz.body_view(target.points, target_landmarks) if target_landmarks is not None else (None, None)
+    up, front = viz.body_view(target.points, target_landmarks)
     return viz.picture_of(
         viz.render_correspondence,
         source.points,
@@ -234,7 +234,7 @@ def render_error_map(
         known = gt >= 0
         values[known] = euclidean_errors(correspondence.target_index[known], gt[known], target.points)
         label = "error / target extent"
-    up, front = viz.body_view(source.points, landmarks) if landmarks is not None else (None, None)
+    up, front = viz.body_view(source.points, landmarks)
     faces = getattr(source, "faces", None)
     return viz.picture_of(viz.render_error, source.points, faces, values, title=f"{label}: {source.name}", label=label, up=up, front=front)
 
@@ -328,7 +328,7 @@ def render_template_correspondence(
     """Picture: the template in its colours, the scan in the colours of its template points."""
     from fusereg import viz
 
-    up, front = viz.body_view(template.vertices, template_landmarks) if template_landmarks is not None else (None, None)
+    up, front = viz.body_view(template.vertices, template_landmarks)
     return viz.picture_of(
         viz.render_correspondence,
         scan.points,
@@ -453,7 +453,7 @@ def render_body_fit(scan: Shape, fit: BodyFit, scan_landmarks: Landmarks | None 
     """Picture: the fitted body (grey) with the scan points over it, front and back."""
     from fusereg import viz
 
-    up, front = viz.body_view(scan.points, scan_landmarks) if scan_landmarks is not None else (None, None)
+    up, front = viz.body_view(scan.points, scan_landmarks)
     title = f"{fit.params.model} fit: mean scan-to-surface {1000 * fit.surface_distance.mean():.1f} mm"
     return viz.picture_of(viz.render_overlay, fit.vertices, fit.faces, scan.points, title=title, up=up, front=front)
 
@@ -462,7 +462,7 @@ def render_fit_residuals(scan: Shape, fit: BodyFit, scan_landmarks: Landmarks | 
     """Heat map on the scan: each point's distance to the fitted surface, in mm."""
     from fusereg import viz
 
-    up, front = viz.body_view(scan.points, scan_landmarks) if scan_landmarks is not None else (None, None)
+    up, front = viz.body_view(scan.points, scan_landmarks)
     values = 1000 * fit.surface_distance
     return viz.picture_of(viz.render_error, scan.points, None, values, title=f"scan to fitted surface (mm): {scan.name}", label="mm", up=up, front=front)
 
@@ -471,7 +471,7 @@ def render_reposed(reposed: ColoredShape, template: TriangleMesh, template_landm
     """Picture of a re-posed scan (in template colours), viewed like the template body."""
     from fusereg import viz
 
-    up, front = viz.body_view(template.vertices, template_landmarks) if template_landmarks is not None else (None, None)
+    up, front = viz.body_view(template.vertices, template_landmarks)
     return viz.picture_of(
         viz.render_overlay, None, None, reposed.shape.points, colors=reposed.colors, title=f"re-posed scan: {reposed.shape.name}", up=up, front=front
     )

@@ -154,6 +154,15 @@ def _centered(points: np.ndarray) -> np.ndarray:
     return points - 0.5 * (points.min(axis=0) + points.max(axis=0))
 
 
+def _finish_panel(plotter, col: int, look: np.ndarray, up: np.ndarray, title: str | None) -> None:
+    """Label a front (col 0) or back panel, put the title on the first, and aim its camera."""
+    plotter.add_text("front" if col == 0 else "back", position="lower_edge", font_size=10, color="black")
+    if title and col == 0:
+        plotter.add_text(title, position="upper_left", font_size=12, color="black")
+    plotter.view_vector(-look, viewup=up)
+    plotter.reset_camera()
+
+
 def _screenshot(plotter, path: str | Path) -> Path:
     from fusereg.io import atomic_path
 
@@ -281,11 +290,7 @@ def render_error(
             show_scalar_bar=col == 1,
             scalar_bar_args={"title": label, "color": "black", "vertical": True, "fmt": "%.3f"},
         )
-        plotter.add_text("front" if col == 0 else "back", position="lower_edge", font_size=10, color="black")
-        if title and col == 0:
-            plotter.add_text(title, position="upper_left", font_size=12, color="black")
-        plotter.view_vector(-look, viewup=up)
-        plotter.reset_camera()
+        _finish_panel(plotter, col, look, up, title)
     return _screenshot(plotter, path)
 
 
@@ -326,9 +331,5 @@ def render_overlay(
             plotter.add_mesh(cloud, scalars="rgb", rgb=True, render_points_as_spheres=True, point_size=3)
         else:
             plotter.add_mesh(cloud, color="royalblue", render_points_as_spheres=True, point_size=3)
-        plotter.add_text("front" if col == 0 else "back", position="lower_edge", font_size=10, color="black")
-        if title and col == 0:
-            plotter.add_text(title, position="upper_left", font_size=12, color="black")
-        plotter.view_vector(-look, viewup=up)
-        plotter.reset_camera()
+        _finish_panel(plotter, col, look, up, title)
     return _screenshot(plotter, path)

@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 
 from fusereg.errors import ConfigError, FuseregError
+from fusereg.scan_demo import SCAN_DISTANCE
 
 __all__ = ["BodyBenchOptions", "run_body_benchmark", "format_body_table"]
 
@@ -53,7 +54,7 @@ class BodyBenchOptions:
     profiles: tuple[str, ...] = ("body_scanner", "depth_camera")
     max_faust: int = 0
     seed: int = 0
-    distance: float = 3.2
+    distance: float = SCAN_DISTANCE
     pose: str = "T"
 
     def __post_init__(self):
@@ -117,10 +118,7 @@ def run_body_benchmark(
         rec = {"kind": kind, "profile": profile}
         try:
             if kind == "anny":
-                phenotype, pose = random_body(k, body)
-                true_pose = np.zeros((body.n_joints, 3))
-                true_pose[body.joint_index(list(pose))] = np.array(list(pose.values()))
-                truth = body.params(shape=[phenotype[n] for n in body.shape_labels], pose=true_pose)
+                truth = body.params_of(*random_body(k, body))
                 scan = _scan(body.forward(truth).mesh(f"anny_{k}"), profile, k, opts.distance)
                 rec["name"] = f"anny_{k}"
                 info, (fit, reposed) = _register(scan, work, f"anny_{k}_{profile}", opts.pose, overrides)

@@ -32,7 +32,7 @@ from typing import ClassVar
 
 import numpy as np
 
-from fusereg.body.model import ParametricBody
+from fusereg.body.model import BodyParams, ParametricBody
 from fusereg.errors import ConfigError
 from fusereg.landmarks import HUMAN_LANDMARKS
 from fusereg.shapes import TriangleMesh
@@ -80,7 +80,8 @@ def _anny_model(device: str = "cpu"):
     import anny  # lazy: heavy import (torch, roma)
 
     if not _anny_cache_exists():
-        log.info("building the Anny body model once (cached afterwards); this takes a few minutes")
+        # A warning, not info: a first build takes minutes and should be said even under --quiet.
+        log.warning("building the Anny body model once (a few minutes; cached in ~/.cache/anny or $ANNY_CACHE_DIR)")
     t0 = time.perf_counter()
     # Dense linear blend skinning: plain torch, no NVIDIA Warp kernels to compile on CPU.
     model = anny.Anny(skinning_method="lbs").to(device)
@@ -234,6 +235,15 @@ class AnnyBody(ParametricBody):
             pose = drawn_pose if pose is None else pose
         verts, _ = self._forward(self._check_phenotype(phenotype), self._check_pose(pose))
         return TriangleMesh(verts, self.faces, name=name or f"anny_{seed}")
+
+    def params_of(self, phenotype: Mapping[str, float], pose: Mapping[str, np.ndarray]) -> BodyParams:
+        """The :class:`BodyParams` of a (phenotype, pose) as :meth:`generate` takes them (e.g. from
+        :func:`random_body`): phenotype keys left out are 0.5, bones left out keep the rest pose."""
+        phenotype, pose = self._check_phenotype(phenotype), self._check_pose(pose)
+        full_pose = np.zeros((self.n_joints, 3))
+        if pose:
+            full_pose[self.joint_index(list(pose))] = np.array(list(pose.values()))
+        return self.params(shape=[phenotype.get(k, 0.5) for k in self.shape_labels], pose=full_pose)
 
     # -- landmarks ------------------------------------------------------------------------------
 
