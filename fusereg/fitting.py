@@ -5,7 +5,7 @@ Each scan point x_i comes with its template surface point (triangle t_i, barycen
 template is the model's mean body in its rest pose, so the same triangle exists on every body).
 The fit minimizes
 
-    sum_i w_i rho(|x_i - m_i|^2) / sum_i w_i / sigma_ref^2  +  pose_prior |pose|^2  +  shape_prior |(shape - mean) / range|^2
+    sum_i w_i rho(|x_i - m_i|^2) / sum_i w_i / sigma_ref^2  +  pose_prior sum_j |pose_j / spread_j|^2  +  shape_prior |(shape - mean) / range|^2
 
 with w_i the correspondence confidence, rho(r2) = r2 / (1 + r2 / sigma^2) a Geman-McClure weight
 that caps a bad correspondence's pull at sigma (so a hand mapped onto the wrong side cannot drag
@@ -21,15 +21,19 @@ Stages, each started where the previous one stopped (L-BFGS by default):
    (graduated non-convexity: with a 5 cm kernel from the start, raised arms 60 cm from the
    template's lowered ones would not pull at all; FAUST tr_reg_003 went from 35 to 8 mm);
 4. ``shape``: the shape vector added;
-5. ``refine`` (optional): rounds that replace each scan point's correspondence by its nearest point
-   on the current fitted surface (Open3D), with a tighter sigma, plus each model vertex's nearest
-   scan point. The dense map is centimetres off along the surface; each round slides the body a
-   little towards the scan, so many short rounds beat few long ones (on two Anny scans: 4 x 40
-   iterations 38 mm vertex error, 20 x 20 30 mm). Given the scan's GFE and a way to compute the
-   fitted body's, the last rounds match in (position, GFE) space instead: once the body has the
-   scan's pose and shape, the two embeddings agree far better than the scan's and the mean
-   template's, and they tell where along the surface a point belongs (three Anny scans: 26 ->
-   17 mm vertex error).
+5. ``refine`` (optional): ICP rounds. Each replaces every scan point's correspondence by its
+   nearest point on the current fitted surface (Open3D) and adds each model vertex's nearest scan
+   point (except where that is on the rim of a hole: the scanner did not see that part), with a
+   tighter sigma. The dense map is centimetres off along the surface and these rounds slide the
+   body to the scan. The residuals are point-to-plane (plus ``tangential_weight`` x the offset
+   along the surface): with point-to-point residuals each round held the body near the last
+   round's points and the rounds crept, stopping 1-2 cm off (five Anny scans: 19 -> 7 mm vertex
+   error on the worst, 8.9 -> 3.8 mm mean).
+
+Measured on five Anny body-scanner scans (``fusereg bench body``), the pose prior's per-joint
+scales (:attr:`~fusereg.body.model.ParametricBody.fit_joint_spread`) took the vertex error from
+15 to 11 mm: with one scale for all joints the fit bent the five short spine segments in a
+zig-zag and shrugged the clavicles to absorb correspondence error.
 """
 
 from __future__ import annotations
@@ -37,7 +41,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import time
-from collections.abc import Callable
 from typing import Literal
 
 import numpy as np
@@ -72,12 +75,11 @@ class FitConfig:
         pose_prior, shape_prior: weights of the priors (module doc).
         model_to_scan: weight, in the refine rounds, of each model vertex's distance to its
             nearest scan point (0: off), which the scan -> model term alone does not see.
-        feature_scale: metres per feature unit in the refine rounds' matching, when features
-            are given (0: plain nearest surface point).
-        feature_every: refine rounds between recomputations of the body's features.
-        feature_start: the refine round from which features are used (the first rounds bring
-            the body close enough for its own features to be worth comparing).
-        final_surface_rounds: the last rounds go back to the plain nearest surface point.
+        tangential_weight: in the nearest-surface rounds, the weight of the part of each offset
+            along the surface (the part along the normal has weight 1; with ``normals``, the
+            model -> scan term too). 1 is point-to-point; less lets the body slide along the
+            scan instead of being held at the last round's points, ICP's classic cure for slow
+            convergence: with 1, the rounds crept and the fit stopped centimetres off.
         fit_scale: estimate a global scale too (off: the scan is in metres, the model's shape
             carries its size).
         min_confidence: correspondences below it are left out.
@@ -98,10 +100,7 @@ class FitConfig:
     pose_prior: float = 0.01
     shape_prior: float = 0.01
     model_to_scan: float = 1.0
-    feature_scale: float = 1.0
-    feature_every: int = 5
-    feature_start: int = 20
-    final_surface_rounds: int = 2
+    tangential_weight: float = 0.1
     fit_scale: bool = False
     min_confidence: float = 0.0
     seed: int = 0
@@ -116,8 +115,8 @@ class FitConfig:
         for name in ("pose_prior", "shape_prior"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"fit.{name} must be >= 0, got {getattr(self, name)}")
-        if self.feature_scale < 0 or self.feature_every < 1 or self.feature_start < 0:
-            raise ConfigError(f"fit.feature_scale must be >= 0 and fit.feature_every >= 1, got {self.feature_scale}, {self.feature_every}")
+        if not 0.0 <= self.tangential_weight <= 1.0:
+            raise ConfigError(f"fit.tangential_weight must lie in [0, 1], got {self.tangential_weight}")
         if self.optimizer not in ("lbfgs", "adam"):
             raise ConfigError(f"fit.optimizer must be 'lbfgs' or 'adam', got {self.optimizer!r}")
         if self.lbfgs_iter < 1:
@@ -181,17 +180,34 @@ def closest_surface(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray)
     return tri, bary, dist
 
 
-def _feature_nearest(vertices, faces, points, f_scan, f_body, scale):
-    """Each point's nearest body vertex in (position, scale x feature) space, as (triangle, one-hot barycentric)."""
-    from scipy.spatial import cKDTree
+def scan_boundary(points: np.ndarray, normals: np.ndarray, radius: float = 0.02) -> np.ndarray:
+    """(P,) bool: the scan points on the rim of a hole or of the scan (Open3D's boundary test:
+    a gap of more than 90 degrees between the neighbours within ``radius`` m, seen along the normal)."""
+    import open3d as o3d
 
-    tree = cKDTree(np.hstack([vertices, scale * f_body]))
-    _, k = tree.query(np.hstack([points, scale * np.asarray(f_scan, dtype=np.float64)]))
-    order = np.argsort(faces.ravel(), kind="stable")
-    slot = order[np.searchsorted(faces.ravel()[order], k)]  # a corner of some face holding vertex k
-    bary = np.zeros((len(k), 3))
-    bary[np.arange(len(k)), slot % 3] = 1.0
-    return slot // 3, bary
+    cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.asarray(points, dtype=np.float32)))
+    cloud.point.normals = o3d.core.Tensor(np.asarray(normals, dtype=np.float32))
+    _, mask = cloud.compute_boundary_points(radius, 30, 90.0)
+    return mask.numpy().astype(bool)
+
+
+@dataclasses.dataclass(frozen=True)
+class _Terms:
+    """One stage's (or refine round's) fixed data terms: each scan point's body point (triangle,
+    barycentric) and optional normals there, the kernel scale, and each model vertex's nearest
+    scan point with its weight (0: unseen)."""
+
+    tri: object
+    bary: object
+    sigma: float
+    normals: object = None
+    nearest_scan: object = None
+    seen: object = None
+
+
+def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    n = np.cross(vertices[faces[:, 1]] - vertices[faces[:, 0]], vertices[faces[:, 2]] - vertices[faces[:, 0]])
+    return n / (np.linalg.norm(n, axis=1, keepdims=True) + 1e-12)
 
 
 def _check_inputs(points, triangle, barycentric, confidence, body: ParametricBody):
@@ -220,8 +236,8 @@ def fit_body(
     confidence: np.ndarray | None = None,
     config: FitConfig = FitConfig(),
     progress: bool = True,
-    scan_features: np.ndarray | None = None,
-    body_features: Callable[[np.ndarray], np.ndarray] | None = None,
+    normals: np.ndarray | None = None,
+    boundary: np.ndarray | None = None,
 ) -> BodyFit:
     """Fit ``body`` to scan ``points`` given their template surface points (module doc).
 
@@ -232,12 +248,12 @@ def fit_body(
         confidence: (P,) in [0, 1] (default 1): weight of each correspondence.
         config: :class:`FitConfig`.
         progress: show a progress bar.
-        scan_features, body_features: optional (P, D) features of the scan points (their GFE)
-            and a function giving the same features for a body's (N, 3) vertices (the GFE of
-            the fitted body). With both, the refine rounds match each scan point to the body
-            vertex nearest in (position, ``config.feature_scale`` x feature) space from round
-            ``config.feature_start`` on, the body's features computed on the fitted body then
-            and again every ``config.feature_every`` rounds.
+        normals: optional (P, 3) unit normals of the scan points, for the model -> scan term's
+            point-to-plane distance (``config.tangential_weight``).
+        boundary: optional (P,) bool, the scan points on the rim of a hole or of the scan
+            (:func:`scan_boundary`). A model vertex whose nearest scan point is one of them lies
+            over a part the scanner did not see (the top of the head, the soles) and is left out
+            of the model -> scan term, which would otherwise pull it in to the rim.
     """
     import torch
     from scipy.spatial import cKDTree
@@ -247,8 +263,14 @@ def fit_body(
 
     t0 = time.perf_counter()
     x, tri, bary, conf = _check_inputs(points, triangle, barycentric, confidence, body)
-    if scan_features is not None and (np.ndim(scan_features) != 2 or len(scan_features) != len(x)):
-        raise FuseregError(f"fit: {len(x)} scan points but scan_features of shape {np.shape(scan_features)}; expected ({len(x)}, D)")
+    if normals is not None:
+        normals = np.asarray(normals, dtype=np.float64)
+        if normals.shape != x.shape or not np.isfinite(normals).all():
+            raise FuseregError(f"fit: {len(x)} scan points but normals of shape {normals.shape} (or not finite)")
+    if boundary is not None:
+        boundary = np.asarray(boundary, dtype=bool).ravel()
+        if boundary.shape != (len(x),):
+            raise FuseregError(f"fit: {len(x)} scan points but a boundary mask of shape {boundary.shape}")
     conf = np.where(conf >= config.min_confidence, conf, 0.0)
     if np.count_nonzero(conf) < 10:
         raise FuseregError(f"fit: only {np.count_nonzero(conf)} correspondences above confidence {config.min_confidence}")
@@ -269,6 +291,7 @@ def fit_body(
     span = torch.clamp(hi - lo, min=1e-6)
     mean_shape = torch.as_tensor(body.shape_default, dtype=dt)
     faces_t = torch.as_tensor(body.faces)
+    pose_weight = torch.as_tensor(1.0 / body.pose_spread() ** 2, dtype=dt)[:, None]
     x_t = torch.as_tensor(x, dtype=dt)
     conf_t = torch.as_tensor(conf, dtype=dt)
 
@@ -283,15 +306,22 @@ def fit_body(
     def robust(r2, sigma):
         return r2 / (1.0 + r2 / sigma**2)
 
-    def loss_of(v, tri_t, bary_t, sigma, nearest_scan=None):
-        m = torch.einsum("pk,pkd->pd", bary_t, v[faces_t[tri_t]])
-        r2 = ((x_t - m) ** 2).sum(dim=1)
-        data = (conf_t * robust(r2, sigma)).sum() / conf_t.sum() / _SIGMA_REF**2
-        if nearest_scan is not None:
+    def squared(d, normals):
+        # |d|^2, or with normals its part along them plus tangential_weight x the rest.
+        if normals is None:
+            return (d**2).sum(dim=1)
+        along = (d * normals).sum(dim=1) ** 2
+        return along + config.tangential_weight * ((d**2).sum(dim=1) - along)
+
+    def loss_of(v, terms: _Terms):
+        m = torch.einsum("pk,pkd->pd", terms.bary, v[faces_t[terms.tri]])
+        r2 = squared(x_t - m, terms.normals)
+        data = (conf_t * robust(r2, terms.sigma)).sum() / conf_t.sum() / _SIGMA_REF**2
+        if terms.nearest_scan is not None:
             # Model -> scan: a body part longer or wider than the scan's finds no scan points.
-            r2 = ((v - x_t[nearest_scan]) ** 2).sum(dim=1)
-            data = data + config.model_to_scan * robust(r2, sigma).mean() / _SIGMA_REF**2
-        prior = config.pose_prior * (pose**2).sum() + config.shape_prior * (((shape - mean_shape) / span) ** 2).sum()
+            r2 = squared(v - x_t[terms.nearest_scan], None if normals_t is None else normals_t[terms.nearest_scan])
+            data = data + config.model_to_scan * (terms.seen * robust(r2, terms.sigma)).mean() / _SIGMA_REF**2
+        prior = config.pose_prior * (pose_weight * pose**2).sum() + config.shape_prior * (((shape - mean_shape) / span) ** 2).sum()
         return data + prior
 
     stages = [("global", config.global_steps, [rotation, translation] + ([log_scale] if config.fit_scale else []))]
@@ -300,31 +330,23 @@ def fit_body(
     stages += [(f"refine{k + 1}", config.refine_steps, stages[2][2]) for k in range(config.refine_rounds if config.refine_steps else 0)]
     total = sum(s[1] for s in stages)
     losses: dict[str, float] = {}
-    tri_t, bary_t = torch.as_tensor(tri), torch.as_tensor(bary, dtype=dt)
+    normals_t = None if normals is None else torch.as_tensor(normals, dtype=dt)
     scan_tree = cKDTree(x)
     with bar(total=total, desc=f"fitting {body.name}", disable=not progress) as pbar:
-        nearest_scan = None
+        terms = _Terms(torch.as_tensor(tri), torch.as_tensor(bary, dtype=dt), config.sigma)
         for name, steps, variables in stages:
-            sigma = config.sigma
-            if name.startswith("refine"):
+            if not name.startswith("refine"):
+                terms = dataclasses.replace(terms, sigma=config.sigma)
+            else:
                 with torch.no_grad():
                     v = posed().numpy()
-                k = int(name[len("refine") :]) - 1
-                use_features = (
-                    scan_features is not None
-                    and body_features is not None
-                    and config.feature_scale > 0
-                    and config.feature_start <= k < config.refine_rounds - config.final_surface_rounds
-                )
-                if use_features:
-                    if (k - config.feature_start) % config.feature_every == 0:
-                        f_body = np.asarray(body_features(v), dtype=np.float64)
-                    near_tri, near_bary = _feature_nearest(v, body.faces, x, scan_features, f_body, config.feature_scale)
-                else:
-                    near_tri, near_bary, _ = closest_surface(v, body.faces, x)
-                tri_t, bary_t, sigma = torch.as_tensor(near_tri), torch.as_tensor(near_bary, dtype=dt), config.refine_sigma
+                near_tri, near_bary, _ = closest_surface(v, body.faces, x)
+                along = torch.as_tensor(_face_normals(v, body.faces[near_tri]), dtype=dt)
+                terms = _Terms(torch.as_tensor(near_tri), torch.as_tensor(near_bary, dtype=dt), config.refine_sigma, along)
                 if config.model_to_scan > 0:
-                    nearest_scan = torch.as_tensor(scan_tree.query(v)[1])
+                    nearest_scan = scan_tree.query(v)[1]
+                    seen = np.ones(len(v)) if boundary is None else ~boundary[nearest_scan]  # (fit_body's doc)
+                    terms = dataclasses.replace(terms, nearest_scan=torch.as_tensor(nearest_scan), seen=torch.as_tensor(seen, dtype=dt))
             value = float("nan")
             if steps == 0:
                 continue
@@ -337,12 +359,12 @@ def fit_body(
                     if name in ("global", "pose"):
                         # Graduated non-convexity: a wide kernel first, so that limbs far from
                         # their scan points (arms raised, the template's down) still pull.
-                        sigma = _anneal(config.sigma_start, config.sigma, r, len(starts) if name == "pose" else 1)
+                        terms = dataclasses.replace(terms, sigma=_anneal(config.sigma_start, config.sigma, r, len(starts) if name == "pose" else 1))
                     opt = torch.optim.LBFGS(variables, lr=1.0, max_iter=n, history_size=20, line_search_fn="strong_wolfe")
 
-                    def closure(opt=opt, tri_t=tri_t, bary_t=bary_t, sigma=sigma, nearest_scan=nearest_scan):
+                    def closure(opt=opt, terms=terms):
                         opt.zero_grad()
-                        loss = loss_of(posed(), tri_t, bary_t, sigma, nearest_scan)
+                        loss = loss_of(posed(), terms)
                         loss.backward()
                         return loss
 
@@ -354,9 +376,9 @@ def fit_body(
                 opt = torch.optim.Adam(variables, lr=config.lr)
                 for k in range(steps):
                     if name in ("global", "pose"):
-                        sigma = _anneal(config.sigma_start, config.sigma, k, steps if name == "pose" else 1)
+                        terms = dataclasses.replace(terms, sigma=_anneal(config.sigma_start, config.sigma, k, steps if name == "pose" else 1))
                     opt.zero_grad()
-                    loss = loss_of(posed(), tri_t, bary_t, sigma, nearest_scan)
+                    loss = loss_of(posed(), terms)
                     loss.backward()
                     opt.step()
                     with torch.no_grad():

@@ -389,8 +389,6 @@ def fit_body(
     scan: Shape,
     correspondence: TemplateCorrespondence,
     model_file: Path | None = None,
-    scan_gfe: GeodesicEmbedding | None = None,
-    template_landmarks: Landmarks | None = None,
     *,
     body: BodyName = "anny",
     gender: Gender = "neutral",
@@ -398,20 +396,18 @@ def fit_body(
 ) -> BodyFit:
     """Fit the body model to the scan by MSE on its template correspondences (see fusereg.fitting).
 
-    With the scan's GFE and the template landmarks it was matched with, the last refine rounds
-    also compare the scan's GFE with the fitted body's (same landmarks, same settings).
+    The scan's outward normals give the refine rounds' point-to-plane distances, and its hole
+    rims (:func:`fusereg.fitting.scan_boundary`) the body parts the scanner did not see.
     """
+    from fusereg.differential import outward_normals
     from fusereg.fitting import fit_body as fit_to_scan
+    from fusereg.fitting import scan_boundary
 
     model = _body(body, model_file, gender)
     c = correspondence
-    features = None
-    if scan_gfe is not None and template_landmarks is not None:
-
-        def features(vertices: np.ndarray) -> np.ndarray:
-            return compute_gfe(TriangleMesh(vertices, model.faces, name="fitted_body"), template_landmarks, scan_gfe.spec).values
-
-    return fit_to_scan(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, scan_features=None if scan_gfe is None else scan_gfe.values, body_features=features)
+    normals = outward_normals(scan)
+    boundary = scan_boundary(scan.points, normals) if fit.model_to_scan > 0 else None
+    return fit_to_scan(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary)
 
 
 def repose_scan(
@@ -517,7 +513,7 @@ STAGES = {
     "render_template_correspondence": (render_template_correspondence, ("picture",), 1),
     "summarize_template_correspondence": (summarize_template_correspondence, ("summary",), 1),
     "body_template": (body_template, ("template", "landmarks"), 1),
-    "fit_body": (fit_body, ("fit",), 2),  # 2: GFE-guided refine rounds
+    "fit_body": (fit_body, ("fit",), 3),  # 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads
     "repose_scan": (repose_scan, ("reposed",), 1),
     "render_body_fit": (render_body_fit, ("picture",), 1),
     "render_fit_residuals": (render_fit_residuals, ("picture",), 1),

@@ -49,7 +49,7 @@ nodes:
     inputs: {scan_gfe: scan_gfe, template_gfe: template_gfe, template: template.template, scan_flow: scan_flow, template_flow: template_flow}
   body_fit:
     stage: fit_body
-    inputs: {scan: cleaned.scan, correspondence: correspondence, model_file: inputs.body_model, scan_gfe: scan_gfe, template_landmarks: scan_landmarks.template_embedding}
+    inputs: {scan: cleaned.scan, correspondence: correspondence, model_file: inputs.body_model}
   reposed_lbs:
     stage: repose_scan
     inputs: {scan: cleaned.scan, correspondence: correspondence, fit: body_fit, model_file: inputs.body_model, pose_file: inputs.pose_file}

@@ -173,3 +173,20 @@ def test_registry(anny_body):
     assert create_body("anny") is body  # built once per process and arguments
     with pytest.raises(ConfigError, match=r"body model 'smpl' unknown; allowed: \['anny', 'smplx'\]"):
         create_body("smpl")
+
+
+def test_pose_prior_scales_follow_the_joints_range(anny_body):
+    # Short spine segments and clavicles barely turn; elbows and knees swing far.
+    spread = dict(zip(anny_body.fit_joints, np.rad2deg(anny_body.pose_spread())))
+    assert set(spread) == set(anny_body.fit_joints) and all(v > 0 for v in spread.values())
+    assert spread["spine03"] < spread["head"] < spread["lowerarm01.L"] == spread["lowerleg01.R"]
+    assert spread["clavicle.L"] == spread["clavicle.R"] < spread["upperarm01.L"]
+
+
+def test_random_bodies_turn_the_small_joints_a_little(anny_body):
+    # As a person standing in a scanner: every spine segment, the neck, head, clavicles, wrists
+    # and feet turned by a few degrees, so a fit's pose prior cannot count on them being at rest.
+    small = ["spine01", "spine05", "neck01", "head", "clavicle.L", "wrist.R", "foot.L"]
+    angles = np.array([[np.rad2deg(np.linalg.norm(random_body(seed, anny_body)[1][j])) for j in small] for seed in range(10)])
+    assert (angles > 0).all() and (angles.max(axis=0) <= [3, 3, 5, 10, 5, 15, 10]).all()
+    assert angles[:, small.index("wrist.R")].max() > 5

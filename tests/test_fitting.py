@@ -7,6 +7,8 @@ taken of, in any frame, and shrug off a share of wrong correspondences.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -184,32 +186,66 @@ def test_body_fit_kind_round_trips_exactly(tmp_path, fitted):
     assert file_hash(again) == file_hash(path)
 
 
-def test_feature_guided_rounds_undo_a_slide_along_the_surface(anny_body, known):
-    # Correspondences all slid 4 cm up the template's surface: the fit lands on the scan's surface
-    # but slid along it. Features that tell where each point belongs (here the exact template
-    # position: an ideal GFE) let the refine rounds undo the slide (measured: 18.3 -> 6.0 mm).
+def test_point_to_plane_rounds_undo_a_slide_along_the_surface(anny_body, known):
+    # Correspondences all slid 4 cm up the template's surface: the correspondence stages land the
+    # body on the scan's surface but slid along it. Point-to-plane refine rounds let it slide
+    # back; point-to-point rounds hold it near each round's points and creep.
+    from fusereg.differential import outward_normals
     from fusereg.fitting import closest_surface
+    from fusereg.shapes import PointCloud
 
     template = anny_body.template()
     true_points = surface_points(template.vertices, anny_body.faces, known["triangle"], known["barycentric"])
     slid_tri, slid_bary, _ = closest_surface(template.vertices, anny_body.faces, true_points + [0.0, 0.0, 0.04])
-    config = FitConfig(refine_rounds=8, feature_start=2, feature_every=2, feature_scale=1.0, final_surface_rounds=0)
-    plain = fit_body(anny_body, known["points"], slid_tri, slid_bary, config=config, progress=False)
-    guided = fit_body(
-        anny_body,
-        known["points"],
-        slid_tri,
-        slid_bary,
-        config=config,
-        progress=False,
-        scan_features=true_points,
-        body_features=lambda vertices: template.vertices,
-    )
-    plain_mm, guided_mm = _v2v_mm(plain.vertices, known["vertices"]), _v2v_mm(guided.vertices, known["vertices"])
-    assert guided_mm < 10.0 and guided_mm < 0.7 * plain_mm, (plain_mm, guided_mm)
+    normals = outward_normals(PointCloud(known["points"]))
+    rounds = FitConfig(refine_rounds=8)
+    mm = {}
+    for weight in (1.0, rounds.tangential_weight):
+        config = dataclasses.replace(rounds, tangential_weight=weight)
+        fit = fit_body(anny_body, known["points"], slid_tri, slid_bary, config=config, progress=False, normals=normals)
+        mm[weight] = _v2v_mm(fit.vertices, known["vertices"])
+    # Measured: 17.7 mm point-to-point, 5.3 mm point-to-plane.
+    assert mm[rounds.tangential_weight] < 10.0 and mm[rounds.tangential_weight] < 0.7 * mm[1.0], mm
 
 
-def test_feature_settings_are_checked():
-    for bad in ({"feature_scale": -1.0}, {"feature_every": 0}, {"feature_start": -1}):
-        with pytest.raises(ConfigError, match="feature"):
-            FitConfig(**bad)
+def test_scan_boundary_finds_the_rim_of_a_hole():
+    from fusereg.fitting import scan_boundary
+
+    # A unit sphere sampled evenly, its top cap (z > 0.8) cut away: the points at the cut are the rim.
+    n = 6000
+    k = np.arange(n) + 0.5
+    z = 1 - 2 * k / n
+    r = np.sqrt(1 - z**2)
+    points = np.c_[r * np.cos(np.pi * (1 + 5**0.5) * k), r * np.sin(np.pi * (1 + 5**0.5) * k), z]
+    points = points[points[:, 2] < 0.8]
+    rim = scan_boundary(points, points, radius=0.1)
+    assert rim[points[:, 2] > 0.77].mean() > 0.8
+    assert not rim[points[:, 2] < 0.6].any()
+
+
+def test_fit_ignores_body_parts_over_a_hole(anny_body, known):
+    # The top 5 cm of the head cut from the scan, as a scanner that cannot see it: without the
+    # rim mask, the model -> scan term pulls the head's top down to the rim of the hole.
+    from fusereg.differential import outward_normals
+    from fusereg.fitting import scan_boundary
+    from fusereg.shapes import PointCloud
+
+    up = anny_body.up
+    keep = known["points"] @ up < (known["vertices"] @ up).max() - 0.05
+    points, tri, bary = known["points"][keep], known["triangle"][keep], known["barycentric"][keep]
+    normals = outward_normals(PointCloud(points))
+    config = FitConfig(refine_rounds=8)
+    top = known["vertices"] @ up > (known["vertices"] @ up).max() - 0.05
+    mm = {}
+    for masked in (False, True):
+        boundary = scan_boundary(points, normals) if masked else None
+        fit = fit_body(anny_body, points, tri, bary, config=config, progress=False, normals=normals, boundary=boundary)
+        mm[masked] = _v2v_mm(fit.vertices[top], known["vertices"][top])
+    # Measured: 5.0 mm without the mask, 3.1 mm with it.
+    assert mm[True] < 0.8 * mm[False], mm
+
+
+def test_tangential_weight_is_checked():
+    for bad in (-0.1, 1.5):
+        with pytest.raises(ConfigError, match="tangential_weight"):
+            FitConfig(tangential_weight=bad)

@@ -65,6 +65,14 @@ _FIT_JOINTS = ("spine05", "spine04", "spine03", "spine02", "spine01", "neck01", 
     f"{bone}.{s}" for s in ("L", "R") for bone in ("clavicle", "shoulder01", "upperarm01", "lowerarm01", "wrist", "upperleg01", "lowerleg01", "foot")
 )
 
+# Typical rotations (degrees) for the pose prior: each of the five spine segments and the
+# clavicles turn a few degrees in a standing pose; without these spreads the fit bent the spine
+# in a zig-zag and shrugged the clavicles to trade for correspondence error (Anny bench: vertex
+# error 15 -> 10 mm). Unlisted fit joints (upper arms, elbows, thighs, knees) get 1 radian.
+_SPREAD = {"spine05": 6, "spine04": 6, "spine03": 6, "spine02": 6, "spine01": 6, "neck01": 10, "neck02": 10, "head": 15} | {
+    f"{bone}.{s}": deg for s in ("L", "R") for bone, deg in (("clavicle", 6), ("shoulder01", 6), ("wrist", 15), ("foot", 12))
+}
+
 
 def _anny_cache_exists() -> bool:
     from anny.models.model_data import CURRENT_DATA_VERSION
@@ -129,6 +137,7 @@ class AnnyBody(ParametricBody):
     left = np.array([1.0, 0.0, 0.0])
     arm_joints: ClassVar[dict[str, tuple[str, str]]] = {"L": ("upperarm01.L", "lowerarm01.L"), "R": ("upperarm01.R", "lowerarm01.R")}
     fit_joints = _FIT_JOINTS
+    fit_joint_spread = _SPREAD
 
     def __init__(self, device: str = "cpu"):
         self.device = device
@@ -159,16 +168,13 @@ class AnnyBody(ParametricBody):
         deltas = torch.zeros(1, len(self.bone_labels), 4, 4, dtype=model.dtype, device=model.device)
         deltas[0, :, :3, :3] = roma.rotvec_to_rotmat(pose.to(model.dtype))
         deltas[0, :, 3, 3] = 1.0
-        out = model(pose_parameters=deltas, phenotype_kwargs=shape.to(model.dtype)[None])
-        posed, rest_poses = out["bone_poses"][0], out["rest_bone_poses"][0]
-        # Skinning transform of bone j: its rest pose undone, then its posed pose (rigid inverse).
-        r_inv = rest_poses[:, :3, :3].transpose(1, 2)
-        inv = torch.zeros_like(rest_poses)
-        inv[:, :3, :3] = r_inv
-        inv[:, :3, 3] = -(r_inv @ rest_poses[:, :3, 3:]).squeeze(-1)
-        inv[:, 3, 3] = 1.0
+        # Anny's forward() in parts, without its skinning of every vertex (the caller skins the
+        # kept ones): a quarter of the time of a fit's forward and backward pass.
+        pose_in, phenotype, local, facial = model.get_tensor_inputs(deltas, shape.to(model.dtype)[None], None, None)
+        rest = model.get_rest_model(model._get_phenotype_blendshape_coefficients(phenotype, local, facial))
+        transforms, posed = model.get_bone_transforms(pose_in, rest["rest_bone_poses"])
         ids = torch.as_tensor(self.vertex_ids, device=model.device)
-        return out["rest_vertices"][0][ids], posed @ inv, posed[:, :3, 3]
+        return rest["rest_vertices"][0][ids], transforms[0], posed[0, :, :3, 3]
 
     # -- forward --------------------------------------------------------------------------------
 
@@ -304,7 +310,11 @@ def random_body(seed: int, body: AnnyBody | None = None) -> tuple[dict[str, floa
     Phenotype values are uniform in :data:`PHENOTYPE_RANGES`. The pose bends each elbow by
     5-60 degrees and each knee by 0-40, swings each arm -15..35 degrees forwards and lifts it
     -15..20 sideways, and swings each thigh -10..25 forwards and 0..10 sideways: varied, but
-    far from self-contact. ``body`` supplies the joint axes (default: a shared :class:`AnnyBody`).
+    far from self-contact. The other fit joints turn a little, as a person standing in a scanner
+    does, each about a random axis by up to: 3 degrees per spine segment, 5 per neck joint and
+    clavicle, 10 at the head and the feet, 15 at the wrists (a fit's pose prior expects such
+    small turns, so a benchmark whose bodies held these joints at rest would flatter it).
+    ``body`` supplies the joint axes (default: a shared :class:`AnnyBody`).
     """
     from scipy.spatial.transform import Rotation
 
@@ -321,4 +331,9 @@ def random_body(seed: int, body: AnnyBody | None = None) -> tuple[dict[str, floa
             r = Rotation.from_rotvec(body.abduction_axes[f"{limb}.{s}"] * deg(rng.uniform(*lift)))
             r = Rotation.from_rotvec(body.flexion_axes[f"{limb}.{s}"] * deg(rng.uniform(*flex))) * r
             pose[f"{limb}.{s}"] = r.as_rotvec()
+    small = {f"spine0{k}": 3 for k in range(1, 6)} | {"neck01": 5, "neck02": 5, "head": 10}
+    small |= {f"{bone}.{s}": deg for s in ("L", "R") for bone, deg in (("clavicle", 5), ("wrist", 15), ("foot", 10))}
+    for joint, most in small.items():
+        axis = rng.normal(size=3)
+        pose[joint] = axis / np.linalg.norm(axis) * deg(rng.uniform(0, most))
     return phenotype, pose

@@ -158,6 +158,9 @@ class ParametricBody:
         weights: (N, J) skinning weights (rows sum to 1).
         fit_joints: names of the joints a body fit poses (the body's large joints: no fingers,
             toes, eyes or jaw).
+        fit_joint_spread: fit joint name -> its typical rotation away from the rest pose, in
+            degrees (the pose prior's scale; joints not named get 1 radian). Short spine
+            segments and clavicles barely turn, elbows and knees swing far.
         landmark_indices: :data:`HUMAN_LANDMARKS` name -> vertex index.
         up, left: (3,) unit vectors of the model frame: up, and towards the body's left.
         arm_joints: side "L"/"R" -> (shoulder joint, elbow joint) names, for the named poses.
@@ -173,6 +176,7 @@ class ParametricBody:
     faces: np.ndarray
     weights: np.ndarray
     fit_joints: tuple[str, ...]
+    fit_joint_spread: dict[str, float]
     landmark_indices: dict[str, int]
     up: np.ndarray
     left: np.ndarray
@@ -259,6 +263,10 @@ class ParametricBody:
         if mesh is not None and len(mesh.points) != self.n_vertices:
             raise ValueError(f"{getattr(mesh, 'name', 'mesh')}: has {len(mesh.points)} vertices, a {self.name} body has {self.n_vertices}")
         return Landmarks(HUMAN_LANDMARKS, np.array([self.landmark_indices[n] for n in HUMAN_LANDMARKS]))
+
+    def pose_spread(self) -> np.ndarray:
+        """(len(fit_joints),) each fit joint's typical rotation, radians (see ``fit_joint_spread``)."""
+        return np.array([np.deg2rad(self.fit_joint_spread.get(j, np.rad2deg(1.0))) for j in self.fit_joints])
 
     def joint_index(self, names) -> np.ndarray:
         index = {n: i for i, n in enumerate(self.joint_names)}

@@ -68,6 +68,11 @@ _NEEDED = {
 _FIT_JOINTS = ("spine1", "spine2", "spine3", "neck", "head") + tuple(
     f"{s}_{j}" for s in ("left", "right") for j in ("collar", "shoulder", "elbow", "wrist", "hip", "knee", "ankle")
 )
+# Typical rotations (degrees) for the pose prior, as Anny's (fusereg.body.anny_model): SMPL-X has
+# three spine joints where Anny has five, so each may turn a little more.
+_SPREAD = {"spine1": 8, "spine2": 8, "spine3": 8, "neck": 10, "head": 15} | {
+    f"{s}_{j}": deg for s in ("left", "right") for j, deg in (("collar", 6), ("wrist", 15), ("ankle", 12))
+}
 _FINGERS = ("index", "middle", "pinky", "ring", "thumb")
 
 
@@ -201,6 +206,7 @@ class SMPLXBody(ParametricBody):
     left = np.array([1.0, 0.0, 0.0])
     arm_joints: ClassVar[dict[str, tuple[str, str]]] = {"L": ("left_shoulder", "left_elbow"), "R": ("right_shoulder", "right_elbow")}
     fit_joints = _FIT_JOINTS
+    fit_joint_spread = _SPREAD
 
     def __init__(self, model_path=None, gender: str = "neutral", device: str = "cpu", num_betas: int = 10):
         import torch
