@@ -27,8 +27,9 @@ Stages, each started where the previous one stopped (L-BFGS by default):
    tighter sigma. The dense map is centimetres off along the surface and these rounds slide the
    body to the scan. The residuals are point-to-plane (plus ``tangential_weight`` x the offset
    along the surface): with point-to-point residuals each round held the body near the last
-   round's points and the rounds crept, stopping 1-2 cm off (five Anny scans: 19 -> 7 mm vertex
-   error on the worst, 8.9 -> 3.8 mm mean).
+   round's points and the rounds crept, stopping 1-2 cm off (five Anny scans, 32 rounds: 19 ->
+   7 mm vertex error on the worst, 8.9 -> 3.8 mm mean; 24 rounds with 3 % of the tangential
+   offset: 4.0 mm in three quarters of the time).
 
 Measured on five Anny body-scanner scans (``fusereg bench body``), the pose prior's per-joint
 scales (:attr:`~fusereg.body.model.ParametricBody.fit_joint_spread`) took the vertex error from
@@ -89,7 +90,7 @@ class FitConfig:
     global_steps: int = 20
     pose_steps: int = 100
     shape_steps: int = 100
-    refine_rounds: int = 32
+    refine_rounds: int = 24
     refine_steps: int = 20
     optimizer: Literal["lbfgs", "adam"] = "lbfgs"
     lbfgs_iter: int = 20
@@ -100,7 +101,7 @@ class FitConfig:
     pose_prior: float = 0.01
     shape_prior: float = 0.01
     model_to_scan: float = 1.0
-    tangential_weight: float = 0.1
+    tangential_weight: float = 0.03
     fit_scale: bool = False
     min_confidence: float = 0.0
     seed: int = 0

@@ -204,7 +204,7 @@ def test_point_to_plane_rounds_undo_a_slide_along_the_surface(anny_body, known):
         config = dataclasses.replace(rounds, tangential_weight=weight)
         fit = fit_body(anny_body, known["points"], slid_tri, slid_bary, config=config, progress=False, normals=normals)
         mm[weight] = _v2v_mm(fit.vertices, known["vertices"])
-    # Measured: 17.7 mm point-to-point, 5.3 mm point-to-plane.
+    # Measured: 17.7 mm point-to-point, 4.1 mm point-to-plane.
     assert mm[rounds.tangential_weight] < 10.0 and mm[rounds.tangential_weight] < 0.7 * mm[1.0], mm
 
 
@@ -241,7 +241,7 @@ def test_fit_ignores_body_parts_over_a_hole(anny_body, known):
         boundary = scan_boundary(points, normals) if masked else None
         fit = fit_body(anny_body, points, tri, bary, config=config, progress=False, normals=normals, boundary=boundary)
         mm[masked] = _v2v_mm(fit.vertices[top], known["vertices"][top])
-    # Measured: 5.0 mm without the mask, 3.1 mm with it.
+    # Measured: 5.3 mm without the mask, 3.5 mm with it.
     assert mm[True] < 0.8 * mm[False], mm
 
 
