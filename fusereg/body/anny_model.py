@@ -68,7 +68,7 @@ _FIT_JOINTS = ("spine05", "spine04", "spine03", "spine02", "spine01", "neck01", 
 # Typical rotations (degrees) for the pose prior: each of the five spine segments and the
 # clavicles turn a few degrees in a standing pose; without these spreads the fit bent the spine
 # in a zig-zag and shrugged the clavicles to trade for correspondence error (Anny bench: vertex
-# error 15 -> 10 mm). Unlisted fit joints (upper arms, elbows, thighs, knees) get 1 radian.
+# error 15 -> 11 mm). Unlisted fit joints (upper arms, elbows, thighs, knees) get 1 radian.
 _SPREAD = {"spine05": 6, "spine04": 6, "spine03": 6, "spine02": 6, "spine01": 6, "neck01": 10, "neck02": 10, "head": 15} | {
     f"{bone}.{s}": deg for s in ("L", "R") for bone, deg in (("clavicle", 6), ("shoulder01", 6), ("wrist", 15), ("foot", 12))
 }
@@ -169,7 +169,7 @@ class AnnyBody(ParametricBody):
         deltas[0, :, :3, :3] = roma.rotvec_to_rotmat(pose.to(model.dtype))
         deltas[0, :, 3, 3] = 1.0
         # Anny's forward() in parts, without its skinning of every vertex (the caller skins the
-        # kept ones): a quarter of the time of a fit's forward and backward pass.
+        # kept ones): about half the time of a fit's forward and backward pass.
         pose_in, phenotype, local, facial = model.get_tensor_inputs(deltas, shape.to(model.dtype)[None], None, None)
         rest = model.get_rest_model(model._get_phenotype_blendshape_coefficients(phenotype, local, facial))
         transforms, posed = model.get_bone_transforms(pose_in, rest["rest_bone_poses"])
