@@ -196,13 +196,14 @@ def scan_boundary(points: np.ndarray, normals: np.ndarray, radius: float = 0.02)
 class _Terms:
     """One stage's (or refine round's) fixed data terms: each scan point's body point (triangle,
     barycentric) and optional normals there, the kernel scale, and each model vertex's nearest
-    scan point with its weight (0: unseen)."""
+    scan point, optionally its normal, and its weight (0: unseen)."""
 
     tri: object
     bary: object
     sigma: float
     normals: object = None
-    nearest_scan: object = None
+    scan_points: object = None
+    scan_normals: object = None
     seen: object = None
 
 
@@ -318,9 +319,9 @@ def fit_body(
         m = torch.einsum("pk,pkd->pd", terms.bary, v[faces_t[terms.tri]])
         r2 = squared(x_t - m, terms.normals)
         data = (conf_t * robust(r2, terms.sigma)).sum() / conf_t.sum() / _SIGMA_REF**2
-        if terms.nearest_scan is not None:
+        if terms.scan_points is not None:
             # Model -> scan: a body part longer or wider than the scan's finds no scan points.
-            r2 = squared(v - x_t[terms.nearest_scan], None if normals_t is None else normals_t[terms.nearest_scan])
+            r2 = squared(v - terms.scan_points, terms.scan_normals)
             data = data + config.model_to_scan * (terms.seen * robust(r2, terms.sigma)).mean() / _SIGMA_REF**2
         prior = config.pose_prior * (pose_weight * pose**2).sum() + config.shape_prior * (((shape - mean_shape) / span) ** 2).sum()
         return data + prior
@@ -345,9 +346,14 @@ def fit_body(
                 along = torch.as_tensor(_face_normals(v, body.faces[near_tri]), dtype=dt)
                 terms = _Terms(torch.as_tensor(near_tri), torch.as_tensor(near_bary, dtype=dt), config.refine_sigma, along)
                 if config.model_to_scan > 0:
-                    nearest_scan = scan_tree.query(v)[1]
-                    seen = np.ones(len(v)) if boundary is None else ~boundary[nearest_scan]  # (fit_body's doc)
-                    terms = dataclasses.replace(terms, nearest_scan=torch.as_tensor(nearest_scan), seen=torch.as_tensor(seen, dtype=dt))
+                    nearest = scan_tree.query(v)[1]
+                    seen = np.ones(len(v)) if boundary is None else ~boundary[nearest]  # (fit_body's doc)
+                    terms = dataclasses.replace(
+                        terms,
+                        scan_points=x_t[nearest],
+                        scan_normals=None if normals_t is None else normals_t[nearest],
+                        seen=torch.as_tensor(seen, dtype=dt),
+                    )
             value = float("nan")
             if steps == 0:
                 continue
