@@ -32,9 +32,9 @@ def _mesh_normals(mesh: TriangleMesh) -> np.ndarray:
     n /= np.linalg.norm(n, axis=1, keepdims=True) + 1e-12
     # Signed volume decides on closed meshes; it is meaningless on open ones.
     signed_volume = np.einsum("ij,ij->", v[f[:, 0]], np.cross(v[f[:, 1]], v[f[:, 2]])) / 6.0
-    edges = np.sort(np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]]), axis=1)
-    _, counts = np.unique(edges, axis=0, return_counts=True)
-    if np.all(counts == 2):
+    from fusereg.topology import edge_face_counts
+
+    if np.all(edge_face_counts(f)[1] == 2):
         return -n if signed_volume < 0 else n
     return _flip_outward(v, n)
 

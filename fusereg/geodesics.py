@@ -43,12 +43,16 @@ class HeatGeodesicSolver:
             raise TypeError(f"no geodesic solver for {type(shape).__name__}; expected a TriangleMesh or PointCloud")
         self.shape = shape
         self.n = len(shape.points)
+        #: (F, 3) the triangles the distances travel over (the mesh's, or the cloud's filtered
+        #: local triangulation); None for potpourri3d's own cloud solver.
+        self.faces: np.ndarray | None = None
         if isinstance(shape, TriangleMesh):
             _require_connected(shape)
+            self.faces = shape.faces
             self._solver = pp3d.MeshHeatMethodDistanceSolver(shape.vertices, shape.faces, t_coef, robust)
         elif shape.normals is not None and cloud_normal_angle < 180.0:
-            faces = filtered_local_triangulation(shape.points, shape.normals, cloud_normal_angle, shape.name)
-            self._solver = pp3d.MeshHeatMethodDistanceSolver(shape.points, faces, t_coef, True)
+            self.faces = filtered_local_triangulation(shape.points, shape.normals, cloud_normal_angle, shape.name)
+            self._solver = pp3d.MeshHeatMethodDistanceSolver(shape.points, self.faces, t_coef, True)
         else:
             self._solver = pp3d.PointCloudHeatSolver(shape.points, t_coef)
 
@@ -118,7 +122,9 @@ def filtered_local_triangulation(points: np.ndarray, normals: np.ndarray, max_an
 
 def _cut_off(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """(component label of each point, indices of the points outside the largest component)."""
-    labels = _components(faces, n)
+    from fusereg.topology import components
+
+    labels = components(faces, n)
     return labels, np.nonzero(labels != np.bincount(labels).argmax())[0]
 
 
@@ -135,28 +141,14 @@ def _bridges(tree, normals: np.ndarray, labels: np.ndarray, cut: np.ndarray, cos
     return np.column_stack([cut, first, second])[has_first & agree.any(axis=1)]
 
 
-def _components(faces: np.ndarray, n: int) -> np.ndarray:
-    """(n,) connected-component label of each point under the triangles (isolated points apart)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]]])
-    graph = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    return connected_components(graph, directed=False)[1]
-
-
 def _require_connected(mesh: TriangleMesh) -> None:
     """Refuse meshes in several pieces: the heat method returns finite but meaningless distances
     across pieces, which would silently corrupt every embedding."""
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
+    from fusereg.topology import components
 
     f = mesh.faces
     used = np.unique(f)
-    rows = np.concatenate([f[:, 0], f[:, 1], f[:, 2]])
-    cols = np.concatenate([f[:, 1], f[:, 2], f[:, 0]])
-    graph = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(mesh.points.shape[0],) * 2)
-    _, labels = connected_components(graph, directed=False)
+    labels = components(f, len(mesh.points))
     sizes = np.bincount(labels[used])
     pieces = int((sizes > 0).sum())
     unused = len(mesh.points) - len(used)

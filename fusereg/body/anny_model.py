@@ -99,12 +99,9 @@ def _anny_model(device: str = "cpu"):
 
 def _largest_component(faces: np.ndarray, n: int) -> np.ndarray:
     """Sorted vertex ids of the largest edge-connected piece of a triangle mesh."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
+    from fusereg.topology import components
 
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    graph = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
-    _, label = connected_components(graph, directed=False)
+    label = components(faces, n)
     return np.flatnonzero(label == np.bincount(label).argmax())
 
 
