@@ -17,6 +17,13 @@
 
 Points stay in the scan's own frame (only scaled to metres); the up vector is reported, not
 applied. Open3D is imported inside the functions that need it.
+
+**A mesh stays a mesh** (:func:`clean_mesh`) when it is clean enough: one piece that holds
+nearly all of its area (small fragments go), no floor, almost no non-manifold edges. Its
+connectivity then carries the geodesics, so a hand resting on a hip or legs pressed together
+stay apart, which a cloud of the same vertices cannot promise (on other people's meshes the
+landmark detector found 2-4 extremities through the cloud and all 5 on the mesh). A mesh that
+fails a test goes through the point-cloud steps above, and the report says why.
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ import time
 import numpy as np
 
 from fusereg.errors import ConfigError, ShapeError
-from fusereg.shapes import PointCloud
+from fusereg.shapes import PointCloud, TriangleMesh
 
 __all__ = [
     "DOWNSAMPLE_METHODS",
@@ -37,6 +44,7 @@ __all__ = [
     "CleanupConfig",
     "CleanupReport",
     "CleanupStep",
+    "clean_mesh",
     "clean_point_cloud",
     "clean_scan",
 ]
@@ -106,6 +114,13 @@ class CleanupConfig:
             False, given normals are carried through (averaged and renormalized by "voxel").
         normal_neighbors: neighbours used to fit each normal and to propagate its orientation.
         min_points: refuse the scan when fewer points than this are left at any step.
+        keep_mesh: a mesh that passes :func:`clean_mesh`'s tests stays a mesh (False: every
+            mesh is cleaned as the cloud of its vertices).
+        mesh_max_fragments: share (0-1) of a mesh's area that small pieces apart from the main
+            one may hold; more (an arm cut off by a scanning gap) sends it to the cloud steps,
+            whose clustering joins pieces across gaps.
+        mesh_max_nonmanifold: share (0-1) of a mesh's edges that may be shared by more than two
+            triangles before it is handled as a cloud.
         seed: seeds Open3D's RANSAC, the random and farthest-point downsampling.
     """
 
@@ -132,13 +147,16 @@ class CleanupConfig:
     normals: bool = True
     normal_neighbors: int = 30
     min_points: int = 500
+    keep_mesh: bool = True
+    mesh_max_fragments: float = 0.02
+    mesh_max_nonmanifold: float = 0.001
     seed: int = 0
 
     def __post_init__(self):
         for key, allowed in {"units": UNITS, "up_axis": UP_AXES, "downsample": DOWNSAMPLE_METHODS}.items():
             if getattr(self, key) not in allowed:
                 raise ConfigError(f"cleanup.{key} = {getattr(self, key)!r}; allowed: {', '.join(allowed)}")
-        for key in ("remove_floor", "keep_largest_cluster", "statistical_outliers", "radius_outliers", "normals"):
+        for key in ("remove_floor", "keep_largest_cluster", "statistical_outliers", "radius_outliers", "normals", "keep_mesh"):
             if not isinstance(getattr(self, key), bool):
                 raise ConfigError(f"cleanup.{key} must be true or false, got {getattr(self, key)!r}")
         minimum = {"cluster_min_points": 1, "nb_neighbors": 1, "min_neighbors": 1, "target_points": 1, "normal_neighbors": 3, "min_points": 1, "seed": 0}
@@ -152,7 +170,9 @@ class CleanupConfig:
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
                 raise ConfigError(f"cleanup.{key} must be a number > 0, got {value!r}")
-        for key, (low, high, closed) in {"floor_min_share": (0, 1, False), "floor_max_below": (0, 1, True), "max_piece_share": (0, 1, False)}.items():
+        shares = {"floor_min_share": (0, 1, False), "floor_max_below": (0, 1, True), "max_piece_share": (0, 1, False)}
+        shares |= {"mesh_max_fragments": (0, 1, True), "mesh_max_nonmanifold": (0, 1, True)}
+        for key, (low, high, closed) in shares.items():
             value = getattr(self, key)
             ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (low <= value <= high if closed else low < value <= high)
             if not ok:
@@ -209,6 +229,8 @@ class CleanupReport:
             (a, b, c) the unit normal pointing towards the body; None when no floor was removed.
         final_points: points returned.
         seconds: wall time of the whole cleanup.
+        representation: "mesh" (the scan stayed a mesh, :func:`clean_mesh`) or "cloud".
+        note: why a mesh was cleaned as a cloud (empty otherwise).
     """
 
     name: str
@@ -222,6 +244,8 @@ class CleanupReport:
     floor_plane: tuple[float, float, float, float] | None
     final_points: int
     seconds: float
+    representation: str = "cloud"
+    note: str = ""
 
     @property
     def removed(self) -> dict[str, int]:
@@ -231,11 +255,14 @@ class CleanupReport:
     def summary(self) -> str:
         """A few human-readable lines."""
         up_label = _nearest_axis(np.asarray(self.up))
+        what = "mesh vertices" if self.representation == "mesh" else "points"
         lines = [
-            f"{self.name}: {self.input_points} -> {self.final_points} points in {self.seconds:.2f} s",
+            f"{self.name}: {self.input_points} -> {self.final_points} {what} in {self.seconds:.2f} s",
             f"  units: {self.units} ({self.units_how}), scale {self.scale:g} to metres",
             f"  up: {up_label} ({', '.join(f'{v:.3f}' for v in self.up)}) from {self.up_how}",
         ]
+        if self.note:
+            lines.append(f"  cleaned as a point cloud: {self.note}")
         if self.floor_plane is not None:
             a, b, c, d = self.floor_plane
             lines.append(f"  floor: {a:.3f} x {b:+.3f} y {c:+.3f} z {d:+.4f} = 0 (m)")
@@ -256,6 +283,137 @@ class CleanupReport:
 def clean_point_cloud(cloud: PointCloud, config: CleanupConfig = CleanupConfig()) -> tuple[PointCloud, CleanupReport]:
     """:func:`clean_scan` on a :class:`~fusereg.shapes.PointCloud` (its normals and name)."""
     return clean_scan(cloud.points, cloud.normals, config, name=cloud.name)
+
+
+def clean_mesh(mesh: TriangleMesh, config: CleanupConfig = CleanupConfig()) -> tuple[TriangleMesh | PointCloud, CleanupReport]:
+    """Clean a mesh scan, keeping it a mesh when it is clean enough (module doc).
+
+    Steps: validate; units (as :func:`clean_scan`); a floor among the vertices sends the mesh to
+    the cloud steps; coinciding vertices are welded and degenerate triangles dropped (only when
+    there are any, so a clean mesh keeps its vertex order); pieces apart from the largest (by
+    area) go when they are small, and a second large piece is refused as for clouds; too many
+    non-manifold edges, or fragments holding more than ``mesh_max_fragments`` of the area, send
+    the mesh to the cloud steps; a mesh of more than 1.25 x ``target_points`` vertices is
+    decimated (Open3D's quadric decimation) to about ``target_points``.
+
+    Returns the cleaned mesh (metres, the scan's frame), or the cleaned cloud of its vertices
+    when a test failed (``report.note`` says which), and the :class:`CleanupReport`.
+    """
+    import open3d as o3d  # lazy: heavy import
+
+    from fusereg.topology import components, nonmanifold_share
+
+    t_start = time.perf_counter()
+    name = mesh.name
+    pts, _ = _validate(mesh.vertices, None, name)
+    faces = mesh.faces
+    n_input = len(pts)
+    steps: list[CleanupStep] = []
+
+    def as_cloud(reason: str):
+        logger.info("%s: cleaned as a point cloud of its vertices: %s", name, reason)
+        normals = _vertex_normals(mesh.vertices, mesh.faces)
+        cloud, report = clean_scan(mesh.vertices, normals, config, name=name)
+        return cloud, dataclasses.replace(report, note=reason, seconds=time.perf_counter() - t_start)
+
+    if not config.keep_mesh:
+        return as_cloud("keep_mesh is off")
+    units, units_how, scale = _detect_units(pts, config, name)
+    pts = pts * scale
+    if config.remove_floor and _find_floor(o3d, pts, config, name)[0] is not None:
+        return as_cloud("a floor is part of the mesh")
+
+    t0 = time.perf_counter()
+    pts, faces = _weld(pts, faces)
+    steps.append(CleanupStep("weld", n_input - len(pts), len(pts), time.perf_counter() - t0))
+
+    t0, before = time.perf_counter(), len(pts)
+    labels = components(faces, len(pts))
+    areas = np.bincount(labels[faces[:, 0]], weights=TriangleMesh(pts, faces, name=name).face_areas(), minlength=labels.max() + 1)
+    order = np.argsort(areas)[::-1]
+    if len(order) > 1 and areas[order[1]] > config.max_piece_share * areas[order[0]]:
+        raise ShapeError(
+            f"{name}: several large disconnected pieces (the second holds {areas[order[1]] / areas[order[0]]:.0%} of the largest's area, "
+            f"more than max_piece_share = {config.max_piece_share}); crop the mesh to one person"
+        )
+    fragments = 1.0 - areas[order[0]] / areas.sum()
+    if fragments > config.mesh_max_fragments:
+        return as_cloud(f"pieces apart from the main one hold {fragments:.1%} of its area (mesh_max_fragments = {config.mesh_max_fragments})")
+    pts, faces = _submesh(pts, faces, labels == order[0])
+    steps.append(CleanupStep("pieces", before - len(pts), len(pts), time.perf_counter() - t0))
+    if len(pts) < config.min_points:
+        raise ShapeError(f"{name}: only {len(pts)} vertices left in its main piece (min_points = {config.min_points}); lower min_points")
+
+    share = nonmanifold_share(faces)
+    if share > config.mesh_max_nonmanifold:
+        return as_cloud(f"{share:.2%} of its edges are non-manifold (mesh_max_nonmanifold = {config.mesh_max_nonmanifold})")
+
+    if config.downsample != "none" and len(pts) > 1.25 * config.target_points:
+        t0, before = time.perf_counter(), len(pts)
+        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(pts), o3d.utility.Vector3iVector(faces))
+        m = m.simplify_quadric_decimation(2 * config.target_points)
+        m.remove_degenerate_triangles()
+        m.remove_unreferenced_vertices()
+        pts, faces = np.asarray(m.vertices).copy(), np.asarray(m.triangles).astype(np.int64)
+        # Decimation may split off slivers; the geodesics need one piece.
+        labels = components(faces, len(pts))
+        pts, faces = _submesh(pts, faces, labels == np.bincount(labels).argmax())
+        steps.append(CleanupStep("decimate", before - len(pts), len(pts), time.perf_counter() - t0))
+
+    out = TriangleMesh(pts, faces, name=name)
+    up = _principal_axis(pts) if config.up_axis == "auto" else _AXIS_VECTORS[config.up_axis]
+    report = CleanupReport(
+        name=name,
+        input_points=n_input,
+        steps=tuple(steps),
+        units=units,
+        units_how=units_how,
+        scale=scale,
+        up=tuple(float(v) for v in up),
+        up_how="given" if config.up_axis != "auto" else "principal axis",
+        floor_plane=None,
+        final_points=len(pts),
+        seconds=time.perf_counter() - t_start,
+        representation="mesh",
+    )
+    logger.info("%s: cleaned as a mesh, %d -> %d vertices", name, n_input, len(pts))
+    return out, report
+
+
+def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    from fusereg.differential import outward_normals
+
+    return outward_normals(TriangleMesh(vertices, faces))
+
+
+def _weld(pts: np.ndarray, faces: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Weld coinciding vertices and drop degenerate or repeated triangles; a mesh that has none
+    is returned as it is (vertex order kept)."""
+    tol = 1e-9 * max(float(np.ptp(pts, axis=0).max()), 1e-12)
+    key = np.round(pts / tol).astype(np.int64)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    if len(first) < len(pts):
+        pts, faces = pts[first], inverse.ravel()[faces]
+    keep = (faces[:, 0] != faces[:, 1]) & (faces[:, 1] != faces[:, 2]) & (faces[:, 0] != faces[:, 2])
+    _, unique = np.unique(np.sort(faces, axis=1), axis=0, return_index=True)
+    repeated = np.ones(len(faces), bool)
+    repeated[unique] = False
+    keep &= ~repeated
+    if not keep.all():
+        faces = faces[keep]
+    used = np.zeros(len(pts), bool)
+    used[faces.ravel()] = True
+    return _submesh(pts, faces, used) if not used.all() else (pts, faces)
+
+
+def _submesh(pts: np.ndarray, faces: np.ndarray, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The kept vertices and the triangles whose corners are all kept, re-indexed."""
+    if keep.all():
+        return pts, faces
+    remap = np.full(len(pts), -1, dtype=np.int64)
+    remap[keep] = np.arange(int(keep.sum()))
+    faces = remap[faces]
+    return pts[keep], faces[(faces >= 0).all(axis=1)]
 
 
 def _take(points: np.ndarray, normals: np.ndarray | None, keep: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:

@@ -96,18 +96,23 @@ def fuse_map(embedded, template) -> TemplateCorrespondence:
 # --- load_scan, clean_scan ---------------------------------------------------------------------
 
 
-def test_load_scan_reads_a_mesh_as_a_cloud_with_normals(tmp_path, template, caplog):
+def test_a_mesh_scan_stays_a_mesh_and_becomes_a_cloud_only_when_asked(tmp_path, template, caplog):
     path = tmp_path / "body.ply"
     trimesh.Trimesh(template.vertices, template.faces, process=False).export(path)
-    with caplog.at_level(logging.INFO, logger="fusereg.stages"):
-        cloud = stages.load_scan(path)
-    assert isinstance(cloud, PointCloud) and cloud.name == "body"
-    np.testing.assert_allclose(cloud.points, template.vertices, atol=1e-6)  # PLY keeps float32
+    mesh = stages.load_scan(path)
+    assert isinstance(mesh, TriangleMesh) and mesh.name == "body"
+    cleaned, report = stages.clean_scan(mesh)
+    assert isinstance(cleaned, TriangleMesh) and report["representation"] == "mesh"
+    np.testing.assert_allclose(cleaned.vertices, template.vertices, atol=1e-6)  # PLY keeps float32
+    with caplog.at_level(logging.INFO, logger="fusereg.cleanup"):
+        only_normals = CleanupConfig(keep_mesh=False, downsample="none", keep_largest_cluster=False, statistical_outliers=False, radius_outliers=False)
+        cloud, report = stages.clean_scan(mesh, cleanup=only_normals)
+    assert isinstance(cloud, PointCloud) and report["representation"] == "cloud" and "keep_mesh" in report["note"]
     assert cloud.normals is not None and cloud.normals.shape == (len(template.vertices), 3)
     np.testing.assert_allclose(np.linalg.norm(cloud.normals, axis=1), 1.0, atol=1e-6)
     # Outward (the capsule is convex): normals point away from the centre.
     assert (np.einsum("ij,ij->i", cloud.normals, cloud.points - cloud.points.mean(axis=0)) > 0).mean() > 0.99
-    assert "treated as a point cloud" in caplog.text and "578 vertices" in caplog.text
+    assert "cleaned as a point cloud of its vertices" in caplog.text
 
 
 def test_load_scan_returns_a_cloud_as_it_is(tmp_path, scan, caplog):
@@ -117,7 +122,6 @@ def test_load_scan_returns_a_cloud_as_it_is(tmp_path, scan, caplog):
         cloud = stages.load_scan(path)
     assert isinstance(cloud, PointCloud) and cloud.name == "scan"
     np.testing.assert_array_equal(cloud.points, scan.points)
-    assert "treated as a point cloud" not in caplog.text
 
 
 def test_load_scan_of_a_missing_file(tmp_path):
@@ -142,7 +146,7 @@ def test_clean_scan_returns_the_cloud_and_a_plain_report(scan):
 
 def test_detect_landmarks_uses_a_given_file(scan, scan_landmarks, landmarks_file, target, capsule_landmarks):
     lm, report = scan_landmarks
-    assert report == {"source": str(landmarks_file), "confidence": 1.0}
+    assert report == {"source": str(landmarks_file), "confidence": 1.0, "alternatives": 0}
     assert lm.names == capsule_landmarks.names
     # Positions snap to the nearest scan point.
     _, nearest = cKDTree(scan.points).query(target.vertices[capsule_landmarks.indices])
