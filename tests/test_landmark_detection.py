@@ -19,7 +19,6 @@ from fusereg.landmark_detection import (
     DetectorConfig,
     LandmarkDetection,
     TemplateLandmarks,
-    body_front,
     detect_landmarks,
     find_extremities,
     template_landmarks,
@@ -91,7 +90,8 @@ def test_find_extremities_finds_the_five_tips_of_a_star(star):
     assert (np.diff(ext.center_distance[:5]) <= 0).all()
     np.testing.assert_allclose(ext.distances[ext.center], ext.center_distance, rtol=0.05)
     np.testing.assert_allclose(ext.distances[ext.indices, np.arange(k)], 0.0, atol=1e-9)
-    assert 0 <= ext.ambiguity < 1
+    # Limb ends stand far above their saddles at the hub; anything else is noise.
+    assert ext.persistence[:5].min() > 0.5 and 0 <= ext.ambiguity < 0.2
 
 
 def test_star_extremities_do_not_depend_on_point_order(star):
@@ -122,7 +122,7 @@ def test_a_shape_with_three_limbs_is_refused_with_how_to_pass_landmarks(seed):
 
 def test_detector_config_defaults_are_valid():
     config = DetectorConfig()
-    assert config.candidates >= 5 and 0 < config.suppression < 1 and config.ring == (0.3, 0.4)
+    assert 5 <= config.candidates <= 10 and 0 < config.suppression < 1 and config.class_tolerance > 0 and config.side_tolerance > 0
 
 
 @pytest.mark.parametrize(
@@ -131,13 +131,13 @@ def test_detector_config_defaults_are_valid():
         ({"suppression": 0.0}, "suppression"),
         ({"suppression": 1.0}, "suppression"),
         ({"neighbors": 0}, "neighbors >= 1"),
-        ({"candidates": 4}, "candidates >= 5"),
-        ({"ring": (0.4, 0.3)}, "ring"),
-        ({"ring": (0.3, 0.3)}, "ring"),
-        ({"ring": (-0.1, 0.3)}, "ring"),
-        ({"ring": (0.3, 1.5)}, "ring"),
-        ({"ring": (0.3,)}, "ring"),
-        ({"min_side_separation": -0.01}, "min_side_separation"),
+        ({"candidates": 4}, "5 <= candidates <= 10"),
+        ({"candidates": 11}, "5 <= candidates <= 10"),
+        ({"min_persistence": 1.0}, "min_persistence"),
+        ({"classes": 0}, "classes >= 1"),
+        ({"samples": 5}, "samples >= 10"),
+        ({"class_tolerance": 0.0}, "class_tolerance"),
+        ({"side_tolerance": -1.0}, "side_tolerance"),
     ],
 )
 def test_detector_config_validation(changes, match):
@@ -209,9 +209,12 @@ def test_detected_head_is_near_the_head_top(scan, detection):
 
 def test_detection_confidence_and_directions(scan, detection):
     assert 0.0 <= detection.confidence <= 1.0
-    assert set(detection.parts) == {"extremities", "front", "hands", "feet"}
+    assert set(detection.parts) == {"labelling", "sides", "front"}
     assert all(0.0 <= v <= 1.0 for v in detection.parts.values())
-    assert detection.confidence == min(detection.parts.values())
+    # The confidence is the margin to the runner-up, whichever way it differs.
+    assert detection.confidence == pytest.approx(min(detection.parts["labelling"], detection.parts["sides"]))
+    costs = [h.cost for h in detection.hypotheses]
+    assert costs == sorted(costs) and costs[0] == 0.0 and detection.chosen == 0
     # FAUST stands y-up and faces +z.
     np.testing.assert_allclose(np.linalg.norm(detection.up), 1.0)
     np.testing.assert_allclose(np.linalg.norm(detection.front), 1.0)
@@ -222,7 +225,8 @@ def test_detection_confidence_and_directions(scan, detection):
 
 def test_detection_to_dict_is_json(scan, detection):
     d = json.loads(json.dumps(detection.to_dict()))
-    assert set(d) == {"landmarks", "extremities", "up", "front", "confidence", "parts"}
+    assert set(d) == {"landmarks", "extremities", "up", "front", "confidence", "parts", "chosen", "alternatives", "hypotheses", "candidates"}
+    assert d["hypotheses"][0]["cost"] == 0.0 and len(d["hypotheses"][0]["order"]) == 5
     assert list(d["landmarks"]) == list(HUMAN_LANDMARKS)
     assert [d["landmarks"][n] for n in HUMAN_LANDMARKS] == detection.landmarks.indices.tolist()
     assert d["confidence"] == detection.confidence
@@ -248,16 +252,74 @@ def test_a_given_front_decides_left_from_right(scan, template):
         assert flipped[name] == raw[other]
 
 
-def test_body_front_of_a_scan(scan):
-    cloud, solver, _ = scan
-    ext = find_extremities(cloud.points, solver)
-    found = detect_landmarks(cloud, solver)
-    order = {int(i): k for k, i in enumerate(ext.indices[:5])}
-    head, rh, rf, lf, lh = (order[int(i)] for i in found.extremities.indices)
-    d = ext.distances[ext.indices[:5]][:, :5]
-    height = float((0.5 * (d + d.T))[head, [rf, lf]].mean())  # head to feet, as the detector measures it
-    labels = {"head": head, "hands": [rh, lh], "feet": [rf, lf], "height": height}
-    up, front, agreement = body_front(cloud.points, ext, labels)
-    np.testing.assert_allclose(up, found.up, atol=1e-9)
-    np.testing.assert_allclose(front, found.front, atol=1e-6)
-    assert 0.5 < agreement <= 1.0  # the feet point the same way, roughly
+# --- hypotheses, sides and up on FAUST meshes --------------------------------------------------
+
+
+def _sides_right(points: np.ndarray, found, truth: dict) -> bool:
+    at = dict(zip(found.names, points[found.indices]))
+    return all(np.linalg.norm(at[n] - truth[n]) < np.linalg.norm(at[n] - truth[o]) for n, o in SIDES.items())
+
+
+@pytest.fixture(scope="module")
+def faust_mesh(faust_dir, template):
+    """tr_reg_040 as a mesh, its detection and its true landmark positions."""
+    mesh = load_shape(faust_dir / "tr_reg_040.off", kind="mesh")
+    truth = dict(zip(template[1].names, mesh.vertices[template[1].indices]))
+    return mesh, detect_landmarks(mesh, EmbeddingSpec().solver(mesh), template[2]), truth
+
+
+def test_a_mirrored_labelling_is_rejected_by_the_scorer(faust_mesh):
+    mesh, found, truth = faust_mesh
+    assert _sides_right(mesh.vertices, found.landmarks, truth)
+    best = found.hypotheses[0]
+    mirror = next(h for h in found.hypotheses if h.order == (best.order[0], best.order[4], best.order[3], best.order[2], best.order[1]))
+    # The GFE cannot tell a symmetric body from its mirror; the body's directions can, by a margin.
+    assert mirror.distance == pytest.approx(best.distance)
+    assert best.hands > 0.5 and best.feet > 0.5 and mirror.hands < -0.5 and mirror.feet < -0.5
+    assert mirror.cost > 1.0 and found.parts["sides"] == 1.0
+    # Single swaps (only the hands, or only the feet) differ in the GFE itself.
+    swaps = [h for h in found.hypotheses if h.order[0] == best.order[0] and set(h.order) == set(best.order) and h not in (best, mirror)]
+    assert swaps and all(h.distance > 1.02 * best.distance and h.cost > 1.0 for h in swaps)
+
+
+def test_asking_for_another_hypothesis_follows_it(faust_mesh, template):
+    mesh, found, _ = faust_mesh
+    second = detect_landmarks(mesh, EmbeddingSpec().solver(mesh), template[2], hypothesis=1)
+    assert second.chosen == 1 and tuple(second.hypotheses[1].order) == found.hypotheses[1].order
+    assert not np.array_equal(second.extremities.indices, found.extremities.indices)
+    with pytest.raises(ConfigError, match="hypothesis 999"):
+        detect_landmarks(mesh, EmbeddingSpec().solver(mesh), template[2], hypothesis=999)
+
+
+@pytest.mark.parametrize(
+    "turn, up",
+    [
+        ([0.0, 0.0, -np.pi / 2], [1.0, 0.0, 0.0]),  # lying along x (FAUST's y-up turned onto x)
+        ([np.pi, 0.0, 0.0], [0.0, -1.0, 0.0]),  # upside down
+        ([np.pi / 2, 0.0, 0.0], [0.0, 0.0, 1.0]),  # z up, as Anny and Blender stand
+    ],
+)
+def test_up_and_sides_come_from_the_body_not_its_pose_in_space(faust_mesh, template, turn, up):
+    from scipy.spatial.transform import Rotation
+
+    mesh, _, truth = faust_mesh
+    rot = Rotation.from_rotvec(turn)
+    turned = type(mesh)(rot.apply(mesh.vertices), mesh.faces, name="turned")
+    found = detect_landmarks(turned, EmbeddingSpec().solver(turned), template[2])
+    assert found.up @ np.asarray(up) > 0.95
+    assert found.front @ rot.apply([0.0, 0.0, 1.0]) > 0.9  # FAUST faces +z
+    assert _sides_right(turned.vertices, found.landmarks, {k: rot.apply(v) for k, v in truth.items()})
+
+
+def test_clasped_hands_on_a_scan_leave_the_labelling_in_doubt(faust_dir, template):
+    """tr_reg_016 holds its hands together: on a scan the two hands touch and their geodesics
+    mix, so the detector must not be sure, and the right labelling must be among its rivals."""
+    mesh = load_shape(faust_dir / "tr_reg_016.off", kind="mesh")
+    raw = scan_mesh(mesh, "body_scanner", seed=0).to_point_cloud("tr_reg_016")
+    cloud, _ = clean_point_cloud(raw, CleanupConfig(target_points=20000))
+    solver = EmbeddingSpec().solver(cloud)
+    found = detect_landmarks(cloud, solver, template[2])
+    truth = dict(zip(template[1].names, mesh.vertices[template[1].indices]))
+    assert found.confidence < 1.0 and found.alternatives >= 1
+    right = [k for k, h in enumerate(found.hypotheses[: found.alternatives + 1]) if _sides_right(cloud.points, detect_landmarks(cloud, solver, template[2], hypothesis=k).landmarks, truth)]
+    assert right, "the right labelling is not among the hypotheses within the margins"
