@@ -84,6 +84,10 @@ class FitConfig:
         fit_scale: estimate a global scale too (off: the scan is in metres, the model's shape
             carries its size).
         min_confidence: correspondences below it are left out.
+        landmark_weight: weight, in the correspondence stages (not the refine rounds), of the
+            distance from each of the body's landmark vertices to the scan's (0: off; needs
+            ``landmarks``), under a Geman-McClure kernel of scale ``landmark_sigma``.
+        landmark_sigma: that kernel's scale (m).
         seed: seeds torch (the fit itself has no randomness; this keeps it so).
     """
 
@@ -104,16 +108,18 @@ class FitConfig:
     tangential_weight: float = 0.03
     fit_scale: bool = False
     min_confidence: float = 0.0
+    landmark_weight: float = 0.0
+    landmark_sigma: float = 0.1
     seed: int = 0
 
     def __post_init__(self):
         for name in ("global_steps", "pose_steps", "shape_steps", "refine_rounds", "refine_steps"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"fit.{name} must be >= 0, got {getattr(self, name)}")
-        for name in ("lr", "sigma", "sigma_start", "refine_sigma"):
+        for name in ("lr", "sigma", "sigma_start", "refine_sigma", "landmark_sigma"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"fit.{name} must be > 0, got {getattr(self, name)}")
-        for name in ("pose_prior", "shape_prior"):
+        for name in ("pose_prior", "shape_prior", "landmark_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"fit.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.tangential_weight <= 1.0:
@@ -205,6 +211,7 @@ class _Terms:
     scan_points: object = None
     scan_normals: object = None
     seen: object = None
+    landmarks: bool = False
 
 
 def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -240,6 +247,7 @@ def fit_body(
     progress: bool = True,
     normals: np.ndarray | None = None,
     boundary: np.ndarray | None = None,
+    landmarks: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> BodyFit:
     """Fit ``body`` to scan ``points`` given their template surface points (module doc).
 
@@ -256,6 +264,8 @@ def fit_body(
             (:func:`scan_boundary`). A model vertex whose nearest scan point is one of them lies
             over a part the scanner did not see (the top of the head, the soles) and is left out
             of the model -> scan term, which would otherwise pull it in to the rim.
+        landmarks: optional (model vertex indices (L,), scan positions (L, 3)) pairs for the
+            landmark term (``config.landmark_weight``).
     """
     import torch
     from scipy.spatial import cKDTree
@@ -273,6 +283,11 @@ def fit_body(
         boundary = np.asarray(boundary, dtype=bool).ravel()
         if boundary.shape != (len(x),):
             raise FuseregError(f"fit: {len(x)} scan points but a boundary mask of shape {boundary.shape}")
+    lm_idx = lm_pos = None
+    if landmarks is not None and config.landmark_weight > 0:
+        lm_idx, lm_pos = np.asarray(landmarks[0], dtype=np.int64).ravel(), np.asarray(landmarks[1], dtype=np.float64)
+        if lm_pos.shape != (len(lm_idx), 3) or not np.isfinite(lm_pos).all() or lm_idx.min() < 0 or lm_idx.max() >= body.n_vertices:
+            raise FuseregError(f"fit: landmarks need {len(lm_idx)} model vertices in [0, {body.n_vertices}) and ({len(lm_idx)}, 3) finite positions")
     conf = np.where(conf >= config.min_confidence, conf, 0.0)
     if np.count_nonzero(conf) < 10:
         raise FuseregError(f"fit: only {np.count_nonzero(conf)} correspondences above confidence {config.min_confidence}")
@@ -296,6 +311,8 @@ def fit_body(
     pose_weight = torch.as_tensor(1.0 / body.pose_spread() ** 2, dtype=dt)[:, None]
     x_t = torch.as_tensor(x, dtype=dt)
     conf_t = torch.as_tensor(conf, dtype=dt)
+    lm_idx_t = None if lm_idx is None else torch.as_tensor(lm_idx)
+    lm_pos_t = None if lm_pos is None else torch.as_tensor(lm_pos, dtype=dt)
 
     def full_pose():
         p = torch.zeros(body.n_joints, 3, dtype=dt)
@@ -323,6 +340,9 @@ def fit_body(
             # Model -> scan: a body part longer or wider than the scan's finds no scan points.
             r2 = squared(v - terms.scan_points, terms.scan_normals)
             data = data + config.model_to_scan * (terms.seen * robust(r2, terms.sigma)).mean() / _SIGMA_REF**2
+        if terms.landmarks:
+            r2 = ((v[lm_idx_t] - lm_pos_t) ** 2).sum(dim=1)
+            data = data + config.landmark_weight * robust(r2, config.landmark_sigma).mean() / _SIGMA_REF**2
         prior = config.pose_prior * (pose_weight * pose**2).sum() + config.shape_prior * (((shape - mean_shape) / span) ** 2).sum()
         return data + prior
 
@@ -335,7 +355,7 @@ def fit_body(
     normals_t = None if normals is None else torch.as_tensor(normals, dtype=dt)
     scan_tree = cKDTree(x)
     with bar(total=total, desc=f"fitting {body.name}", disable=not progress) as pbar:
-        terms = _Terms(torch.as_tensor(tri), torch.as_tensor(bary, dtype=dt), config.sigma)
+        terms = _Terms(torch.as_tensor(tri), torch.as_tensor(bary, dtype=dt), config.sigma, landmarks=lm_idx is not None)
         for name, steps, variables in stages:
             if not name.startswith("refine"):
                 terms = dataclasses.replace(terms, sigma=config.sigma)

@@ -5,33 +5,68 @@ changed setting recomputes only what depends on it) and gathers its results into
 
     params.json, params.npz      fitted body parameters (model, shape, pose, rotation, translation, scale)
     fitted_body.ply              the fitted body mesh
-    scan_cleaned.ply             the scan after cleanup, coloured by its template points
+    scan_cleaned.ply             the scan after cleanup (a mesh stays a mesh), coloured by its template points
     reposed_lbs.ply              the scan in the target pose, inverse-then-forward skinning
     reposed_offsets.ply          the same with the paper's per-point offsets
-    correspondence.npz           each cleaned scan point's template triangle, barycentric, confidence
+    correspondence.npz           the correspondence the fit gives: each cleaned scan point's template
+                                 triangle, barycentric, template point, nearest template vertex,
+                                 distance to the fitted body (m) and confidence
+    correspondence_fuse.npz      the FUSE map that started the fit (same fields; distance in embedding units)
+    landmarks.json               the template's landmarks read off the fitted body, as positions in the
+                                 scan file's own frame and units (pass it back with --landmarks)
     residuals.npy                each cleaned scan point's distance to the fitted surface (m)
     correspondence.png, fit.png, residuals.png, reposed.png
     summary.json, report.md
+
+**Never silent.** Every fit is judged (:mod:`fusereg.plausibility`), and a landmark labelling in
+doubt is acted on: when the detector's runner-up hypotheses lie within its margins, or the fit
+of the best one fails the tests, the runner-ups are fitted too (up to ``max_attempts``, each in
+``OUT/attempts/hK``, sharing the nodes before the landmarks) and the best plausible fit wins.
+Two plausible fits of different bodies within ``arbitration_margin`` of each other leave the
+labelling undecided. A registration with no plausible fit, an undecided labelling, or no five
+extremities to label has ``"status": "failed"`` and its ``reasons`` in ``summary.json`` and
+``report.md`` (with the pictures of its best attempt, to see why), writes none of the result
+files above, and ``fusereg register`` exits with code 3.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
 import shutil
 from pathlib import Path
 
 import numpy as np
 
 from fusereg.body.model import NAMED_POSES
-from fusereg.errors import ConfigError
+from fusereg.errors import ConfigError, LandmarkError
 from fusereg.io import atomic_path, read_json, write_json, write_npz
 
-__all__ = ["Registration", "register_scan", "write_report", "GRAPH"]
+__all__ = ["Registration", "register_scan", "write_report", "GRAPH", "FAILED_EXIT_CODE"]
+
+log = logging.getLogger(__name__)
 
 #: The graph ``register`` runs.
 GRAPH = Path(__file__).resolve().parents[1] / "pipelines" / "scan_to_body.yaml"
+#: Exit code of ``fusereg register`` when the registration failed its tests (2: bad input).
+FAILED_EXIT_CODE = 3
 
 _PICTURES = {"correspondence_picture": "correspondence.png", "fit_picture": "fit.png", "residual_picture": "residuals.png", "reposed_picture": "reposed.png"}
+# What an attempt needs to be judged: everything up to the verdict, no pictures, no re-posing.
+_JUDGED = (
+    "raw_scan",
+    "cleaned",
+    "template",
+    "scan_landmarks",
+    "scan_gfe",
+    "template_gfe",
+    "template_flow",
+    "scan_flow",
+    "correspondence",
+    "body_fit",
+    "verdict",
+    "summary",
+)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,14 +76,24 @@ class Registration:
     Attributes:
         out_dir: the output folder.
         files: short name -> path of each result (see module doc).
-        summary: the fit's figures (``summary.json``).
-        run: the pipeline run (:class:`fusereg.pipeline.runner.RunResult`).
+        summary: ``summary.json``: the fit's figures, ``status`` ("ok" or "failed"), ``reasons``
+            and the ``attempts`` made.
+        run: the pipeline run of the chosen attempt (:class:`fusereg.pipeline.runner.RunResult`),
+            None when no fit was made.
     """
 
     out_dir: Path
     files: dict
     summary: dict
     run: object
+
+    @property
+    def ok(self) -> bool:
+        return self.summary.get("status") == "ok"
+
+    @property
+    def reasons(self) -> list[str]:
+        return list(self.summary.get("reasons", []))
 
 
 def _copy(src: Path, dst: Path) -> Path:
@@ -69,6 +114,8 @@ def register_scan(
     config: str | Path | dict | None = None,
     overrides: tuple[str, ...] = (),
     threads: int | None = None,
+    max_attempts: int = 3,
+    arbitration_margin: float = 0.1,
 ) -> Registration:
     """Register ``scan`` to a body model and re-pose it (module doc).
 
@@ -82,9 +129,16 @@ def register_scan(
         landmarks: the scan's landmarks JSON, instead of detecting them.
         config, overrides: settings for the graph's nodes, as for ``fusereg run``.
         threads: torch CPU threads.
-    """
-    from fusereg.pipeline import load_graph, run_graph
+        max_attempts: landmark labellings fitted at most (module doc).
+        arbitration_margin: two plausible fits of different bodies whose scores differ by less
+            than this share leave the labelling undecided.
 
+    Returns the :class:`Registration`; ``registration.ok`` is False when it failed (module doc).
+    """
+    from fusereg.pipeline import load_graph
+
+    if max_attempts < 1 or not 0 <= arbitration_margin < 1:
+        raise ConfigError(f"max_attempts must be >= 1 and arbitration_margin in [0, 1), got {max_attempts}, {arbitration_margin}")
     out_dir = Path(out_dir)
     inputs: dict[str, str | Path] = {"scan": scan}
     sets = [f"body={body}", f"gender={gender}"]
@@ -102,19 +156,107 @@ def register_scan(
         raise ConfigError(f"pose {str(pose)!r}: neither a named pose {list(NAMED_POSES)} nor a pose file")
     if landmarks is not None:
         inputs["scan_landmarks"] = landmarks
-    graph = load_graph(GRAPH, config, sets + list(overrides))
-    run = run_graph(graph, inputs, out_dir / "run", threads=threads)
-    return _export(run, out_dir)
+    base = sets + list(overrides)
+    graph = lambda k: load_graph(GRAPH, config, base + [f"scan_landmarks.hypothesis={k}"])
+    load_graph(GRAPH, config, base)  # bad settings are refused before any work
+    return _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin).register()
 
 
-def _export(run, out_dir: Path) -> Registration:
+@dataclasses.dataclass
+class _Attempts:
+    """The attempts of one registration (module doc)."""
+
+    graph: object
+    inputs: dict
+    out_dir: Path
+    threads: int | None
+    max_attempts: int
+    margin: float
+
+    def folder(self, k: int) -> Path:
+        return self.out_dir / ("run" if k == 0 else f"attempts/h{k}")
+
+    def judge(self, k: int):
+        """Run hypothesis k up to its verdict: (run, summary)."""
+        from fusereg.pipeline import run_graph
+
+        reuse = () if k == 0 else (self.out_dir / "run",)
+        run = run_graph(self.graph(k).subgraph(_JUDGED), self.inputs, self.folder(k), reuse=reuse, report=False, threads=self.threads)
+        return run, read_json(run.output("summary"))
+
+    def register(self) -> Registration:
+        from fusereg.pipeline import run_graph
+        from fusereg.pipeline.runner import NodeError
+
+        try:
+            first, summary = self.judge(0)
+        except NodeError as exc:
+            if isinstance(exc.__cause__, LandmarkError):
+                return self.failed([f"no landmark labelling: {exc.__cause__}"], [], None)
+            raise
+        tried = [(0, first, summary)]
+        detected = summary["landmarks"].get("source") == "detected"
+        within = summary["landmarks"].get("alternatives", 0)
+        k = 1
+        while detected and k < self.max_attempts and (k <= within or not any(s["status"] == "ok" for _, _, s in tried)):
+            try:
+                run, s = self.judge(k)
+            except NodeError as exc:  # e.g. fewer hypotheses than asked for
+                log.info("attempt with hypothesis %d: %s", k, exc)
+                break
+            tried.append((k, run, s))
+            k += 1
+        attempts = [{"hypothesis": k, "status": s["status"], "score": s["check_score"], "reasons": s["reasons"]} for k, _, s in tried]
+        for a in attempts:
+            log.info(
+                "landmark hypothesis %d: %s (score %.1f)%s", a["hypothesis"], a["status"], a["score"], "; " + "; ".join(a["reasons"]) if a["reasons"] else ""
+            )
+        ok = sorted((t for t in tried if t[2]["status"] == "ok"), key=lambda t: t[2]["check_score"])
+        reasons = []
+        if not ok:
+            best = min(tried, key=lambda t: t[2]["check_score"])
+            reasons = [f"no plausible fit among {len(tried)} landmark labelling(s)"] + list(tried[0][2]["reasons"])
+        else:
+            best = ok[0]
+            if len(ok) > 1 and ok[1][2]["check_score"] < (1 + self.margin) * best[2]["check_score"] and self._differ(best[1], ok[1][1]):
+                scores = f"scores {best[2]['check_score']:.1f} and {ok[1][2]['check_score']:.1f}"
+                reasons = [f"landmark hypotheses {best[0]} and {ok[1][0]} fit different bodies equally well ({scores}): the labelling is undecided"]
+        chosen = best[0]
+        reuse = () if chosen == 0 else (self.folder(chosen),)
+        run = run_graph(self.graph(chosen), self.inputs, self.out_dir / "run", reuse=reuse, threads=self.threads)
+        summary = read_json(run.output("summary")) | {"attempts": attempts, "chosen_hypothesis": chosen}
+        if reasons:
+            return self.failed(reasons, attempts, run, summary)
+        return _export(run, self.out_dir, summary)
+
+    @staticmethod
+    def _differ(run_a, run_b, limit: float = 0.03) -> bool:
+        """Whether two attempts fitted bodies more than ``limit`` m apart (mean vertex distance)."""
+        from fusereg.pipeline.kinds import KINDS
+
+        a, b = (KINDS["body_fit"].load(r.output("body_fit")).vertices for r in (run_a, run_b))
+        return float(np.linalg.norm(a - b, axis=1).mean()) > limit
+
+    def failed(self, reasons: list[str], attempts: list, run, summary: dict | None = None) -> Registration:
+        """Write the failure's summary, report and (with a run) its pictures; nothing else."""
+        summary = (summary or {}) | {"status": "failed", "reasons": reasons, "attempts": attempts}
+        log.warning("registration failed: %s", "; ".join(reasons))
+        files = {}
+        if run is not None:
+            for node, name in _PICTURES.items():
+                files[name] = _copy(run.output(node), self.out_dir / name)
+        files["summary.json"] = write_json(self.out_dir / "summary.json", summary)
+        files["report.md"] = write_report(self.out_dir / "report.md", summary, run)
+        return Registration(self.out_dir, files, summary, run)
+
+
+def _export(run, out_dir: Path, summary: dict) -> Registration:
     """Gather the run's results under readable names (module doc)."""
     from fusereg.pipeline.kinds import KINDS
     from fusereg.shapes import save_shape
     from fusereg.stages import color_by_template
 
     fit = KINDS["body_fit"].load(run.output("body_fit"))
-    summary = read_json(run.output("summary"))
     files = {}
     params = fit.params
     # The summary's copy also names shape values and joints (the summary stage built the model).
@@ -132,14 +274,17 @@ def _export(run, out_dir: Path) -> Registration:
     for node, name in (("reposed_lbs", "reposed_lbs.ply"), ("reposed_offsets", "reposed_offsets.ply")):
         files[name] = _copy(run.output(node), out_dir / name)
     cleaned = KINDS["shape"].load(run.output("cleaned", "scan"))
-    corr = KINDS["template_map"].load(run.output("correspondence"))
+    corr = KINDS["template_map"].load(run.output("final_correspondence"))
     template = KINDS["shape"].load(run.output("template", "template"))
     colored = color_by_template(cleaned, template, corr)
     files["scan_cleaned.ply"] = save_shape(colored.shape, out_dir / "scan_cleaned.ply", colors=colored.colors)
-    files["correspondence.npz"] = _copy(run.output("correspondence"), out_dir / "correspondence.npz")
-    with atomic_path(out_dir / "residuals.npy") as tmp:
-        with open(tmp, "wb") as fh:
-            np.save(fh, fit.surface_distance, allow_pickle=False)
+    files["correspondence.npz"] = _copy(run.output("final_correspondence"), out_dir / "correspondence.npz")
+    files["correspondence_fuse.npz"] = _copy(run.output("correspondence"), out_dir / "correspondence_fuse.npz")
+    files["landmarks.json"] = write_json(
+        out_dir / "landmarks.json", _landmarks_file(read_json(run.output("fit_landmarks")), read_json(run.output("cleaned", "report")))
+    )
+    with atomic_path(out_dir / "residuals.npy") as tmp, open(tmp, "wb") as fh:
+        np.save(fh, fit.surface_distance, allow_pickle=False)
     files["residuals.npy"] = out_dir / "residuals.npy"
     for node, name in _PICTURES.items():
         files[name] = _copy(run.output(node), out_dir / name)
@@ -148,43 +293,74 @@ def _export(run, out_dir: Path) -> Registration:
     return Registration(out_dir, files, summary, run)
 
 
-def write_report(path: Path, summary: dict, run, extra: str = "") -> Path:
-    s = summary["scan_to_surface_mm"]
-    r = summary["correspondence_residual_mm"]
-    times = "\n".join(f"| {name} | {res.status} | {res.seconds:.2f} |" for name, res in run.nodes.items())
-    text = f"""# Scan registration: {summary["model"]} body
+def _landmarks_file(fitted: dict, cleanup: dict) -> dict:
+    """landmarks.json: the fitted body's landmarks as positions in the scan file's frame and units
+    (the cleaned scan is the file's, scaled to metres), in the landmarks file format."""
+    scale = float(cleanup["scale"])
+    positions = {n: [round(c / scale, 6) for c in p] for n, p in zip(fitted["names"], fitted["positions"])}
+    return {
+        "landmarks": positions,
+        "order": fitted["names"],
+        "units": cleanup["units"],
+        "source": "the template's landmarks read off the fitted body (fusereg register)",
+        "scan_cleaned_indices": dict(zip(fitted["names"], fitted["scan_indices"])),
+        "scan_distance_mm": dict(zip(fitted["names"], fitted["scan_distance_mm"])),
+    }
 
-{extra}## Fit
+
+def write_report(path: Path, summary: dict, run, extra: str = "") -> Path:
+    """``report.md``: the status first, then the fit's figures and pictures (when there is a fit)."""
+    status = summary.get("status", "ok")
+    lines = [f"# Scan registration: {summary.get('model', 'body')} body", "", f"**Status: {status}**", ""]
+    if summary.get("reasons"):
+        lines += [f"- {r}" for r in summary["reasons"]] + [""]
+    if status != "ok":
+        lines += ["This registration is not to be used: no result files were written. The pictures show its best attempt.", ""]
+    lm = summary.get("landmarks")
+    if lm:
+        parts = ", ".join(f"{k} {v:.2f}" for k, v in lm.get("parts", {}).items())
+        lines += [f"Landmarks: {lm.get('source')}, confidence {lm.get('confidence', 1.0):.2f}" + (f" ({parts})" if parts else "") + "."]
+        for a in summary.get("attempts", []):
+            why = f": {'; '.join(a['reasons'])}" if a["reasons"] else ""
+            lines.append(f"- labelling hypothesis {a['hypothesis']}: {a['status']}, score {a['score']:.1f}{why}")
+        lines.append("")
+    lines.append(extra)
+    if "scan_to_surface_mm" in summary:
+        s, r = summary["scan_to_surface_mm"], summary["correspondence_residual_mm"]
+        c = summary.get("checks", {})
+        parts = ", ".join(f"{k} {v:.1f}" for k, v in c.get("part_distance_mm", {}).items() if v is not None)
+        lines.append(f"""## Fit
 
 | figure | value |
 |---|---|
 | scan points | {summary["points"]} |
 | scan to fitted surface, mean / median / 95th percentile (mm) | {s["mean"]:.1f} / {s["median"]:.1f} / {s["p95"]:.1f} |
-| scan point to its corresponding body point, mean / median (mm) | {r["mean"]:.1f} / {r["median"]:.1f} |
-| share of correspondences the fit down-weighted as bad | {summary["share_downweighted"]:.2f} |
+| share of scan points more than 3 cm from the fit | {c.get("far_share", float("nan")):.3f} |
+| share of the fitted body more than 3 cm from the scan (seen parts) | {c.get("uncovered_share", float("nan")):.3f} |
+| around each extremity, scan to fit (mm) | {parts} |
+| scan point to its FUSE body point, mean / median (mm) | {r["mean"]:.1f} / {r["median"]:.1f} |
 | fit time (s) | {summary["fit_seconds"]:.1f} |
 
 ![scan over the fitted body](fit.png)
 
 ![scan to fitted surface, mm](residuals.png)
 
-## Correspondence with the template
+## Correspondence with the template (from the fit)
 
 ![template colours on the scan](correspondence.png)
 
 ## The scan re-posed (inverse-then-forward skinning)
 
 ![re-posed scan](reposed.png)
-
-## Pipeline nodes
-
-| node | status | seconds |
-|---|---|---|
-{times}
-
-Files: params.json / params.npz (fitted parameters), fitted_body.ply, scan_cleaned.ply,
-reposed_lbs.ply, reposed_offsets.ply, correspondence.npz, residuals.npy, summary.json.
-"""
+""")
+    if run is not None:
+        times = "\n".join(f"| {name} | {res.status} | {res.seconds:.2f} |" for name, res in run.nodes.items())
+        lines.append(f"## Pipeline nodes\n\n| node | status | seconds |\n|---|---|---|\n{times}\n")
+    if status == "ok":
+        lines.append(
+            "Files: params.json / params.npz (fitted parameters), fitted_body.ply, scan_cleaned.ply, reposed_lbs.ply, "
+            "reposed_offsets.ply, correspondence.npz (from the fit), correspondence_fuse.npz (FUSE), landmarks.json, residuals.npy, summary.json."
+        )
     with atomic_path(path) as tmp:
-        Path(tmp).write_text(text)
+        Path(tmp).write_text("\n".join(lines) + "\n")
     return path

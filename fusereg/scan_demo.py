@@ -58,7 +58,7 @@ def run_scan_demo(
     ``config`` and ``overrides`` set the scan_to_body graph's parameters, as for ``fusereg run``.
     """
     from fusereg.body import create_body, random_body
-    from fusereg.io import read_json, write_json
+    from fusereg.io import write_json
     from fusereg.pipeline.kinds import KINDS
     from fusereg.registration import write_report, register_scan
     from fusereg.scanner import PROFILES, save_scan, scan_mesh
@@ -80,26 +80,32 @@ def run_scan_demo(
 
     reg = register_scan(scan_path, out_dir, pose=pose, threads=threads, config=config, overrides=tuple(overrides))
     run = reg.run
-    fit = KINDS["body_fit"].load(run.output("body_fit"))
-    reposed = {m: KINDS["colored"].load(run.output(f"reposed_{m}")).shape.points for m in ("lbs", "offsets")}
-    errors = truth_errors(body, true_params, fit.vertices, reposed, body.pose(pose))
-    cleaned = KINDS["shape"].load(run.output("cleaned", "scan"))
-    found = KINDS["landmarks"].load(run.output("scan_landmarks", "landmarks"))
-    true_lm = truth_mesh.vertices[body.landmarks().indices]
-    lm_err = np.linalg.norm(cleaned.points[found.reorder(body.landmarks().names).indices] - true_lm, axis=1)
-    errors["landmark_error_mm"] = {n: round(float(1000 * e), 1) for n, e in zip(body.landmarks().names, lm_err)}
     seconds = time.perf_counter() - t0
     summary = {
-        "truth_errors": errors,
-        "fit": read_json(run.output("summary")),
+        "status": reg.summary["status"],
+        "reasons": reg.reasons,
+        "truth_errors": None,
+        "fit": reg.summary,
         "true_phenotype": phenotype,
         "seed": seed,
         "pose": pose,
         "scan_points": len(scan.points),
         "seconds": round(seconds, 1),
     }
+    extra = ""
+    if run is not None:  # a fit was made (also when it failed its tests: the truth shows how far off)
+        fit = KINDS["body_fit"].load(run.output("body_fit"))
+        reposed = {m: KINDS["colored"].load(run.output(f"reposed_{m}")).shape.points for m in ("lbs", "offsets")}
+        errors = truth_errors(body, true_params, fit.vertices, reposed, body.pose(pose))
+        cleaned = KINDS["shape"].load(run.output("cleaned", "scan"))
+        found = KINDS["landmarks"].load(run.output("scan_landmarks", "landmarks"))
+        true_lm = truth_mesh.vertices[body.landmarks().indices]
+        lm_err = np.linalg.norm(cleaned.points[found.reorder(body.landmarks().names).indices] - true_lm, axis=1)
+        errors["landmark_error_mm"] = {n: round(float(1000 * e), 1) for n, e in zip(body.landmarks().names, lm_err)}
+        summary["truth_errors"] = errors
+        extra = _truth_section(errors, phenotype, fit.params, body, seconds)
     write_json(out_dir / "demo_summary.json", summary)
-    write_report(out_dir / "report.md", reg.summary, run, extra=_truth_section(errors, phenotype, fit.params, body, seconds))
+    write_report(out_dir / "report.md", reg.summary, run, extra=extra)
     return summary
 
 

@@ -23,6 +23,7 @@ from fusereg.flow.config import ArchConfig, ODEConfig, TrainConfig
 from fusereg.flow.shape_flow import ShapeFlow
 from fusereg.landmark_detection import DetectorConfig
 from fusereg.landmarks import Landmarks
+from fusereg.plausibility import PlausibilityConfig
 from fusereg.shapes import ColoredShape, PointCloud, TriangleMesh
 from fusereg.template import TemplateCorrespondence
 from fusereg.viz import Picture
@@ -239,31 +240,25 @@ def render_error_map(
     return viz.picture_of(viz.render_error, source.points, faces, values, title=f"{label}: {source.name}", label=label, up=up, front=front)
 
 
-def load_scan(path: Path) -> PointCloud:
-    """Read a raw scan as a point cloud; a mesh (often with holes and defects) gives its vertices.
-
-    Scans are handled as clouds throughout, so a mesh's defects (non-manifold edges, holes,
-    duplicate vertices) cannot break the geodesics; its vertex normals are kept.
-    """
+def load_scan(path: Path) -> Shape:
+    """Read a raw scan: a point cloud, or a mesh (which :func:`clean_scan` keeps a mesh when it is
+    clean enough, and otherwise cleans as the cloud of its vertices)."""
     from fusereg.shapes import load_shape as _load
 
-    shape = _load(path)
-    if isinstance(shape, PointCloud):
-        return shape
-    import trimesh
-
-    normals = trimesh.Trimesh(shape.vertices, shape.faces, process=False).vertex_normals
-    log.info("%s: mesh scan treated as a point cloud of its %d vertices", path, len(shape.vertices))
-    return PointCloud(shape.vertices, np.asarray(normals), name=shape.name)
+    return _load(path)
 
 
-def clean_scan(scan: PointCloud, *, cleanup: CleanupConfig = CleanupConfig()) -> tuple[PointCloud, dict]:
-    """Scan cleanup (units, floor, clutter, outliers, downsampling, normals; see fusereg.cleanup)."""
-    from fusereg.cleanup import clean_point_cloud
+def clean_scan(scan: Shape, *, cleanup: CleanupConfig = CleanupConfig()) -> tuple[Shape, dict]:
+    """Scan cleanup (units, floor, clutter, outliers, downsampling, normals; see fusereg.cleanup).
 
-    cloud, report = clean_point_cloud(scan, cleanup)
+    A mesh stays a mesh when it passes :func:`fusereg.cleanup.clean_mesh`'s tests; the report's
+    ``representation`` says which it became, and ``note`` why a mesh became a cloud.
+    """
+    from fusereg.cleanup import clean_mesh, clean_point_cloud
+
+    cleaned, report = clean_mesh(scan, cleanup) if isinstance(scan, TriangleMesh) else clean_point_cloud(scan, cleanup)
     log.info("%s", report.summary())
-    return cloud, report.to_dict()
+    return cleaned, report.to_dict()
 
 
 def detect_landmarks(
@@ -274,6 +269,7 @@ def detect_landmarks(
     *,
     detector: DetectorConfig = DetectorConfig(),
     embedding: EmbeddingSpec = EmbeddingSpec(),
+    hypothesis: int = 0,
 ) -> tuple[Landmarks, Landmarks, Landmarks, dict]:
     """The scan's landmarks, and the landmarks both shapes are embedded with.
 
@@ -281,16 +277,18 @@ def detect_landmarks(
     when given, else detected, see fusereg.landmark_detection), ``scan_embedding`` and
     ``template_embedding`` (what the two GFEs are built on: detected, the labelled extremities of
     both shapes, whose definitions agree by construction; from a file, the file's and the
-    template's landmarks) and ``report``.
+    template's landmarks) and ``report`` (the detection's confidence, margins and scored
+    hypotheses). ``hypothesis``: follow the k-th cheapest labelling (0: the best; a
+    registration tries the others when the best is in doubt).
     """
     from fusereg import landmark_detection as ld
     from fusereg.landmarks import load_landmarks as _load
 
     if landmarks_file is not None:
         lm = _load(landmarks_file, scan.points, shape_name=scan.name)
-        return lm, lm, template_landmarks, {"source": str(landmarks_file), "confidence": 1.0}
+        return lm, lm, template_landmarks, {"source": str(landmarks_file), "confidence": 1.0, "alternatives": 0}
     template_info = ld.template_landmarks(template, template_landmarks, embedding.solver(template), detector)
-    found = ld.detect_landmarks(scan, embedding.solver(scan), template_info, detector)
+    found = ld.detect_landmarks(scan, embedding.solver(scan), template_info, detector, hypothesis=hypothesis)
     return found.landmarks, found.extremities, template_info.extremities, {"source": "detected", **found.to_dict()}
 
 
@@ -397,17 +395,29 @@ def fit_body(
     """Fit the body model to the scan by MSE on its template correspondences (see fusereg.fitting).
 
     The scan's outward normals give the refine rounds' point-to-plane distances, and its hole
-    rims (:func:`fusereg.fitting.scan_boundary`) the body parts the scanner did not see.
+    rims (:func:`fusereg.fitting.scan_boundary`; on a mesh, the vertices of edges with one
+    triangle) the body parts the scanner did not see.
     """
     from fusereg.differential import outward_normals
     from fusereg.fitting import fit_body as fit_to_scan
-    from fusereg.fitting import scan_boundary
 
     model = _body(body, model_file, gender)
     c = correspondence
     normals = outward_normals(scan)
-    boundary = scan_boundary(scan.points, normals) if fit.model_to_scan > 0 else None
+    boundary = _rims(scan, normals) if fit.model_to_scan > 0 else None
     return fit_to_scan(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary)
+
+
+def _rims(scan: Shape, normals: np.ndarray | None = None) -> np.ndarray:
+    """(P,) bool: the scan points on a hole's rim (a mesh's boundary edges; a cloud's
+    :func:`fusereg.fitting.scan_boundary`)."""
+    from fusereg.differential import outward_normals
+    from fusereg.fitting import scan_boundary
+    from fusereg.topology import boundary_vertices
+
+    if isinstance(scan, TriangleMesh):
+        return boundary_vertices(scan.faces, len(scan.points))
+    return scan_boundary(scan.points, outward_normals(scan) if normals is None else normals)
 
 
 def repose_scan(
@@ -428,7 +438,7 @@ def repose_scan(
     ``attach``: each scan point follows the body at its nearest point on the fitted surface
     (default: within millimetres of the scan, so it picks the right body part far more often than
     the dense map, whose points can be centimetres off) or at its template correspondence.
-    Coloured by the body point each scan point follows.
+    Coloured by the body point each scan point follows; a mesh scan stays a mesh.
     """
     from fusereg.fitting import closest_surface
     from fusereg.reposing import repose_scan as repose
@@ -442,7 +452,52 @@ def repose_scan(
         tri, bary = correspondence.triangle, correspondence.barycentric
     moved = repose(model, fit.params, scan.points, tri, bary, target, method)
     colors = correspondence_colors(np.vstack([moved.body.vertices, moved.points]))[len(moved.body.vertices) :]
-    return ColoredShape(PointCloud(moved.points, name=f"{scan.name}_{method}"), colors)
+    name = f"{scan.name}_{method}"
+    shape = TriangleMesh(moved.points, scan.faces, name=name) if isinstance(scan, TriangleMesh) else PointCloud(moved.points, name=name)
+    return ColoredShape(shape, colors)
+
+
+def assess_registration(scan: Shape, fit: BodyFit, template: TriangleMesh, template_landmarks: Landmarks, *, checks: PlausibilityConfig = PlausibilityConfig()) -> dict:
+    """Is the fit a plausible registration of the scan? The tests and limits of
+    :mod:`fusereg.plausibility`; ``status`` "ok" or "failed" with the reasons."""
+    from fusereg.plausibility import assess_fit, body_regions
+
+    regions = body_regions(template, template_landmarks, checks.part_radius)
+    return assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks).to_dict()
+
+
+def fit_correspondence(scan: Shape, fit: BodyFit, template: TriangleMesh, *, scale: float = 0.02) -> TemplateCorrespondence:
+    """The correspondence the fit gives: each scan point's closest point on the fitted body, whose
+    triangles are the template's, so the same triangle and barycentric weights place it on the
+    template. ``distance`` is that closest-point distance (metres) and ``confidence``
+    ``exp(-(distance / scale)^2 / 2)``."""
+    import time
+
+    from fusereg.fitting import closest_surface
+
+    t0 = time.perf_counter()
+    tri, bary, dist = closest_surface(fit.vertices, fit.faces, scan.points)
+    points = np.einsum("nk,nkd->nd", bary, template.vertices[template.faces[tri]])
+    corners = template.faces[tri]
+    vertex = corners[np.arange(len(tri)), np.argmax(bary, axis=1)]
+    confidence = np.exp(-0.5 * (dist / scale) ** 2)
+    return TemplateCorrespondence(tri, bary, points, vertex, dist, confidence, "fit", time.perf_counter() - t0)
+
+
+def fitted_landmarks(scan: Shape, fit: BodyFit, template_landmarks: Landmarks) -> dict:
+    """The template's landmarks read off the fitted body: their positions (metres, the cleaned
+    scan's frame), the nearest scan point of each and its distance."""
+    from scipy.spatial import cKDTree
+
+    lm = template_landmarks
+    positions = fit.vertices[lm.indices]
+    gap, nearest = cKDTree(scan.points).query(positions)
+    return {
+        "names": list(lm.names),
+        "positions": positions.tolist(),
+        "scan_indices": nearest.tolist(),
+        "scan_distance_mm": [round(1000 * float(g), 2) for g in gap],
+    }
 
 
 def render_body_fit(scan: Shape, fit: BodyFit, scan_landmarks: Landmarks | None = None) -> Picture:
@@ -474,12 +529,27 @@ def render_reposed(reposed: ColoredShape, template: TriangleMesh, template_landm
 
 
 def summarize_body_fit(
-    fit: BodyFit, correspondence: TemplateCorrespondence, model_file: Path | None = None, *, body: BodyName = "anny", gender: Gender = "neutral"
+    fit: BodyFit,
+    correspondence: TemplateCorrespondence,
+    verdict: dict | None = None,
+    landmarks_report: dict | None = None,
+    model_file: Path | None = None,
+    *,
+    body: BodyName = "anny",
+    gender: Gender = "neutral",
 ) -> dict:
-    """Figures of a fit without ground truth (mm): residuals, scan-to-surface distances, time, parameters."""
+    """Figures of a fit without ground truth (mm): residuals, scan-to-surface distances, time,
+    parameters; with ``verdict`` (:func:`assess_registration`), its ``status`` and ``reasons``;
+    with ``landmarks_report``, the landmark detection's confidence and margins."""
     model = _body(body, model_file, gender)
     mm = lambda a: round(float(1000 * a), 3)
-    return {
+    out = {}
+    if verdict is not None:
+        out.update(status=verdict["status"], reasons=verdict["reasons"], checks=verdict["figures"], check_score=verdict["score"])
+    if landmarks_report is not None:
+        keys = ("source", "confidence", "parts", "chosen", "alternatives", "up", "front")
+        out["landmarks"] = {k: landmarks_report[k] for k in keys if k in landmarks_report}
+    return out | {
         "model": fit.params.model,
         "points": len(fit.residual),
         "correspondence_residual_mm": {"mean": mm(fit.residual.mean()), "median": mm(np.median(fit.residual))},
@@ -505,18 +575,21 @@ STAGES = {
     "evaluate": (evaluate, ("metrics",), 1),
     "render_correspondence": (render_correspondence, ("picture",), 2),  # 2: body-oriented view
     "render_error_map": (render_error_map, ("picture",), 1),
-    "load_scan": (load_scan, ("scan",), 1),
-    "clean_scan": (clean_scan, ("scan", "report"), 1),
-    "detect_landmarks": (detect_landmarks, ("landmarks", "scan_embedding", "template_embedding", "report"), 2),
+    "load_scan": (load_scan, ("scan",), 2),  # 2: meshes stay meshes
+    "clean_scan": (clean_scan, ("scan", "report"), 2),
+    "detect_landmarks": (detect_landmarks, ("landmarks", "scan_embedding", "template_embedding", "report"), 3),  # 3: labelling over hypotheses
     "template_correspondence": (template_correspondence, ("correspondence",), 1),
     "color_by_template": (color_by_template, ("colored",), 1),
     "render_template_correspondence": (render_template_correspondence, ("picture",), 1),
     "summarize_template_correspondence": (summarize_template_correspondence, ("summary",), 1),
     "body_template": (body_template, ("template", "landmarks"), 1),
     "fit_body": (fit_body, ("fit",), 3),  # 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads
-    "repose_scan": (repose_scan, ("reposed",), 1),
+    "repose_scan": (repose_scan, ("reposed",), 2),
     "render_body_fit": (render_body_fit, ("picture",), 1),
     "render_fit_residuals": (render_fit_residuals, ("picture",), 1),
     "render_reposed": (render_reposed, ("picture",), 1),
-    "summarize_body_fit": (summarize_body_fit, ("summary",), 1),
+    "summarize_body_fit": (summarize_body_fit, ("summary",), 2),  # 2: status, reasons, landmark margins
+    "assess_registration": (assess_registration, ("verdict",), 2),  # 2: limbs passing through each other
+    "fit_correspondence": (fit_correspondence, ("correspondence",), 1),
+    "fitted_landmarks": (fitted_landmarks, ("landmarks",), 1),
 }

@@ -9,11 +9,13 @@
 # onto the body model's template (its mean body at rest), the model is fitted to those
 # correspondences by MSE, and the scan is re-posed both ways: inverse-then-forward skinning
 # (reposed_lbs) and the paper's offsets (reposed_offsets). ``--set pose=A`` or the pose_file
-# input picks another target pose.
+# input picks another target pose. ``verdict`` judges the fit (fusereg.plausibility) and
+# ``final_correspondence`` is the map the fit gives; ``--set scan_landmarks.hypothesis=1``
+# follows the runner-up landmark labelling (``fusereg register`` does so itself when in doubt).
 name: scan_to_body
 description: Raw scan to a fitted body model and the re-posed scan (cleanup, landmarks, FUSE onto the template, MSE fit, re-posing).
 inputs:
-  scan: {description: "the raw scan: point cloud (PLY, PCD, XYZ, NPY) or mesh (its vertices are used)"}
+  scan: {description: "the raw scan: point cloud (PLY, PCD, XYZ, NPY) or mesh (kept a mesh when clean enough)"}
   scan_landmarks: {description: "optional: the scan's landmarks JSON (indices or positions) instead of detecting them", optional: true}
   body_model: {description: "the SMPL-X model file (SMPLX_NEUTRAL.npz) when body=smplx; Anny needs none", optional: true}
   pose_file: {description: "optional: target pose JSON (see fusereg.body.model) instead of the named pose", optional: true}
@@ -58,9 +60,20 @@ nodes:
     stage: repose_scan
     inputs: {scan: cleaned.scan, correspondence: correspondence, fit: body_fit, model_file: inputs.body_model, pose_file: inputs.pose_file}
     params: {method: offsets}
+  verdict:
+    # Is the fit plausible? (fusereg.plausibility: documented tests with limits)
+    stage: assess_registration
+    inputs: {scan: cleaned.scan, fit: body_fit, template: template.template, template_landmarks: template.landmarks}
+  final_correspondence:
+    # The correspondence the fit gives: each scan point's closest point on the fitted body.
+    stage: fit_correspondence
+    inputs: {scan: cleaned.scan, fit: body_fit, template: template.template}
+  fit_landmarks:
+    stage: fitted_landmarks
+    inputs: {scan: cleaned.scan, fit: body_fit, template_landmarks: template.landmarks}
   correspondence_picture:
     stage: render_template_correspondence
-    inputs: {scan: cleaned.scan, template: template.template, correspondence: correspondence, scan_landmarks: scan_landmarks.landmarks, template_landmarks: template.landmarks}
+    inputs: {scan: cleaned.scan, template: template.template, correspondence: final_correspondence, scan_landmarks: scan_landmarks.landmarks, template_landmarks: template.landmarks}
   fit_picture:
     stage: render_body_fit
     inputs: {scan: cleaned.scan, fit: body_fit, scan_landmarks: scan_landmarks.landmarks}
@@ -72,4 +85,4 @@ nodes:
     inputs: {reposed: reposed_lbs, template: template.template, template_landmarks: template.landmarks}
   summary:
     stage: summarize_body_fit
-    inputs: {fit: body_fit, correspondence: correspondence, model_file: inputs.body_model}
+    inputs: {fit: body_fit, correspondence: correspondence, verdict: verdict, landmarks_report: scan_landmarks.report, model_file: inputs.body_model}

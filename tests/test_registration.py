@@ -21,10 +21,11 @@ from fusereg.body import BodyParams, random_body
 from fusereg.cli import main
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.fitting import closest_surface
+from fusereg.landmarks import load_landmarks
 from fusereg.pipeline.kinds import KINDS
-from fusereg.registration import register_scan
+from fusereg.registration import FAILED_EXIT_CODE, register_scan
 from fusereg.reposing import target_params
-from fusereg.scanner import PROFILES, save_scan, scan_mesh
+from fusereg.scanner import PROFILES, load_scan_truth, save_scan, scan_mesh
 from fusereg.shapes import load_shape
 
 FAST = ("train.steps=300", "cleaned.cleanup.target_points=3000", "fit.refine_rounds=1")
@@ -39,6 +40,8 @@ FILES = (
     "reposed_lbs.ply",
     "reposed_offsets.ply",
     "correspondence.npz",
+    "correspondence_fuse.npz",
+    "landmarks.json",
     "residuals.npy",
     "correspondence.png",
     "fit.png",
@@ -95,8 +98,9 @@ def test_register_writes_every_documented_file(anny_body, registered):
     assert 1000 < n < 5000
     for name in ("scan_cleaned.ply", "reposed_lbs.ply", "reposed_offsets.ply"):
         assert len(trimesh.load(out / name, process=False).vertices) == n, name
-    with np.load(out / "correspondence.npz") as npz:
-        assert len(npz["triangle"]) == len(npz["barycentric"]) == len(npz["confidence"]) == n
+    for name in ("correspondence.npz", "correspondence_fuse.npz"):
+        with np.load(out / name) as npz:
+            assert len(npz["triangle"]) == len(npz["barycentric"]) == len(npz["confidence"]) == len(npz["points"]) == n, name
     residuals = np.load(out / "residuals.npy")
     np.testing.assert_array_equal(residuals, fit.surface_distance)
     assert residuals.shape == (n,)
@@ -128,6 +132,72 @@ def test_registered_body_is_near_the_truth(anny_body, truth, registered):
     for method in ("lbs", "offsets"):
         points = KINDS["colored"].load(registered.run.output(f"reposed_{method}")).shape.points
         assert 1000 * closest_surface(t_body.vertices, anny_body.faces, points)[2].mean() < 20.0, method
+
+
+def test_the_registration_is_judged_and_says_so(registered):
+    s = registered.summary
+    assert registered.ok and s["status"] == "ok" and s["reasons"] == [] and registered.reasons == []
+    assert s["attempts"][0]["hypothesis"] == 0 and s["chosen_hypothesis"] in [a["hypothesis"] for a in s["attempts"]]
+    assert all(a["status"] in ("ok", "failed") for a in s["attempts"])
+    assert set(s["checks"]) == {"mean_distance_mm", "far_share", "part_distance_mm", "uncovered_share"}
+    assert s["landmarks"]["source"] == "detected" and 0 <= s["landmarks"]["confidence"] <= 1
+    assert "**Status: ok**" in (registered.out_dir / "report.md").read_text()
+
+
+def _true_template_points(anny_body, truth, cleaned_points) -> np.ndarray:
+    """Each cleaned scan point's true template point: the scanner's hit (triangle, barycentric)
+    on the true body is the same on the template (one topology), taken from the nearest raw hit."""
+    from scipy.spatial import cKDTree
+
+    raw = load_scan_truth(truth["scan"])
+    body = np.flatnonzero(raw.is_body)
+    hit = body[cKDTree(raw.points[body]).query(cleaned_points)[1]]
+    template = anny_body.template()
+    return np.einsum("nk,nkd->nd", raw.barycentric[hit], template.vertices[template.faces[raw.triangle[hit]]])
+
+
+def test_the_correspondence_comes_from_the_fit_and_beats_fuse(anny_body, truth, registered):
+    out = registered.out_dir
+    cleaned = KINDS["shape"].load(registered.run.output("cleaned", "scan"))
+    expected = _true_template_points(anny_body, truth, cleaned.points)
+    fit = KINDS["body_fit"].load(registered.run.output("body_fit"))
+    with np.load(out / "correspondence.npz") as final, np.load(out / "correspondence_fuse.npz") as fuse:
+        assert str(final["method"]) == "fit" and str(fuse["method"]) == "fuse"
+        err = {k: 1000 * np.linalg.norm(m["points"] - expected, axis=1) for k, m in (("fit", final), ("fuse", fuse))}
+        np.testing.assert_allclose(final["distance"], fit.surface_distance, atol=1e-6)  # each point's distance to the fitted body
+    # With these fast settings (seeds 1, 2: FUSE 45-50 mm, the fit 16-19 mm mean): README's figure is the full setting's.
+    assert np.mean(err["fit"]) < 30.0 and np.mean(err["fit"]) < 0.6 * np.mean(err["fuse"])
+
+
+def test_landmarks_json_holds_the_fitted_landmarks_and_reads_back(anny_body, truth, registered):
+    out = registered.out_dir
+    data = json.loads((out / "landmarks.json").read_text())
+    assert data["order"] == list(anny_body.landmarks().names) and data["units"] == "m"
+    fit = KINDS["body_fit"].load(registered.run.output("body_fit"))
+    at = np.array([data["landmarks"][n] for n in data["order"]])
+    np.testing.assert_allclose(at, fit.vertices[anny_body.landmarks().indices], atol=1e-5)
+    # Near the true landmarks (fast settings: measured 12-40 mm), and usable as --landmarks.
+    assert np.linalg.norm(at - truth["vertices"][anny_body.landmarks().indices], axis=1).max() < 0.08
+    cleaned = KINDS["shape"].load(registered.run.output("cleaned", "scan"))
+    lm = load_landmarks(out / "landmarks.json", cleaned.points)
+    assert lm.names == anny_body.landmarks().names and list(lm.indices) == [data["scan_cleaned_indices"][n] for n in lm.names]
+
+
+def test_an_implausible_fit_fails_loudly_and_writes_no_results(truth, registered, tmp_path, capsys):
+    out = tmp_path / "strict"
+    shutil.copytree(registered.out_dir / "run", out / "run")  # the nodes before the verdict are reused
+    sets = [a for o in FAST for a in ("--set", o)] + ["--set", "verdict.checks.max_mean_distance=0.0005"]
+    assert main(["register", str(truth["scan"]), "--out", str(out), "-q", *sets]) == FAILED_EXIT_CODE
+    err = capsys.readouterr().err
+    assert "FAILED" in err and "from the fitted surface on average" in err
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["status"] == "failed" and any("no plausible fit" in r for r in summary["reasons"])
+    assert len(summary["attempts"]) > 1 and all(a["status"] == "failed" for a in summary["attempts"])  # the runner-ups were tried too
+    report = (out / "report.md").read_text()
+    assert "**Status: failed**" in report and "not to be used" in report
+    for name in ("params.json", "params.npz", "fitted_body.ply", "correspondence.npz", "landmarks.json", "reposed_lbs.ply"):
+        assert not (out / name).exists(), name
+    assert (out / "fit.png").is_file()  # the best attempt, to see why
 
 
 def test_rerun_reuses_every_node(truth, registered):
