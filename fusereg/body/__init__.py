@@ -13,6 +13,7 @@ import functools
 
 from fusereg.body.anny_model import PHENOTYPE_RANGES, AnnyBody, random_body
 from fusereg.body.model import NAMED_POSES, BodyOutput, BodyParams, ParametricBody
+from fusereg.body.poses import HARD_POSES, hard_body, hard_pose
 from fusereg.errors import ConfigError
 
 __all__ = [
@@ -23,6 +24,9 @@ __all__ = [
     "AnnyBody",
     "random_body",
     "PHENOTYPE_RANGES",
+    "HARD_POSES",
+    "hard_body",
+    "hard_pose",
     "BODY_MODELS",
     "create_body",
 ]
