@@ -93,11 +93,35 @@ def cmd_bench_body(args) -> int:
     from fusereg.bench.body import BodyBenchOptions, format_body_table, run_body_benchmark
 
     profiles = tuple(p.strip() for p in args.profiles.split(",") if p.strip())
-    opts = BodyBenchOptions(anny_bodies=args.anny, profiles=profiles, max_faust=args.shapes, seed=args.seed)
+    faust = tuple(p.strip() for p in args.faust.split(",") if p.strip())
+    opts = BodyBenchOptions(
+        anny_bodies=args.anny, profiles=profiles, poses=args.poses, hard_bodies=args.hard, max_faust=args.shapes, faust_inputs=faust, seed=args.seed
+    )
     t0 = time.perf_counter()
     result = run_body_benchmark(args.dataset, opts, args.work, tuple(args.set or ()))
     result["wall_s"] = time.perf_counter() - t0
     return _emit(result, format_body_table(result), args.out)
+
+
+def cmd_bench_pairs(args) -> int:
+    from fusereg.bench.pairs import PairsBenchOptions, format_pairs_table, run_pairs_benchmark
+
+    opts = PairsBenchOptions(profile=args.profile, max_shapes=args.shapes, seed=args.seed)
+    t0 = time.perf_counter()
+    result = run_pairs_benchmark(args.dataset, opts, args.work, tuple(args.set or ()), show_progress=not args.quiet)
+    result["wall_s"] = time.perf_counter() - t0
+    return _emit(result, format_pairs_table(result), args.out)
+
+
+def cmd_bench_landmarks(args) -> int:
+    from fusereg.bench.landmarks import LandmarkBenchOptions, format_landmark_table, run_landmark_benchmark
+
+    inputs = tuple(p.strip() for p in args.inputs.split(",") if p.strip())
+    opts = LandmarkBenchOptions(random_bodies=args.anny, hard_bodies=args.hard, inputs=inputs, max_shapes=args.shapes, seed=args.seed)
+    t0 = time.perf_counter()
+    result = run_landmark_benchmark(args.dataset, opts, show_progress=not args.quiet)
+    result["wall_s"] = time.perf_counter() - t0
+    return _emit(result, format_landmark_table(result), args.out)
 
 
 def cmd_landmarks_pick(args) -> int:
@@ -147,6 +171,14 @@ def cmd_demo(args) -> int:
 
         summary = run_scan_demo(Path(args.out), seed=args.seed, pose=args.pose, config=args.config, overrides=tuple(args.set or ()))
         e = summary["truth_errors"]
+        if summary["status"] != "ok":
+            from fusereg.registration import FAILED_EXIT_CODE
+
+            print("demo: registration FAILED: " + "; ".join(summary["reasons"]), file=sys.stderr)
+            if e:
+                print(f"demo: (the failed fit is {e['v2v_mm']:.1f} mm from the true body)", file=sys.stderr)
+            print(f"report: {Path(args.out) / 'report.md'}", file=sys.stderr)
+            return FAILED_EXIT_CODE
         print(
             f"demo: fitted vs true body {e['v2v_mm']:.1f} mm; re-posed scan to the true {args.pose}-pose body: "
             f"skinning {e['repose_lbs_mm']:.1f} mm, offsets {e['repose_offsets_mm']:.1f} mm; {summary['seconds']:.0f} s"
@@ -176,9 +208,18 @@ def cmd_register(args) -> int:
         overrides=tuple(args.set or ()),
         threads=args.threads,
     )
+    from fusereg.registration import FAILED_EXIT_CODE
+
+    if not reg.ok:
+        print("register: FAILED: " + "; ".join(reg.reasons), file=sys.stderr)
+        print(f"no results written; see {reg.out_dir / 'report.md'} and {reg.out_dir / 'summary.json'}", file=sys.stderr)
+        return FAILED_EXIT_CODE
     s = reg.summary["scan_to_surface_mm"]
+    lm = reg.summary.get("landmarks", {})
     print(
-        f"register: {reg.summary['model']} fitted in {reg.summary['fit_seconds']:.1f} s; scan to fitted surface {s['mean']:.1f} mm mean, {s['median']:.1f} median"
+        f"register: {reg.summary['model']} fitted in {reg.summary['fit_seconds']:.1f} s; scan to fitted surface {s['mean']:.1f} mm mean, "
+        f"{s['median']:.1f} median; landmarks {lm.get('source', '?')} (confidence {lm.get('confidence', 1.0):.2f}, "
+        f"{len(reg.summary.get('attempts', [])) or 1} labelling(s) fitted)"
     )
     print(f"results: {reg.out_dir}   report: {reg.out_dir / 'report.md'}")
     return 0
@@ -319,7 +360,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_demo)
 
-    p = sub.add_parser("register", help="fit a body model to a scan and re-pose the scan (the scan_to_body pipeline)")
+    p = sub.add_parser(
+        "register",
+        help="fit a body model to a scan and re-pose the scan (the scan_to_body pipeline); exit code 3 when the result is implausible",
+    )
     p.add_argument("scan", help="the raw scan: point cloud (PLY, PCD, XYZ, NPY) or mesh")
     p.add_argument("--out", required=True, help="output folder (results under readable names, run/ keeps the pipeline's nodes)")
     p.add_argument("--body", default="anny", choices=("anny", "smplx"), help="body model (default anny: needs nothing)")
@@ -392,12 +436,37 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--anny", type=int, default=5, help="number of seeded Anny bodies (default 5)")
     p.add_argument("--profiles", default="body_scanner,depth_camera", help="profiles of the Anny scans")
     p.add_argument("--shapes", type=int, default=0, help="use the first N dataset shapes (default all)")
+    p.add_argument("--faust", default="scan", help="dataset shapes as: scan (virtual body-scanner scans), mesh (the meshes), or scan,mesh")
+    p.add_argument("--poses", default="random", choices=("random", "hard"), help="hard: also Anny bodies in hard poses (hands on hips, arms crossed, sitting, lying, ...)")
+    p.add_argument("--hard", type=int, default=20, help="number of hard-pose Anny bodies with --poses hard (default 20: two per pose)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--work", help="keep every case's registration here (default: a temporary folder)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="graph settings, as for fusereg register (repeatable)")
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_bench_body)
+
+    p = bench.add_parser("register-pairs", help="register every shape of a dataset, then map every pair through the two fits (vs direct FUSE)")
+    p.add_argument("--dataset", required=True, help="folder of meshes with known correspondence and landmarks.json (e.g. ../shared/data/faust)")
+    p.add_argument("--profile", default="mesh", help="mesh (register the meshes themselves) or a scanner profile: body_scanner, depth_camera")
+    p.add_argument("--shapes", type=int, default=0, help="use the first N shapes (default all)")
+    p.add_argument("--seed", type=int, default=0, help="scan seed")
+    p.add_argument("--work", help="keep every registration here (default: a temporary folder)")
+    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="graph settings, as for fusereg register (repeatable)")
+    p.add_argument("--out", help="results JSON")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_bench_pairs)
+
+    p = bench.add_parser("landmarks", help="which scorer picks the right landmark labelling (detection only; dataset shapes and Anny bodies)")
+    p.add_argument("--dataset", help="folder of meshes with landmarks.json (e.g. ../shared/data/faust)")
+    p.add_argument("--anny", type=int, default=5, help="seeded random-pose Anny bodies (default 5)")
+    p.add_argument("--hard", type=int, default=20, help="seeded hard-pose Anny bodies (default 20)")
+    p.add_argument("--inputs", default="mesh,scan", help="each shape as: mesh, scan (body scanner), or both (default)")
+    p.add_argument("--shapes", type=int, default=0, help="use the first N dataset shapes (default all)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", help="results JSON")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_bench_landmarks)
 
     lm = sub.add_parser("landmarks", help="landmark tools").add_subparsers(dest="landmarks", required=True)
     p = lm.add_parser("pick", help="pick a scan's landmarks by clicking (needs a screen)")

@@ -1,4 +1,4 @@
-"""Body-fit benchmark: ``fusereg register`` on virtual scans whose body is known.
+"""Body-fit benchmark: ``fusereg register`` on virtual scans (and meshes) whose body is known.
 
 Cases, each run through :func:`fusereg.registration.register_scan` exactly as a user's scan
 (the scan_to_body graph, automatic landmarks, the Anny model, target pose T):
@@ -7,15 +7,26 @@ Cases, each run through :func:`fusereg.registration.register_scan` exactly as a 
   knees, arms and thighs bent) scanned in each profile. Figures: mean distance between fitted and
   true vertices (one topology), and the mean distance from each re-posed scan point (both
   variants) to the true body in the T-pose.
+- ``hard`` (``poses="hard"``): seeded Anny bodies in the poses that break extremity detection
+  (:data:`fusereg.body.poses.HARD_POSES`: hands on the hips, a hand on the head, arms crossed,
+  hands clasped, arms up, legs crossed, sitting, squatting, one leg, lying), body scanner.
 - ``faust``: the shapes of a dataset folder (FAUST registrations) scanned in the body-scanner
-  profile. Figure: mean distance from the scan's body points (floor and outliers excluded by the
-  scan's truth) to the fitted surface.
+  profile, and (``faust_inputs`` with "mesh") registered as the meshes themselves. Figure: mean
+  distance from the scan's body points (floor and outliers excluded by the scan's truth), or the
+  mesh's vertices, to the fitted surface.
+
+Every case has a ``status`` ("ok" or "failed": the registration's own verdict, or "error"
+when it raised) and a ``success`` by the issue's targets: ok, scan to fit <= 10 mm and, on Anny
+bodies, a vertex error <= 15 mm. A **silent failure** is a case whose status is ok but whose
+true error is beyond the documented limits: an Anny vertex error over 15 mm, or on FAUST
+landmarks read off the fitted body with the hands or the feet mirrored, or a head top more
+than 12 cm from the true one (:func:`landmarks_agree`).
 
 Scans are taken ``distance`` metres from the body (3.2 by default instead of the profile's 2.5:
-the tallest Anny bodies, near 2 m with arms forward, do not fit the 2.5 m frame). A case whose
-landmarks cannot be detected (or that fails otherwise) is counted and left out of the means.
+the tallest Anny bodies, near 2 m with arms forward, do not fit the 2.5 m frame).
 Summary (body-scanner cases): ``anny_v2v_mm``, ``anny_repose_mm`` (skinning),
-``anny_repose_offsets_mm``, ``faust_scan_to_fit_mm`` (means over cases) and ``fit_s`` (median).
+``anny_repose_offsets_mm``, ``faust_scan_to_fit_mm`` (means over ok cases), ``fit_s`` and
+``register_total_s_median`` (medians), ``succeeded`` (share of all cases), ``silent_failures``.
 """
 
 from __future__ import annotations
@@ -32,9 +43,31 @@ import numpy as np
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.scan_demo import SCAN_DISTANCE
 
-__all__ = ["BodyBenchOptions", "run_body_benchmark", "format_body_table"]
+__all__ = ["BodyBenchOptions", "run_body_benchmark", "format_body_table", "landmarks_agree", "SUCCESS_SCAN_MM", "SUCCESS_V2V_MM"]
 
 log = logging.getLogger(__name__)
+
+#: Success limits (the issue's targets): scan to fitted surface, and Anny's vertex error (mm).
+SUCCESS_SCAN_MM = 10.0
+SUCCESS_V2V_MM = 15.0
+#: On FAUST, a fitted head top farther than this from the true one is wrong (m); hands or feet
+#: closer than TOGETHER to each other are not judged left from right (m).
+HEAD_LIMIT = 0.12
+TOGETHER = 0.15
+
+
+def landmarks_agree(fitted: np.ndarray, true: np.ndarray, head_limit: float = HEAD_LIMIT, together: float = TOGETHER) -> bool:
+    """Whether landmarks read off a fitted body (5, 3) agree with the true ones (5, 3), both in
+    HUMAN_LANDMARKS order: the head top within ``head_limit``, and the fitted right-minus-left
+    vector of the hands, and of the feet, pointing the way the true one does. (Definitions differ
+    between bodies, FAUST's foot landmark lies about 20 cm from Anny's toe tip and its hand
+    landmark is a fingertip on one side and the wrist on the other, so positions are loose; the
+    offsets are alike on both sides and cancel in the difference, a mirror or a swap does not.)
+    A pair whose true landmarks lie within ``together`` of each other (clasped hands, feet side
+    by side) is not judged: swapping them moves each by less than that."""
+    head = np.linalg.norm(fitted[0] - true[0]) < head_limit
+    sides = all(float((fitted[r] - fitted[l]) @ (true[r] - true[l])) > 0 for r, l in ((1, 4), (2, 3)) if np.linalg.norm(true[r] - true[l]) >= together)
+    return bool(head and sides)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -42,9 +75,13 @@ class BodyBenchOptions:
     """What the body benchmark runs.
 
     Attributes:
-        anny_bodies: number of seeded Anny bodies (seeds ``seed`` .. ``seed + n - 1``).
-        profiles: scanner profiles of the Anny cases.
+        anny_bodies: number of seeded random-pose Anny bodies (seeds ``seed`` .. ``seed + n - 1``).
+        profiles: scanner profiles of those Anny cases.
+        poses: "random" (those only) or "hard" (also ``hard_bodies`` hard-pose bodies).
+        hard_bodies: hard-pose Anny bodies (seeds ``seed + 1000`` on; the pose cycles through
+            :data:`fusereg.body.poses.HARD_POSES`), body scanner.
         max_faust: FAUST shapes to use (0: all in the folder; needs ``dataset``).
+        faust_inputs: "scan" (virtual body-scanner scans) and/or "mesh" (the meshes themselves).
         seed: first Anny seed; also the scan seed offset.
         distance: camera distance of every scan (m).
         pose: target pose of the re-posing.
@@ -52,7 +89,10 @@ class BodyBenchOptions:
 
     anny_bodies: int = 5
     profiles: tuple[str, ...] = ("body_scanner", "depth_camera")
+    poses: str = "random"
+    hard_bodies: int = 20
     max_faust: int = 0
+    faust_inputs: tuple[str, ...] = ("scan",)
     seed: int = 0
     distance: float = SCAN_DISTANCE
     pose: str = "T"
@@ -63,8 +103,13 @@ class BodyBenchOptions:
         bad = [p for p in self.profiles if p not in PROFILES]
         if bad:
             raise ConfigError(f"profiles {bad}; allowed: {', '.join(PROFILES)}")
-        if self.anny_bodies < 0 or self.max_faust < 0 or not self.distance > 0:
-            raise ConfigError("anny_bodies and max_faust must be >= 0 and distance > 0")
+        if self.poses not in ("random", "hard"):
+            raise ConfigError(f"poses {self.poses!r}; allowed: random, hard")
+        bad = [f for f in self.faust_inputs if f not in ("scan", "mesh")]
+        if bad:
+            raise ConfigError(f"faust inputs {bad}; allowed: scan, mesh")
+        if self.anny_bodies < 0 or self.hard_bodies < 0 or self.max_faust < 0 or not self.distance > 0:
+            raise ConfigError("anny_bodies, hard_bodies and max_faust must be >= 0 and distance > 0")
 
 
 def _scan(mesh, profile: str, seed: int, distance: float):
@@ -73,16 +118,20 @@ def _scan(mesh, profile: str, seed: int, distance: float):
     return scan_mesh(mesh, dataclasses.replace(PROFILES[profile], distance=distance), seed=seed)
 
 
-def _register(scan, work: Path, name: str, pose: str, overrides: tuple[str, ...]) -> tuple[dict, object]:
+def _register(path: Path, work: Path, name: str, pose: str, overrides: tuple[str, ...]):
+    """(record, fit or None, re-posed points or None) of one registration."""
     from fusereg.pipeline.kinds import KINDS
     from fusereg.registration import register_scan
-    from fusereg.scanner import save_scan
 
-    path = save_scan(scan, work / name / "scan.ply")
     reg = register_scan(path, work / name / "out", pose=pose, overrides=overrides)
+    rec = {"status": reg.summary["status"], "reasons": reg.reasons, "attempts": len(reg.summary.get("attempts", [])) or 1}
+    rec["landmark_confidence"] = reg.summary.get("landmarks", {}).get("confidence")
+    if reg.run is None:
+        return rec, None, None
     fit = KINDS["body_fit"].load(reg.run.output("body_fit"))
     reposed = {m: KINDS["colored"].load(reg.run.output(f"reposed_{m}")).shape.points for m in ("lbs", "offsets")}
-    return {"fit_s": fit.seconds, "total_s": reg.run.seconds, "scan_to_fit_mm_cleaned": float(1000 * fit.surface_distance.mean())}, (fit, reposed)
+    rec.update(fit_s=fit.seconds, scan_to_fit_mm_cleaned=float(1000 * fit.surface_distance.mean()))
+    return rec, fit, reposed
 
 
 def run_body_benchmark(
@@ -96,6 +145,7 @@ def run_body_benchmark(
     from fusereg.fitting import closest_surface
     from fusereg.progress import progress
     from fusereg.scan_demo import truth_errors
+    from fusereg.scanner import save_scan
 
     body = create_body("anny")
     tmp = None
@@ -104,39 +154,66 @@ def run_body_benchmark(
         work_dir = tmp.name
     work = Path(work_dir)
     plan = [("anny", s, p) for s in range(opts.seed, opts.seed + opts.anny_bodies) for p in opts.profiles]
-    faust = []
+    if opts.poses == "hard":
+        plan += [("hard", opts.seed + 1000 + i, "body_scanner") for i in range(opts.hard_bodies)]
+    faust, faust_lm = [], []
     if dataset_dir is not None:
         from fusereg.dataset import load_dataset
+        from fusereg.landmarks import HUMAN_LANDMARKS
 
         data = load_dataset(dataset_dir)
         names = data.names[: opts.max_faust] if opts.max_faust else data.names
-        faust = [data.load(n)[0] for n in names]
-        plan += [("faust", k, "body_scanner") for k in range(len(faust))]
+        for n in names:
+            mesh, lm = data.load(n)
+            faust.append(mesh)
+            faust_lm.append(mesh.vertices[lm.reorder(HUMAN_LANDMARKS).indices])
+        plan += [("faust", k, "body_scanner" if how == "scan" else "mesh") for how in opts.faust_inputs for k in range(len(faust))]
     cases = []
     for kind, k, profile in progress(plan, desc="body bench"):
         t0 = time.perf_counter()
         rec = {"kind": kind, "profile": profile}
         try:
-            if kind == "anny":
-                truth = body.params_of(*random_body(k, body))
-                scan = _scan(body.forward(truth).mesh(f"anny_{k}"), profile, k, opts.distance)
-                rec["name"] = f"anny_{k}"
-                info, (fit, reposed) = _register(scan, work, f"anny_{k}_{profile}", opts.pose, overrides)
+            if kind in ("anny", "hard"):
+                if kind == "anny":
+                    truth, rec["name"] = body.params_of(*random_body(k, body)), f"anny_{k}"
+                else:
+                    from fusereg.body.poses import hard_body
+
+                    pose_name, truth = hard_body(k, body=body)
+                    rec["name"], rec["pose"] = f"hard_{k}_{pose_name}", pose_name
+                scan = _scan(body.forward(truth).mesh(rec["name"]), profile, k, opts.distance)
+                path = save_scan(scan, work / f"{rec['name']}_{profile}" / "scan.ply")
+                info, fit, reposed = _register(path, work, f"{rec['name']}_{profile}", opts.pose, overrides)
                 rec.update(info)
-                rec.update(truth_errors(body, truth, fit.vertices, reposed, body.pose(opts.pose)))
+                if fit is not None:
+                    rec.update(truth_errors(body, truth, fit.vertices, reposed, body.pose(opts.pose)))
+                    rec["truth_wrong"] = rec["v2v_mm"] > SUCCESS_V2V_MM
             else:
                 mesh = faust[k]
-                scan = _scan(mesh, profile, opts.seed + k, opts.distance)
                 rec["name"] = mesh.name
-                info, (fit, _) = _register(scan, work, f"faust_{rec['name']}", opts.pose, overrides)
+                if profile == "mesh":
+                    path, points = data.paths[data.names.index(mesh.name)], mesh.vertices
+                else:
+                    scan = _scan(mesh, profile, opts.seed + k, opts.distance)
+                    path, points = save_scan(scan, work / f"faust_{mesh.name}" / "scan.ply"), scan.points[scan.is_body]
+                info, fit, _ = _register(path, work, f"faust_{mesh.name}_{profile}", opts.pose, overrides)
                 rec.update(info)
-                points = scan.points[scan.is_body]
-                rec["scan_to_fit_mm"] = float(1000 * closest_surface(fit.vertices, fit.faces, points)[2].mean())
-            rec["ok"] = True
+                if fit is not None:
+                    rec["scan_to_fit_mm"] = float(1000 * closest_surface(fit.vertices, fit.faces, points)[2].mean())
+                    rec["truth_wrong"] = not landmarks_agree(fit.vertices[body.landmarks().indices], faust_lm[k])
         except FuseregError as exc:
-            rec.update(ok=False, error=str(exc).splitlines()[0])
-            log.warning("body bench: %s %s failed: %s", rec.get("name", k), profile, rec["error"])
+            rec.update(status="error", reasons=[str(exc).splitlines()[0]])
+            log.warning("body bench: %s %s raised: %s", rec.get("name", k), profile, rec["reasons"][0])
         rec["case_s"] = time.perf_counter() - t0
+        scan_mm = rec.get("scan_to_fit_mm", rec.get("scan_to_fit_mm_cleaned"))
+        rec["success"] = bool(
+            rec["status"] == "ok"
+            and scan_mm is not None
+            and scan_mm <= SUCCESS_SCAN_MM
+            and rec.get("v2v_mm", 0.0) <= SUCCESS_V2V_MM
+            and not rec.get("truth_wrong")
+        )
+        rec["silent_failure"] = bool(rec["status"] == "ok" and rec.get("truth_wrong"))
         cases.append(rec)
     if tmp is not None:
         tmp.cleanup()
@@ -149,40 +226,53 @@ def _mean(values) -> float | None:
 
 
 def _summary(cases: list[dict]) -> dict:
-    ok = [c for c in cases if c["ok"]]
+    ok = [c for c in cases if c["status"] == "ok"]
 
     def of(kind, profile, key):
         return [c[key] for c in ok if c["kind"] == kind and c["profile"] == profile and key in c]
 
+    def share(sel):
+        sel = list(sel)
+        return float(np.mean([c["success"] for c in sel])) if sel else None
+
+    fits = [c["fit_s"] for c in ok if "fit_s" in c]
+    totals = [c["case_s"] for c in ok]
     out = {
         "anny_v2v_mm": _mean(of("anny", "body_scanner", "v2v_mm")),
         "anny_repose_mm": _mean(of("anny", "body_scanner", "repose_lbs_mm")),
         "anny_repose_offsets_mm": _mean(of("anny", "body_scanner", "repose_offsets_mm")),
         "faust_scan_to_fit_mm": _mean(of("faust", "body_scanner", "scan_to_fit_mm")),
-        "fit_s": statistics.median([c["fit_s"] for c in ok]) if ok else None,
+        "faust_mesh_to_fit_mm": _mean(of("faust", "mesh", "scan_to_fit_mm")),
+        "hard_v2v_mm": _mean(of("hard", "body_scanner", "v2v_mm")),
+        "fit_s": statistics.median(fits) if fits else None,
         "depth_anny_v2v_mm": _mean(of("anny", "depth_camera", "v2v_mm")),
         "depth_anny_repose_mm": _mean(of("anny", "depth_camera", "repose_lbs_mm")),
         "depth_anny_repose_offsets_mm": _mean(of("anny", "depth_camera", "repose_offsets_mm")),
-        "register_total_s_median": statistics.median([c["total_s"] for c in ok]) if ok else None,
+        "register_total_s_median": statistics.median(totals) if totals else None,
         "cases": len(cases),
-        "failed": len(cases) - len(ok),
+        "ok": len(ok),
+        "failed": sum(c["status"] == "failed" for c in cases),
+        "errors": sum(c["status"] == "error" for c in cases),
+        "succeeded": share(cases),
+        "succeeded_body_scanner": share(c for c in cases if c["profile"] in ("body_scanner", "mesh")),
+        "succeeded_hard": share(c for c in cases if c["kind"] == "hard"),
+        "silent_failures": sum(c["silent_failure"] for c in cases),
     }
     return out
 
 
 def format_body_table(result: dict) -> str:
     """The cases and the summary as text."""
-    lines = [f"{'case':22s} {'profile':13s} {'v2v':>7s} {'rep lbs':>8s} {'rep off':>8s} {'scan-fit':>8s} {'fit s':>6s}"]
-    fmt = lambda v: f"{v:8.1f}" if isinstance(v, float) else f"{'-':>8s}"
+    lines = [f"{'case':28s} {'profile':13s} {'status':7s} {'v2v':>6s} {'rep lbs':>7s} {'scan-fit':>8s} {'fit s':>6s}  ok?"]
+    fmt = lambda v, w=7: f"{v:{w}.1f}" if isinstance(v, float) else f"{'-':>{w}s}"
     for c in result["cases"]:
-        if not c["ok"]:
-            lines.append(f"{c.get('name', '?'):22s} {c['profile']:13s} failed: {c['error'][:70]}")
-            continue
-        lines.append(
-            f"{c['name']:22s} {c['profile']:13s} {fmt(c.get('v2v_mm'))[1:]} {fmt(c.get('repose_lbs_mm'))} {fmt(c.get('repose_offsets_mm'))} "
-            f"{fmt(c.get('scan_to_fit_mm'))} {c['fit_s']:6.1f}"
-        )
+        flag = "yes" if c["success"] else ("SILENT" if c["silent_failure"] else "no")
+        scan_mm = c.get("scan_to_fit_mm", c.get("scan_to_fit_mm_cleaned"))
+        line = f"{c.get('name', '?'):28s} {c['profile']:13s} {c['status']:7s} {fmt(c.get('v2v_mm'), 6)} {fmt(c.get('repose_lbs_mm'))} {fmt(scan_mm, 8)} {fmt(c.get('fit_s'), 6)}  {flag}"
+        if c["status"] != "ok" and c.get("reasons"):
+            line += f"  ({c['reasons'][0][:80]})"
+        lines.append(line)
     s = result["summary"]
-    lines.append("summary (mm, body-scanner cases; depth_* for the depth camera):")
-    lines += [f"  {k:30s} {v:.2f}" if isinstance(v, float) else f"  {k:30s} {v}" for k, v in s.items()]
+    lines.append("summary (mm; body-scanner cases unless named; depth_* for the depth camera):")
+    lines += [f"  {k:30s} {v:.3f}" if isinstance(v, float) else f"  {k:30s} {v}" for k, v in s.items()]
     return "\n".join(lines)
