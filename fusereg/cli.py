@@ -94,8 +94,16 @@ def cmd_bench_body(args) -> int:
 
     profiles = tuple(p.strip() for p in args.profiles.split(",") if p.strip())
     faust = tuple(p.strip() for p in args.faust.split(",") if p.strip())
+    hard = tuple(p.strip() for p in args.hard_as.split(",") if p.strip())
     opts = BodyBenchOptions(
-        anny_bodies=args.anny, profiles=profiles, poses=args.poses, hard_bodies=args.hard, max_faust=args.shapes, faust_inputs=faust, seed=args.seed
+        anny_bodies=args.anny,
+        profiles=profiles,
+        poses=args.poses,
+        hard_bodies=args.hard,
+        hard_inputs=hard,
+        max_faust=args.shapes,
+        faust_inputs=faust,
+        seed=args.seed,
     )
     t0 = time.perf_counter()
     result = run_body_benchmark(args.dataset, opts, args.work, tuple(args.set or ()))
@@ -439,6 +447,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--faust", default="scan", help="dataset shapes as: scan (virtual body-scanner scans), mesh (the meshes), or scan,mesh")
     p.add_argument("--poses", default="random", choices=("random", "hard"), help="hard: also Anny bodies in hard poses (hands on hips, arms crossed, sitting, lying, ...)")
     p.add_argument("--hard", type=int, default=20, help="number of hard-pose Anny bodies with --poses hard (default 20: two per pose)")
+    p.add_argument("--hard-as", default="scan,mesh", help="hard-pose bodies as: scan (body scanner), mesh, or both (default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--work", help="keep every case's registration here (default: a temporary folder)")
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="graph settings, as for fusereg register (repeatable)")

@@ -22,7 +22,11 @@ changed setting recomputes only what depends on it) and gathers its results into
 doubt is acted on: when the detector's runner-up hypotheses lie within its margins, or the fit
 of the best one fails the tests, the runner-ups are fitted too (up to ``max_attempts``, each in
 ``OUT/attempts/hK``, sharing the nodes before the landmarks) and the best plausible fit wins.
-Two plausible fits of different bodies within ``arbitration_margin`` of each other leave the
+When none is plausible, the two best labellings are fitted once more with the landmark term
+(``fit.landmark_weight`` = :data:`ANCHOR_WEIGHT`, in ``OUT/attempts/hK-anchored``): touching
+limbs mix the geodesics and FUSE's map around the contact, while the extremities, when labelled
+right, still say where the hands and feet are. Two plausible fits of different labellings whose
+bodies differ and whose scores lie within ``arbitration_margin`` of each other leave the
 labelling undecided. A registration with no plausible fit, an undecided labelling, or no five
 extremities to label has ``"status": "failed"`` and its ``reasons`` in ``summary.json`` and
 ``report.md`` (with the pictures of its best attempt, to see why), writes none of the result
@@ -42,7 +46,7 @@ from fusereg.body.model import NAMED_POSES
 from fusereg.errors import ConfigError, LandmarkError
 from fusereg.io import atomic_path, read_json, write_json, write_npz
 
-__all__ = ["Registration", "register_scan", "write_report", "GRAPH", "FAILED_EXIT_CODE"]
+__all__ = ["Registration", "register_scan", "write_report", "GRAPH", "FAILED_EXIT_CODE", "ANCHOR_WEIGHT"]
 
 log = logging.getLogger(__name__)
 
@@ -157,14 +161,22 @@ def register_scan(
     if landmarks is not None:
         inputs["scan_landmarks"] = landmarks
     base = sets + list(overrides)
-    graph = lambda k: load_graph(GRAPH, config, base + [f"scan_landmarks.hypothesis={k}"])
     load_graph(GRAPH, config, base)  # bad settings are refused before any work
+
+    def graph(k: int, anchored: bool):
+        extra = [f"scan_landmarks.hypothesis={k}"] + ([f"body_fit.fit.landmark_weight={ANCHOR_WEIGHT}"] if anchored else [])
+        return load_graph(GRAPH, config, base + extra)
+
     return _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin).register()
+
+
+#: Weight of the landmark term in the anchored attempts (module doc).
+ANCHOR_WEIGHT = 1.0
 
 
 @dataclasses.dataclass
 class _Attempts:
-    """The attempts of one registration (module doc)."""
+    """The attempts of one registration (module doc); an attempt is (hypothesis, anchored)."""
 
     graph: object
     inputs: dict
@@ -173,15 +185,17 @@ class _Attempts:
     max_attempts: int
     margin: float
 
-    def folder(self, k: int) -> Path:
-        return self.out_dir / ("run" if k == 0 else f"attempts/h{k}")
+    def folder(self, k: int, anchored: bool = False) -> Path:
+        if k == 0 and not anchored:
+            return self.out_dir / "run"
+        return self.out_dir / "attempts" / (f"h{k}-anchored" if anchored else f"h{k}")
 
-    def judge(self, k: int):
-        """Run hypothesis k up to its verdict: (run, summary)."""
+    def judge(self, k: int, anchored: bool = False):
+        """Run an attempt up to its verdict: (run, summary)."""
         from fusereg.pipeline import run_graph
 
-        reuse = () if k == 0 else (self.out_dir / "run",)
-        run = run_graph(self.graph(k).subgraph(_JUDGED), self.inputs, self.folder(k), reuse=reuse, report=False, threads=self.threads)
+        reuse = tuple(f for f in (self.out_dir / "run", self.folder(k)) if f != self.folder(k, anchored))
+        run = run_graph(self.graph(k, anchored).subgraph(_JUDGED), self.inputs, self.folder(k, anchored), reuse=reuse, report=False, threads=self.threads)
         return run, read_json(run.output("summary"))
 
     def register(self) -> Registration:
@@ -194,37 +208,43 @@ class _Attempts:
             if isinstance(exc.__cause__, LandmarkError):
                 return self.failed([f"no landmark labelling: {exc.__cause__}"], [], None)
             raise
-        tried = [(0, first, summary)]
+        tried = [((0, False), first, summary)]
         detected = summary["landmarks"].get("source") == "detected"
         within = summary["landmarks"].get("alternatives", 0)
+        plausible = lambda: any(s["status"] == "ok" for _, _, s in tried)
         k = 1
-        while detected and k < self.max_attempts and (k <= within or not any(s["status"] == "ok" for _, _, s in tried)):
+        while detected and k < self.max_attempts and (k <= within or not plausible()):
             try:
                 run, s = self.judge(k)
             except NodeError as exc:  # e.g. fewer hypotheses than asked for
                 log.info("attempt with hypothesis %d: %s", k, exc)
                 break
-            tried.append((k, run, s))
+            tried.append(((k, False), run, s))
             k += 1
-        attempts = [{"hypothesis": k, "status": s["status"], "score": s["check_score"], "reasons": s["reasons"]} for k, _, s in tried]
+        if not plausible():
+            # Touching limbs mix the geodesics and FUSE's map there; the extremities, when right,
+            # still anchor the fit: the two best labellings again, with the landmark term.
+            for (k, _), _, _ in sorted(tried, key=lambda t: t[2]["check_score"])[:2]:
+                run, s = self.judge(k, anchored=True)
+                tried.append(((k, True), run, s))
+        attempts = [{"hypothesis": k, "anchored": a, "status": s["status"], "score": s["check_score"], "reasons": s["reasons"]} for (k, a), _, s in tried]
         for a in attempts:
-            log.info(
-                "landmark hypothesis %d: %s (score %.1f)%s", a["hypothesis"], a["status"], a["score"], "; " + "; ".join(a["reasons"]) if a["reasons"] else ""
-            )
+            why = "; " + "; ".join(a["reasons"]) if a["reasons"] else ""
+            log.info("landmark hypothesis %d%s: %s (score %.1f)%s", a["hypothesis"], " (anchored)" if a["anchored"] else "", a["status"], a["score"], why)
         ok = sorted((t for t in tried if t[2]["status"] == "ok"), key=lambda t: t[2]["check_score"])
         reasons = []
         if not ok:
             best = min(tried, key=lambda t: t[2]["check_score"])
-            reasons = [f"no plausible fit among {len(tried)} landmark labelling(s)"] + list(tried[0][2]["reasons"])
+            reasons = [f"no plausible fit among {len(tried)} attempt(s)"] + list(tried[0][2]["reasons"])
         else:
             best = ok[0]
-            if len(ok) > 1 and ok[1][2]["check_score"] < (1 + self.margin) * best[2]["check_score"] and self._differ(best[1], ok[1][1]):
+            if len(ok) > 1 and ok[1][0][0] != best[0][0] and ok[1][2]["check_score"] < (1 + self.margin) * best[2]["check_score"] and self._differ(best[1], ok[1][1]):
                 scores = f"scores {best[2]['check_score']:.1f} and {ok[1][2]['check_score']:.1f}"
-                reasons = [f"landmark hypotheses {best[0]} and {ok[1][0]} fit different bodies equally well ({scores}): the labelling is undecided"]
-        chosen = best[0]
-        reuse = () if chosen == 0 else (self.folder(chosen),)
-        run = run_graph(self.graph(chosen), self.inputs, self.out_dir / "run", reuse=reuse, threads=self.threads)
-        summary = read_json(run.output("summary")) | {"attempts": attempts, "chosen_hypothesis": chosen}
+                reasons = [f"landmark hypotheses {best[0][0]} and {ok[1][0][0]} fit different bodies equally well ({scores}): the labelling is undecided"]
+        (chosen, anchored) = best[0]
+        reuse = (self.folder(chosen, anchored),) if (chosen, anchored) != (0, False) else ()
+        run = run_graph(self.graph(chosen, anchored), self.inputs, self.out_dir / "run", reuse=reuse, threads=self.threads)
+        summary = read_json(run.output("summary")) | {"attempts": attempts, "chosen_hypothesis": chosen, "anchored": anchored}
         if reasons:
             return self.failed(reasons, attempts, run, summary)
         return _export(run, self.out_dir, summary)
@@ -322,7 +342,8 @@ def write_report(path: Path, summary: dict, run, extra: str = "") -> Path:
         lines += [f"Landmarks: {lm.get('source')}, confidence {lm.get('confidence', 1.0):.2f}" + (f" ({parts})" if parts else "") + "."]
         for a in summary.get("attempts", []):
             why = f": {'; '.join(a['reasons'])}" if a["reasons"] else ""
-            lines.append(f"- labelling hypothesis {a['hypothesis']}: {a['status']}, score {a['score']:.1f}{why}")
+            anchored = " (anchored by the landmarks)" if a.get("anchored") else ""
+            lines.append(f"- labelling hypothesis {a['hypothesis']}{anchored}: {a['status']}, score {a['score']:.1f}{why}")
         lines.append("")
     lines.append(extra)
     if "scan_to_surface_mm" in summary:

@@ -387,6 +387,8 @@ def fit_body(
     scan: Shape,
     correspondence: TemplateCorrespondence,
     model_file: Path | None = None,
+    scan_landmarks: Landmarks | None = None,
+    template_landmarks: Landmarks | None = None,
     *,
     body: BodyName = "anny",
     gender: Gender = "neutral",
@@ -396,7 +398,9 @@ def fit_body(
 
     The scan's outward normals give the refine rounds' point-to-plane distances, and its hole
     rims (:func:`fusereg.fitting.scan_boundary`; on a mesh, the vertices of edges with one
-    triangle) the body parts the scanner did not see.
+    triangle) the body parts the scanner did not see. With ``fit.landmark_weight`` > 0, the
+    scan's landmarks (indices into its points) pull the template's (model vertices) of the same
+    names: the graph gives the extremities both embeddings are built on, whose definitions agree.
     """
     from fusereg.differential import outward_normals
     from fusereg.fitting import fit_body as fit_to_scan
@@ -405,7 +409,11 @@ def fit_body(
     c = correspondence
     normals = outward_normals(scan)
     boundary = _rims(scan, normals) if fit.model_to_scan > 0 else None
-    return fit_to_scan(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary)
+    pairs = None
+    if fit.landmark_weight > 0 and scan_landmarks is not None and template_landmarks is not None:
+        names = [n for n in template_landmarks.names if n in scan_landmarks.names]
+        pairs = (template_landmarks.reorder(names).indices, scan.points[scan_landmarks.reorder(names).indices])
+    return fit_to_scan(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary, landmarks=pairs)
 
 
 def _rims(scan: Shape, normals: np.ndarray | None = None) -> np.ndarray:
@@ -583,7 +591,7 @@ STAGES = {
     "render_template_correspondence": (render_template_correspondence, ("picture",), 1),
     "summarize_template_correspondence": (summarize_template_correspondence, ("summary",), 1),
     "body_template": (body_template, ("template", "landmarks"), 1),
-    "fit_body": (fit_body, ("fit",), 3),  # 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads
+    "fit_body": (fit_body, ("fit",), 4),  # 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads; 4: landmark term
     "repose_scan": (repose_scan, ("reposed",), 2),
     "render_body_fit": (render_body_fit, ("picture",), 1),
     "render_fit_residuals": (render_fit_residuals, ("picture",), 1),

@@ -51,7 +51,7 @@ nodes:
     inputs: {scan_gfe: scan_gfe, template_gfe: template_gfe, template: template.template, scan_flow: scan_flow, template_flow: template_flow}
   body_fit:
     stage: fit_body
-    inputs: {scan: cleaned.scan, correspondence: correspondence, model_file: inputs.body_model}
+    inputs: {scan: cleaned.scan, correspondence: correspondence, model_file: inputs.body_model, scan_landmarks: scan_landmarks.scan_embedding, template_landmarks: scan_landmarks.template_embedding}
   reposed_lbs:
     stage: repose_scan
     inputs: {scan: cleaned.scan, correspondence: correspondence, fit: body_fit, model_file: inputs.body_model, pose_file: inputs.pose_file}

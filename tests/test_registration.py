@@ -139,7 +139,7 @@ def test_the_registration_is_judged_and_says_so(registered):
     assert registered.ok and s["status"] == "ok" and s["reasons"] == [] and registered.reasons == []
     assert s["attempts"][0]["hypothesis"] == 0 and s["chosen_hypothesis"] in [a["hypothesis"] for a in s["attempts"]]
     assert all(a["status"] in ("ok", "failed") for a in s["attempts"])
-    assert set(s["checks"]) == {"mean_distance_mm", "far_share", "part_distance_mm", "uncovered_share"}
+    assert set(s["checks"]) == {"mean_distance_mm", "far_share", "part_distance_mm", "uncovered_share", "penetration"}
     assert s["landmarks"]["source"] == "detected" and 0 <= s["landmarks"]["confidence"] <= 1
     assert "**Status: ok**" in (registered.out_dir / "report.md").read_text()
 

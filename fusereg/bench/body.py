@@ -9,7 +9,8 @@ Cases, each run through :func:`fusereg.registration.register_scan` exactly as a 
   variants) to the true body in the T-pose.
 - ``hard`` (``poses="hard"``): seeded Anny bodies in the poses that break extremity detection
   (:data:`fusereg.body.poses.HARD_POSES`: hands on the hips, a hand on the head, arms crossed,
-  hands clasped, arms up, legs crossed, sitting, squatting, one leg, lying), body scanner.
+  hands clasped, arms up, legs crossed, sitting, squatting, one leg, lying), scanned by the
+  body scanner and given as the meshes themselves (as a user with a clean mesh would).
 - ``faust``: the shapes of a dataset folder (FAUST registrations) scanned in the body-scanner
   profile, and (``faust_inputs`` with "mesh") registered as the meshes themselves. Figure: mean
   distance from the scan's body points (floor and outliers excluded by the scan's truth), or the
@@ -79,7 +80,8 @@ class BodyBenchOptions:
         profiles: scanner profiles of those Anny cases.
         poses: "random" (those only) or "hard" (also ``hard_bodies`` hard-pose bodies).
         hard_bodies: hard-pose Anny bodies (seeds ``seed + 1000`` on; the pose cycles through
-            :data:`fusereg.body.poses.HARD_POSES`), body scanner.
+            :data:`fusereg.body.poses.HARD_POSES`).
+        hard_inputs: each hard-pose body as a "scan" (body scanner) and/or as its "mesh".
         max_faust: FAUST shapes to use (0: all in the folder; needs ``dataset``).
         faust_inputs: "scan" (virtual body-scanner scans) and/or "mesh" (the meshes themselves).
         seed: first Anny seed; also the scan seed offset.
@@ -91,6 +93,7 @@ class BodyBenchOptions:
     profiles: tuple[str, ...] = ("body_scanner", "depth_camera")
     poses: str = "random"
     hard_bodies: int = 20
+    hard_inputs: tuple[str, ...] = ("scan", "mesh")
     max_faust: int = 0
     faust_inputs: tuple[str, ...] = ("scan",)
     seed: int = 0
@@ -105,9 +108,9 @@ class BodyBenchOptions:
             raise ConfigError(f"profiles {bad}; allowed: {', '.join(PROFILES)}")
         if self.poses not in ("random", "hard"):
             raise ConfigError(f"poses {self.poses!r}; allowed: random, hard")
-        bad = [f for f in self.faust_inputs if f not in ("scan", "mesh")]
+        bad = [f for f in (*self.faust_inputs, *self.hard_inputs) if f not in ("scan", "mesh")]
         if bad:
-            raise ConfigError(f"faust inputs {bad}; allowed: scan, mesh")
+            raise ConfigError(f"inputs {bad}; allowed: scan, mesh")
         if self.anny_bodies < 0 or self.hard_bodies < 0 or self.max_faust < 0 or not self.distance > 0:
             raise ConfigError("anny_bodies, hard_bodies and max_faust must be >= 0 and distance > 0")
 
@@ -146,6 +149,7 @@ def run_body_benchmark(
     from fusereg.progress import progress
     from fusereg.scan_demo import truth_errors
     from fusereg.scanner import save_scan
+    from fusereg.shapes import save_shape
 
     body = create_body("anny")
     tmp = None
@@ -155,7 +159,7 @@ def run_body_benchmark(
     work = Path(work_dir)
     plan = [("anny", s, p) for s in range(opts.seed, opts.seed + opts.anny_bodies) for p in opts.profiles]
     if opts.poses == "hard":
-        plan += [("hard", opts.seed + 1000 + i, "body_scanner") for i in range(opts.hard_bodies)]
+        plan += [("hard", opts.seed + 1000 + i, "body_scanner" if how == "scan" else "mesh") for how in opts.hard_inputs for i in range(opts.hard_bodies)]
     faust, faust_lm = [], []
     if dataset_dir is not None:
         from fusereg.dataset import load_dataset
@@ -181,8 +185,11 @@ def run_body_benchmark(
 
                     pose_name, truth = hard_body(k, body=body)
                     rec["name"], rec["pose"] = f"hard_{k}_{pose_name}", pose_name
-                scan = _scan(body.forward(truth).mesh(rec["name"]), profile, k, opts.distance)
-                path = save_scan(scan, work / f"{rec['name']}_{profile}" / "scan.ply")
+                mesh = body.forward(truth).mesh(rec["name"])
+                if profile == "mesh":
+                    path = save_shape(mesh, work / f"{rec['name']}_{profile}" / "body.ply")
+                else:
+                    path = save_scan(_scan(mesh, profile, k, opts.distance), work / f"{rec['name']}_{profile}" / "scan.ply")
                 info, fit, reposed = _register(path, work, f"{rec['name']}_{profile}", opts.pose, overrides)
                 rec.update(info)
                 if fit is not None:
@@ -244,6 +251,7 @@ def _summary(cases: list[dict]) -> dict:
         "faust_scan_to_fit_mm": _mean(of("faust", "body_scanner", "scan_to_fit_mm")),
         "faust_mesh_to_fit_mm": _mean(of("faust", "mesh", "scan_to_fit_mm")),
         "hard_v2v_mm": _mean(of("hard", "body_scanner", "v2v_mm")),
+        "hard_mesh_v2v_mm": _mean(of("hard", "mesh", "v2v_mm")),
         "fit_s": statistics.median(fits) if fits else None,
         "depth_anny_v2v_mm": _mean(of("anny", "depth_camera", "v2v_mm")),
         "depth_anny_repose_mm": _mean(of("anny", "depth_camera", "repose_lbs_mm")),
@@ -255,7 +263,9 @@ def _summary(cases: list[dict]) -> dict:
         "errors": sum(c["status"] == "error" for c in cases),
         "succeeded": share(cases),
         "succeeded_body_scanner": share(c for c in cases if c["profile"] in ("body_scanner", "mesh")),
-        "succeeded_hard": share(c for c in cases if c["kind"] == "hard"),
+        "succeeded_hard_scans": share(c for c in cases if c["kind"] == "hard" and c["profile"] != "mesh"),
+        "succeeded_hard_meshes": share(c for c in cases if c["kind"] == "hard" and c["profile"] == "mesh"),
+        "succeeded_faust": share(c for c in cases if c["kind"] == "faust"),
         "silent_failures": sum(c["silent_failure"] for c in cases),
     }
     return out

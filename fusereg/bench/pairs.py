@@ -3,7 +3,8 @@
 Each shape of a dataset with known correspondence (e.g. FAUST registrations: vertex i is vertex
 i on every shape) is registered as a user would register it (``fusereg register``: automatic
 landmarks, the Anny model), either as the mesh itself (``profile="mesh"``) or as a seeded
-virtual scan of it (a scanner profile). Then, for every unordered pair (A, B):
+virtual scan of it (a scanner profile, from 3.2 m as ``fusereg bench body`` scans: a work
+folder shared with it reuses its registrations). Then, for every unordered pair (A, B):
 
 - ``via_fit``: each point of A goes to its closest point on A's fitted body (a triangle and
   barycentric weights of the body model), to the same body point on B's fitted body, and to
@@ -90,14 +91,16 @@ def _register(mesh, lm_true, k: int, opts: PairsBenchOptions, path: Path, work: 
     from fusereg.body import create_body
     from fusereg.pipeline.kinds import KINDS
     from fusereg.registration import register_scan
+    from fusereg.scan_demo import SCAN_DISTANCE
     from fusereg.scanner import PROFILES, save_scan, scan_mesh
 
     scan = None
     if opts.profile != "mesh":
-        scan = scan_mesh(mesh, PROFILES[opts.profile], seed=opts.seed + k)
-        path = save_scan(scan, work / mesh.name / "scan.ply")
+        scan = scan_mesh(mesh, dataclasses.replace(PROFILES[opts.profile], distance=SCAN_DISTANCE), seed=opts.seed + k)
+        path = save_scan(scan, work / f"faust_{mesh.name}" / "scan.ply")
     t0 = time.perf_counter()
-    reg = register_scan(path, work / mesh.name / "out", overrides=overrides)
+    # The folders of `fusereg bench body`'s dataset cases: a work folder shared with it reuses them.
+    reg = register_scan(path, work / f"faust_{mesh.name}_{opts.profile}" / "out", overrides=overrides)
     rec = {"name": mesh.name, "status": reg.summary["status"], "reasons": reg.reasons, "register_s": time.perf_counter() - t0}
     rec["attempts"] = len(reg.summary.get("attempts", [])) or 1
     if reg.run is None:
