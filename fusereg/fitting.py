@@ -16,6 +16,12 @@ Stages, each started where the previous one stopped (L-BFGS by default):
 
 1. closed form: the similarity (rigid, or with scale) from template points to scan points
    (:func:`fusereg.alignment.umeyama`), weighted by confidence;
+1b. ``orient``: each large body part (the vertices a joint dominates, 100 or more scan
+   points, 8 cm or more long) gets its rotation by the same closed form, and the pose is
+   solved so that each part's long axis points that way (the axis only: a limb's twist is
+   ill-defined from a map that confuses its front and back). A squat or a raised knee is then
+   reached directly instead of being searched for from the rest pose, where the pose stage
+   fell into kneeling;
 2. ``global``: rotation and translation (and scale) refined, with a wide sigma (``sigma_start``);
 3. ``pose``: the model's ``fit_joints`` added, sigma shrinking from ``sigma_start`` to ``sigma``
    (graduated non-convexity: with a 5 cm kernel from the start, raised arms 60 cm from the
@@ -63,7 +69,8 @@ class FitConfig:
     """Settings of :func:`fit_body` (distances in metres, the scan's units after cleanup).
 
     Attributes:
-        global_steps, pose_steps, shape_steps: optimizer iterations of each stage (module doc).
+        orient_steps, global_steps, pose_steps, shape_steps: optimizer iterations of each stage
+            (module doc; 0 orient steps: the pose starts at rest).
         refine_rounds, refine_steps: nearest-surface rounds (0 rounds: off) and iterations per round.
         optimizer: "lbfgs" (default: on exact correspondences of an Anny scan it reaches 2-4 mm
             vertex error where Adam with twice the iterations stops at 4-7 mm) or "adam".
@@ -91,6 +98,7 @@ class FitConfig:
         seed: seeds torch (the fit itself has no randomness; this keeps it so).
     """
 
+    orient_steps: int = 40
     global_steps: int = 20
     pose_steps: int = 100
     shape_steps: int = 100
@@ -113,7 +121,7 @@ class FitConfig:
     seed: int = 0
 
     def __post_init__(self):
-        for name in ("global_steps", "pose_steps", "shape_steps", "refine_rounds", "refine_steps"):
+        for name in ("orient_steps", "global_steps", "pose_steps", "shape_steps", "refine_rounds", "refine_steps"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"fit.{name} must be >= 0, got {getattr(self, name)}")
         for name in ("lr", "sigma", "sigma_start", "refine_sigma", "landmark_sigma"):
@@ -219,6 +227,31 @@ def _face_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
     return n / (np.linalg.norm(n, axis=1, keepdims=True) + 1e-12)
 
 
+def _part_axes(body: ParametricBody, template, tri, bary, x, conf, min_points: int = 100, min_length: float = 0.08) -> list:
+    """(joint, rest axis (3,), target axis (3,), weight) of every large part (step 1b of the
+    module doc): a part is the vertices a joint dominates (any joint: Anny's thighs and upper
+    arms belong to twist bones that the fit does not pose, and follow their posed parents); its
+    rotation is the weighted closed form from its scan points' template points to the scan
+    points, its axis the principal direction of those template points, away from the joint."""
+    owner = body.weights.argmax(axis=1)
+    part = owner[body.faces[tri, np.argmax(bary, axis=1)]]
+    on_template = surface_points(template.vertices, body.faces, tri, bary)
+    out = []
+    for j in np.unique(part).tolist():
+        sel = (part == j) & (conf > 0)
+        if sel.sum() < min_points:
+            continue
+        p, q, w = on_template[sel], x[sel], conf[sel]
+        if np.ptp(p, axis=0).max() < min_length:
+            continue
+        centre = (w[:, None] * p).sum(axis=0) / w.sum()
+        axis = np.linalg.eigh(((p - centre) * w[:, None]).T @ (p - centre))[1][:, -1]
+        if axis @ (centre - template.joints[j]) < 0:
+            axis = -axis
+        out.append((j, axis, umeyama(p, q, w).rotation @ axis, float(w.sum())))
+    return out
+
+
 def _check_inputs(points, triangle, barycentric, confidence, body: ParametricBody):
     x = np.asarray(points, dtype=np.float64)
     tri = np.asarray(triangle, dtype=np.int64).ravel()
@@ -299,6 +332,7 @@ def fit_body(
     init = umeyama(surface_points(template.vertices, body.faces, tri, bary), x, conf, with_scale=config.fit_scale)
 
     fit_idx = torch.as_tensor(body.joint_index(body.fit_joints))
+    parts = _part_axes(body, template, tri, bary, x, conf) if config.orient_steps else []
     rotation = torch.tensor(Rotation.from_matrix(init.rotation).as_rotvec(), dtype=dt, requires_grad=True)
     translation = torch.tensor(init.translation, dtype=dt, requires_grad=True)
     log_scale = torch.tensor(np.log(init.scale), dtype=dt, requires_grad=True)
@@ -346,10 +380,27 @@ def fit_body(
         prior = config.pose_prior * (pose_weight * pose**2).sum() + config.shape_prior * (((shape - mean_shape) / span) ** 2).sum()
         return data + prior
 
-    stages = [("global", config.global_steps, [rotation, translation] + ([log_scale] if config.fit_scale else []))]
-    stages.append(("pose", config.pose_steps, stages[0][2] + [pose]))
-    stages.append(("shape", config.shape_steps, stages[1][2] + [shape]))
-    stages += [(f"refine{k + 1}", config.refine_steps, stages[2][2]) for k in range(config.refine_rounds if config.refine_steps else 0)]
+    if parts:
+        part_joint = torch.as_tensor([p[0] for p in parts])
+        part_rest, part_target = (torch.as_tensor(np.array([p[k] for p in parts]), dtype=dt) for k in (1, 2))
+        part_weight = torch.as_tensor([p[3] for p in parts], dtype=dt)
+
+    def orient_loss():
+        # Each part's long axis, as the pose turns it, against the axis its points call for; a
+        # direction 0.1 off (6 degrees) weighs like 1 cm^2 of the data term.
+        _, transforms, _, _ = body.torch_forward(shape, full_pose(), rotation, translation, torch.exp(log_scale))
+        turned = torch.einsum("pab,pb->pa", transforms[part_joint, :3, :3], part_rest)
+        gap = (part_weight * ((turned - part_target) ** 2).sum(dim=1)).sum() / part_weight.sum() / 0.1**2
+        return gap + config.pose_prior * (pose_weight * pose**2).sum()
+
+    def objective(name, terms):
+        return orient_loss() if name == "orient" else loss_of(posed(), terms)
+
+    stages = [("orient", config.orient_steps if parts else 0, [pose])]
+    stages.append(("global", config.global_steps, [rotation, translation] + ([log_scale] if config.fit_scale else [])))
+    stages.append(("pose", config.pose_steps, stages[1][2] + [pose]))
+    stages.append(("shape", config.shape_steps, stages[2][2] + [shape]))
+    stages += [(f"refine{k + 1}", config.refine_steps, stages[3][2]) for k in range(config.refine_rounds if config.refine_steps else 0)]
     total = sum(s[1] for s in stages)
     losses: dict[str, float] = {}
     normals_t = None if normals is None else torch.as_tensor(normals, dtype=dt)
@@ -389,9 +440,9 @@ def fit_body(
                         terms = dataclasses.replace(terms, sigma=_anneal(config.sigma_start, config.sigma, r, len(starts) if name == "pose" else 1))
                     opt = torch.optim.LBFGS(variables, lr=1.0, max_iter=n, history_size=20, line_search_fn="strong_wolfe")
 
-                    def closure(opt=opt, terms=terms):
+                    def closure(opt=opt, terms=terms, name=name):
                         opt.zero_grad()
-                        loss = loss_of(posed(), terms)
+                        loss = objective(name, terms)
                         loss.backward()
                         return loss
 
@@ -405,7 +456,7 @@ def fit_body(
                     if name in ("global", "pose"):
                         terms = dataclasses.replace(terms, sigma=_anneal(config.sigma_start, config.sigma, k, steps if name == "pose" else 1))
                     opt.zero_grad()
-                    loss = loss_of(posed(), terms)
+                    loss = objective(name, terms)
                     loss.backward()
                     opt.step()
                     with torch.no_grad():

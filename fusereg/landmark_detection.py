@@ -7,9 +7,10 @@
    head above the neck), a bump of noise along the back of a limb millimetres. The most
    persistent are kept, each at least ``suppression`` x max(d0) from a more persistent one (a
    toe and its heel are one extremity); maxima dropped only for being close (a hand clasping
-   the other is close through the contact) fill the places left, up to ``candidates``. So an
-   elbow, a knee or a touching hand is kept for the labelling to judge instead of the detector
-   guessing.
+   the other is close through the contact) fill the places left, up to ``candidates``, and with
+   fewer than five the next, weaker maxima are taken (a hand resting on a hip joins it on a
+   cloud, and its elbow or the bump it makes is what is left). So an elbow, a knee or a touching
+   hand is kept for the labelling and the fit to judge instead of the detector guessing.
 2. **Labellings** (hypotheses). A *group* names one candidate the head, two the hands and two
    the feet (with eight candidates: 1680 groups); each group has four ways to put right and
    left. They are scored in FUSE's own terms:
@@ -86,6 +87,9 @@ _HEAD, _RH, _RF, _LF, _LH = range(5)
 # Shares of the way from a hand (foot) to the head at which its limb's root lies (Anny's
 # template: shoulder joint 0.60, hip joint 0.52; a little below, where the limb is a clean tube).
 _ARM_ROOT, _LEG_ROOT = 0.57, 0.47
+# With fewer than five candidates, maxima down to this persistence (share of the largest centre
+# distance) are taken too; below it is noise along a limb.
+_WEAKEST = 0.01
 
 
 @dataclasses.dataclass(frozen=True)
@@ -240,6 +244,17 @@ def find_extremities(points: np.ndarray, solver, config: DetectorConfig = Detect
         if len(taken) == config.candidates:
             break
     for c, p in near[: config.candidates - len(taken)]:
+        taken.append(c)
+        tp.append(p)
+        dist.append(solver.distance(c))
+    # Fewer than five: a limb end lost in a contact may still leave the next, weaker maximum
+    # (an elbow, a bump where the hand rests), for the labelling and the fit to judge.
+    weak = [(c, p) for c, p in zip(maxima[~keep].tolist(), pers[~keep].tolist()) if p >= _WEAKEST * d0.max()]
+    for c, p in weak:
+        if len(taken) >= 5:
+            break
+        if any(d[c] < radius for d in dist):
+            continue
         taken.append(c)
         tp.append(p)
         dist.append(solver.distance(c))

@@ -17,9 +17,9 @@ disagrees must never be handed over as a registration. :func:`assess_fit` measur
 - ``penetration``: for the legs, and for the arms, the share of one limb's vertices more than
   ``penetration_depth`` inside the other (below its surface along its normal). A labelling with
   only the feet (or hands) swapped fits a body whose legs (arms) pass through each other, and
-  its surface can still lie within millimetres of the scan's: on the FAUST scans of the
-  calibration such fits had 0.6-1.9 % of a leg 2 cm deep in the other, every right fit none
-  (touching limbs press in by millimetres, not centimetres).
+  its surface can still lie within millimetres of the scan's: on the FAUST scans and Anny
+  bodies of the calibration such fits had 0.4-1.8 % of a leg 3 cm deep in the other, every
+  right fit none (touching limbs press in by a centimetre or two: a foot on a knee, 2 cm).
 
 Each has a limit in :class:`PlausibilityConfig`; a fit beyond any is ``"failed"`` with the
 reasons, in words. :attr:`Verdict.score` ranks the fits of rival labellings (lower is better).
@@ -59,7 +59,7 @@ class PlausibilityConfig:
     max_uncovered_share: float = 0.10
     part_radius: float = 0.15
     min_part_points: int = 20
-    penetration_depth: float = 0.02
+    penetration_depth: float = 0.03
     max_penetration: float = 0.003
 
     def __post_init__(self):

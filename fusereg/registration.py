@@ -235,7 +235,9 @@ class _Attempts:
         reasons = []
         if not ok:
             best = min(tried, key=lambda t: t[2]["check_score"])
-            reasons = [f"no plausible fit among {len(tried)} attempt(s)"] + list(tried[0][2]["reasons"])
+            (k, a), _, s = best
+            which = f"landmark hypothesis {k}{' anchored' if a else ''}"
+            reasons = [f"no plausible fit among {len(tried)} attempt(s); the best ({which}) failed because:"] + list(s["reasons"])
         else:
             best = ok[0]
             if len(ok) > 1 and ok[1][0][0] != best[0][0] and ok[1][2]["check_score"] < (1 + self.margin) * best[2]["check_score"] and self._differ(best[1], ok[1][1]):

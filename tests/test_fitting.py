@@ -249,3 +249,29 @@ def test_tangential_weight_is_checked():
     for bad in (-0.1, 1.5):
         with pytest.raises(ConfigError, match="tangential_weight"):
             FitConfig(tangential_weight=bad)
+
+
+def test_orient_stage_turns_the_limbs_the_way_their_points_lie(anny_body):
+    """A deep squat (thighs 105-120 degrees forward, knees 130-145): the orient stage alone, from
+    the parts' closed-form rotations, points each thigh and shin the way the true body does; a
+    pose stage from the rest pose fell into kneeling on such correspondences."""
+    from fusereg.body.poses import hard_body
+
+    _, params = hard_body(7, "squatting", body=anny_body)
+    truth = anny_body.forward(params)
+    scan = scan_mesh(truth.mesh(), "body_scanner", seed=7)
+    pick = np.random.default_rng(0).choice(np.flatnonzero(scan.is_body), N_POINTS, replace=False)
+    only_orient = FitConfig(global_steps=0, pose_steps=0, shape_steps=0, refine_rounds=0)
+    fit = fit_body(anny_body, scan.points[pick], scan.triangle[pick], scan.barycentric[pick], config=only_orient, progress=False)
+    rest = anny_body.forward(anny_body.params(pose=np.zeros((anny_body.n_joints, 3)))).joints
+    fitted = anny_body.forward(fit.params).joints
+    for side in ("L", "R"):
+        for bone, child in (("upperleg01", "lowerleg01"), ("lowerleg01", "foot")):
+            a, b = anny_body.joint_index([f"{bone}.{side}", f"{child}.{side}"])
+            want = truth.joints[b] - truth.joints[a]
+            got, start = fitted[b] - fitted[a], rest[b] - rest[a]
+            angle = lambda u, v: np.degrees(np.arccos(u @ v / np.linalg.norm(u) / np.linalg.norm(v)))
+            if bone == "upperleg01":
+                assert angle(start, want) > 60  # the thighs are far from the rest pose
+            assert angle(got, want) < 20, f"{bone}.{side}: {angle(got, want):.0f} degrees off"
+    assert fit.losses["orient"] < fit.losses.get("global", np.inf)
