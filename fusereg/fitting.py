@@ -21,7 +21,9 @@ Stages, each started where the previous one stopped (L-BFGS by default):
    solved so that each part's long axis points that way (the axis only: a limb's twist is
    ill-defined from a map that confuses its front and back). A squat or a raised knee is then
    reached directly instead of being searched for from the rest pose, where the pose stage
-   fell into kneeling;
+   fell into kneeling (two Anny squats as meshes: 17.6 and 14.6 -> 1.2 and 1.4 mm). Stages 2
+   and 3 run from both starts, this one and the rest pose, and the lower loss goes on: where
+   touching limbs mix the map, the parts point the wrong way;
 2. ``global``: rotation and translation (and scale) refined, with a wide sigma (``sigma_start``);
 3. ``pose``: the model's ``fit_joints`` added, sigma shrinking from ``sigma_start`` to ``sigma``
    (graduated non-convexity: with a 5 cm kernel from the start, raised arms 60 cm from the
@@ -152,7 +154,8 @@ class BodyFit:
         surface_distance: (P,) per scan point, distance to the fitted surface.
         weight: (P,) the final robust weight of each point in [0, 1] (confidence times the
             Geman-McClure weight; low: treated as a bad correspondence).
-        losses: stage name -> final loss.
+        losses: stage name -> final loss (with both starts of step 1b, "rest_global" and
+            "rest_pose" are the rest pose's; the start whose "pose" loss is lower went on).
         seconds: wall time of the fit.
     """
 
@@ -396,17 +399,20 @@ def fit_body(
     def objective(name, terms):
         return orient_loss() if name == "orient" else loss_of(posed(), terms)
 
-    stages = [("orient", config.orient_steps if parts else 0, [pose])]
-    stages.append(("global", config.global_steps, [rotation, translation] + ([log_scale] if config.fit_scale else [])))
-    stages.append(("pose", config.pose_steps, stages[1][2] + [pose]))
-    stages.append(("shape", config.shape_steps, stages[2][2] + [shape]))
-    stages += [(f"refine{k + 1}", config.refine_steps, stages[3][2]) for k in range(config.refine_rounds if config.refine_steps else 0)]
-    total = sum(s[1] for s in stages)
+    motion = [rotation, translation] + ([log_scale] if config.fit_scale else [])
+    posing = [("global", config.global_steps, motion), ("pose", config.pose_steps, motion + [pose])]
+    finish = [("shape", config.shape_steps, motion + [pose, shape])]
+    finish += [(f"refine{k + 1}", config.refine_steps, motion + [pose, shape]) for k in range(config.refine_rounds if config.refine_steps else 0)]
+    oriented = [("orient", config.orient_steps, [pose])] + posing if parts and config.orient_steps else []
+    total = sum(s[1] for s in oriented + posing + finish)
     losses: dict[str, float] = {}
     normals_t = None if normals is None else torch.as_tensor(normals, dtype=dt)
     scan_tree = cKDTree(x)
-    with bar(total=total, desc=f"fitting {body.name}", disable=not progress) as pbar:
-        terms = _Terms(torch.as_tensor(tri), torch.as_tensor(bary, dtype=dt), config.sigma, landmarks=lm_idx is not None)
+    first = _Terms(torch.as_tensor(tri), torch.as_tensor(bary, dtype=dt), config.sigma, landmarks=lm_idx is not None)
+
+    def run(stages, pbar, log_as: str = "") -> float:
+        """Run stages one after the other; the last stage's final loss."""
+        terms, value = first, float("nan")
         for name, steps, variables in stages:
             if not name.startswith("refine"):
                 terms = dataclasses.replace(terms, sigma=config.sigma)
@@ -429,11 +435,10 @@ def fit_body(
             if steps == 0:
                 continue
             if config.optimizer == "lbfgs":
-
                 # Restarts of at most lbfgs_iter iterations; the shape is clamped between them.
                 starts = list(range(0, steps, config.lbfgs_iter))
-                for r, start in enumerate(starts):
-                    n = min(config.lbfgs_iter, steps - start)
+                for r, begin in enumerate(starts):
+                    n = min(config.lbfgs_iter, steps - begin)
                     if name in ("global", "pose"):
                         # Graduated non-convexity: a wide kernel first, so that limbs far from
                         # their scan points (arms raised, the template's down) still pull.
@@ -463,8 +468,34 @@ def fit_body(
                         shape.clamp_(lo, hi)
                     value = float(loss.detach())
                     pbar.update(1)
-            losses[name] = value
-            log.debug("fit stage %s: loss %.4g", name, value)
+            losses[log_as + name] = value
+            log.debug("fit stage %s%s: loss %.4g", log_as, name, value)
+        return value
+
+    state = lambda: [t.detach().clone() for t in (rotation, translation, log_scale, pose, shape)]
+
+    def restore(saved):
+        with torch.no_grad():
+            for t, v in zip((rotation, translation, log_scale, pose, shape), saved):
+                t.copy_(v)
+
+    with bar(total=total, desc=f"fitting {body.name}", disable=not progress) as pbar:
+        if oriented and not config.global_steps + config.pose_steps:
+            run(oriented, pbar)  # nothing to compare the starts by
+        elif oriented:
+            # Two starts, kept by the pose stage's loss: the parts' axes reach a squat or a
+            # raised knee that the rest pose does not, but where touching limbs mix the map
+            # they point the wrong way, and the rest pose's wide kernel forgives more.
+            at_rest = state()
+            from_parts = run(oriented, pbar)
+            turned = state()
+            restore(at_rest)
+            from_rest = run(posing, pbar, log_as="rest_")
+            if from_parts <= from_rest:
+                restore(turned)
+        else:
+            run(posing, pbar)
+        run(finish, pbar)
 
     with torch.no_grad():
         p = full_pose().numpy().copy()
