@@ -361,23 +361,28 @@ def clean_mesh(mesh: TriangleMesh, config: CleanupConfig = CleanupConfig()) -> t
         steps.append(CleanupStep("decimate", before - len(pts), len(pts), time.perf_counter() - t0))
 
     out = TriangleMesh(pts, faces, name=name)
-    up = _principal_axis(pts) if config.up_axis == "auto" else _AXIS_VECTORS[config.up_axis]
-    report = CleanupReport(
+    up, up_how = (_principal_axis(pts), "principal axis") if config.up_axis == "auto" else (_AXIS_VECTORS[config.up_axis], "given")
+    report = _report(name, n_input, steps, (units, units_how, scale), (up, up_how), None, len(pts), t_start, "mesh")
+    logger.info("%s: cleaned as a mesh, %d -> %d vertices", name, n_input, len(pts))
+    return out, report
+
+
+def _report(name, n_input, steps, units, up, floor_plane, final, t_start, representation="cloud") -> CleanupReport:
+    """The :class:`CleanupReport` of a cleanup: ``units`` is (units, how, scale), ``up`` (vector, how)."""
+    return CleanupReport(
         name=name,
         input_points=n_input,
         steps=tuple(steps),
-        units=units,
-        units_how=units_how,
-        scale=scale,
-        up=tuple(float(v) for v in up),
-        up_how="given" if config.up_axis != "auto" else "principal axis",
-        floor_plane=None,
-        final_points=len(pts),
+        units=units[0],
+        units_how=units[1],
+        scale=units[2],
+        up=tuple(float(v) for v in up[0]),
+        up_how=up[1],
+        floor_plane=floor_plane,
+        final_points=final,
         seconds=time.perf_counter() - t_start,
-        representation="mesh",
+        representation=representation,
     )
-    logger.info("%s: cleaned as a mesh, %d -> %d vertices", name, n_input, len(pts))
-    return out, report
 
 
 def _vertex_normals(vertices: np.ndarray, faces: np.ndarray) -> np.ndarray:
@@ -524,19 +529,7 @@ def clean_scan(
         nrm = _outward_normals(o3d, pts, up, config, name)
 
     cloud = PointCloud(pts, nrm, name=name)
-    report = CleanupReport(
-        name=name,
-        input_points=n_input,
-        steps=tuple(steps),
-        units=units,
-        units_how=units_how,
-        scale=scale,
-        up=tuple(float(v) for v in up),
-        up_how=up_how,
-        floor_plane=floor_plane,
-        final_points=len(pts),
-        seconds=time.perf_counter() - t_start,
-    )
+    report = _report(name, n_input, steps, (units, units_how, scale), (up, up_how), floor_plane, len(pts), t_start)
     logger.info("%s: cleaned, %d -> %d points", name, report.input_points, report.final_points)
     return cloud, report
 

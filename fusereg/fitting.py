@@ -10,7 +10,11 @@ The fit minimizes
 with w_i the correspondence confidence, rho(r2) = r2 / (1 + r2 / sigma^2) a Geman-McClure weight
 that caps a bad correspondence's pull at sigma (so a hand mapped onto the wrong side cannot drag
 the body), and sigma_ref = 1 cm only to make the terms read in cm^2. Shape values are clamped to
-the model's bounds after every step.
+the model's bounds after every step. With ``landmark_weight`` > 0 a landmark term joins the
+correspondence stages (not the refine rounds): each given model vertex to its scan position,
+under a Geman-McClure kernel of ``landmark_sigma``; ``fusereg register`` turns it on for its
+anchored attempts only (on the FAUST meshes it moved the fit by +-1.5 mm, but pulled a foot
+pressed against a knee into the knee).
 
 Stages, each started where the previous one stopped (L-BFGS by default):
 
