@@ -19,7 +19,8 @@ Cases, each run through :func:`fusereg.registration.register_scan` exactly as a 
 Every case has a ``status`` ("ok" or "failed": the registration's own verdict, or "error"
 when it raised) and a ``success`` by the issue's targets: ok, scan to fit <= 10 mm and, on Anny
 bodies, a vertex error <= 15 mm. A **silent failure** is a case whose status is ok but whose
-true error is beyond the documented limits: an Anny vertex error over 15 mm, or on FAUST
+true error is beyond the documented limits: an Anny vertex error over 25 mm
+(:data:`SILENT_V2V_MM`; between 15 and 25 mm a case is imprecise, not a success), or on FAUST
 landmarks read off the fitted body with the hands or the feet mirrored, or a head top more
 than 12 cm from the true one (:func:`landmarks_agree`).
 
@@ -44,13 +45,17 @@ import numpy as np
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.scan_demo import SCAN_DISTANCE
 
-__all__ = ["BodyBenchOptions", "run_body_benchmark", "format_body_table", "landmarks_agree", "SUCCESS_SCAN_MM", "SUCCESS_V2V_MM"]
+__all__ = ["BodyBenchOptions", "run_body_benchmark", "format_body_table", "landmarks_agree", "SUCCESS_SCAN_MM", "SUCCESS_V2V_MM", "SILENT_V2V_MM"]
 
 log = logging.getLogger(__name__)
 
 #: Success limits (the issue's targets): scan to fitted surface, and Anny's vertex error (mm).
 SUCCESS_SCAN_MM = 10.0
 SUCCESS_V2V_MM = 15.0
+#: An "ok" fit farther than this from the true Anny body (mean vertex error, mm) is a silent
+#: failure: a wrong result, not an imprecise one (wrong labellings fit 100-500 mm off, right
+#: ones 1-16 mm, in the calibration and the hard poses).
+SILENT_V2V_MM = 25.0
 #: On FAUST, a fitted head top farther than this from the true one is wrong (m); hands or feet
 #: closer than TOGETHER to each other are not judged left from right (m).
 HEAD_LIMIT = 0.12
@@ -194,7 +199,7 @@ def run_body_benchmark(
                 rec.update(info)
                 if fit is not None:
                     rec.update(truth_errors(body, truth, fit.vertices, reposed, body.pose(opts.pose)))
-                    rec["truth_wrong"] = rec["v2v_mm"] > SUCCESS_V2V_MM
+                    rec["truth_wrong"] = rec["v2v_mm"] > SILENT_V2V_MM
             else:
                 mesh = faust[k]
                 rec["name"] = mesh.name
