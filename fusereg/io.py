@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_path", "write_json", "write_npz", "read_json"]
+__all__ = ["atomic_path", "write_json", "write_npz", "read_json", "check_output_path"]
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -55,16 +55,53 @@ def write_json(path: str | Path, data) -> Path:
     return Path(path)
 
 
+class _DuplicateKey(Exception):
+    pass
+
+
+def _unique_keys(pairs: list) -> dict:
+    # json keeps the last of two equal keys without a word; a doubled landmark or setting is a
+    # mistake the user has to see.
+    seen = set()
+    for key, _ in pairs:
+        if key in seen:
+            raise _DuplicateKey(key)
+        seen.add(key)
+    return dict(pairs)
+
+
+def check_output_path(path: str | Path, what: str = "output folder", folder: bool = True) -> Path:
+    """``path`` as a Path, refused with a FuseregError naming it when it cannot be written: an
+    existing file where a folder goes (``folder``) or the reverse, or a file in place of one of
+    its parent folders. Called before any work, since writing fails only once results exist."""
+    from fusereg.errors import FuseregError
+
+    path = Path(path)
+    if path.exists() and path.is_dir() != folder:
+        found = "file, not a folder; choose another path or remove the file" if folder else "folder, not a file; choose another path"
+        raise FuseregError(f"{what} {path} is an existing {found}")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise FuseregError(f"{what} {path}: {parent} is an existing file, not a folder; choose another path")
+            break
+    return path
+
+
 def read_json(path: str | Path):
+    """Parse a JSON file; FuseregError naming the file on invalid JSON or a key given twice in
+    one object."""
+    from fusereg.errors import FuseregError
+
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(), object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as exc:
-        from fusereg.errors import FuseregError
-
         raise FuseregError(f"{path}: not valid JSON ({exc})") from None
+    except _DuplicateKey as exc:
+        raise FuseregError(f"{path}: duplicate key {exc.args[0]!r} in one JSON object (only the last would count); remove one") from None
 
 
 def write_npz(path: str | Path, **arrays) -> Path:

@@ -5,9 +5,11 @@ File format (the one of FAUST's ``landmarks.json``)::
     {"landmarks": {"head_top": 412, "right_hand": [0.1, 0.9, 0.0], ...},
      "order": ["head_top", "right_hand", ...]}
 
-A value is a point index or a 3D position (snapped to the nearest point). ``order`` is optional
-(default: the keys' order). A dataset file may instead hold ``{"shapes": {stem: {...}}}`` with
-per-shape landmark tables, each in the form above.
+A value is a point index or a 3D position, snapped to the nearest point; a position farther than
+``max_snap`` (default :data:`MAX_SNAP`, 5 %) of the shape's bounding-box diagonal from every point
+is refused (wrong units or frame, or another shape's landmarks), not snapped. ``order`` is
+optional (default: the keys' order). A dataset file may instead hold ``{"shapes": {stem: {...}}}``
+with per-shape landmark tables, each in the form above. A key given twice is refused.
 """
 
 from __future__ import annotations
@@ -17,12 +19,18 @@ from pathlib import Path
 
 import numpy as np
 
-from fusereg.errors import LandmarkError
+from fusereg.errors import ConfigError, LandmarkError
 
-__all__ = ["Landmarks", "HUMAN_LANDMARKS", "load_landmarks", "parse_landmarks"]
+__all__ = ["Landmarks", "HUMAN_LANDMARKS", "MAX_SNAP", "load_landmarks", "parse_landmarks"]
 
 #: The five extremities FUSE uses on human bodies, in the canonical order.
 HUMAN_LANDMARKS = ("head_top", "right_hand", "right_foot", "left_foot", "left_hand")
+
+#: Farthest a landmark position may lie from the shape's nearest point, as a share of the shape's
+#: bounding-box diagonal (about 10 cm on a standing adult). Hand-placed or fitted landmarks sit
+#: within millimetres to a few centimetres (over a scanner's hole at the crown); 0.5 m off made a
+#: map six times worse without a word.
+MAX_SNAP = 0.05
 
 
 @dataclasses.dataclass(frozen=True)
@@ -32,10 +40,12 @@ class Landmarks:
     Attributes:
         names: landmark names, in embedding order.
         indices: (L,) point indices into the shape's points.
+        source: where they were read from (a file), for messages; no part of equality or JSON.
     """
 
     names: tuple[str, ...]
     indices: np.ndarray
+    source: str = dataclasses.field(default="", compare=False)
 
     def __post_init__(self):
         idx = np.asarray(self.indices, dtype=np.int64).ravel()
@@ -59,16 +69,25 @@ class Landmarks:
         """The same landmarks in the order ``names``; raises if one is missing."""
         missing = [n for n in names if n not in self.names]
         if missing:
-            raise LandmarkError(f"missing landmarks {missing}; have {list(self.names)}")
+            where = f"{self.source}: " if self.source else ""
+            raise LandmarkError(f"{where}missing landmarks {missing}; have {list(self.names)}")
         pos = [self.names.index(n) for n in names]
-        return Landmarks(tuple(names), self.indices[pos])
+        return Landmarks(tuple(names), self.indices[pos], self.source)
 
     def to_json(self) -> dict:
         return {"landmarks": dict(zip(self.names, self.indices.tolist())), "order": list(self.names)}
 
 
-def parse_landmarks(table: dict, points: np.ndarray | None = None, what: str = "landmarks") -> Landmarks:
-    """Landmarks from a parsed JSON table (see module doc); positions need ``points`` (N, 3)."""
+def parse_landmarks(table: dict, points: np.ndarray | None = None, what: str = "landmarks", max_snap: float | None = MAX_SNAP) -> Landmarks:
+    """Landmarks from a parsed JSON table (see module doc); positions need ``points`` (N, 3).
+
+    ``what`` names the table in messages (the file) and becomes the result's ``source``.
+    ``max_snap``: the farthest a position may be from its nearest point, as a share of the
+    bounding-box diagonal of ``points`` (default :data:`MAX_SNAP` = 0.05); None: any distance.
+    Raises LandmarkError naming the landmark, its distance (in the points' units) and ``what``.
+    """
+    if max_snap is not None and not (isinstance(max_snap, (int, float)) and max_snap >= 0):
+        raise ConfigError(f"max_snap must be a share >= 0 of the shape's diagonal, or None; got {max_snap!r}")
     if "landmarks" not in table or not isinstance(table["landmarks"], dict):
         raise LandmarkError(f"{what}: expected a 'landmarks' object mapping names to indices or positions")
     entries = table["landmarks"]
@@ -89,15 +108,36 @@ def parse_landmarks(table: dict, points: np.ndarray | None = None, what: str = "
                 from scipy.spatial import cKDTree
 
                 tree = cKDTree(points)
-            indices.append(int(tree.query(np.asarray(value, dtype=float))[1]))
+            distance, index = tree.query(np.asarray(value, dtype=float))
+            _check_snap(name, float(distance), points, max_snap, what)
+            indices.append(int(index))
         else:
             raise LandmarkError(f"{what}: landmark {name!r} must be a point index or [x, y, z], got {value!r}")
-    lm = Landmarks(tuple(order), np.array(indices, dtype=np.int64))
+    lm = Landmarks(tuple(order), np.array(indices, dtype=np.int64), what)
     return lm.check(len(points), what) if points is not None else lm
 
 
-def load_landmarks(path: str | Path, points: np.ndarray | None = None, shape_name: str | None = None) -> Landmarks:
-    """Read a landmarks JSON file; with a per-shape table, pick ``shape_name``'s entry."""
+def _check_snap(name: str, distance: float, points: np.ndarray, max_snap: float | None, what: str) -> None:
+    # Snapping silently moves a position by any distance; far off, it lands on an arbitrary point.
+    if max_snap is None:
+        return
+    diagonal = float(np.linalg.norm(np.ptp(points, axis=0)))
+    if distance > max_snap * diagonal:
+        raise LandmarkError(
+            f"{what}: landmark {name!r} is {distance:.3g} from the nearest point of the shape (in the shape's units), "
+            f"more than max_snap = {100 * max_snap:g}% of the shape's size (bounding-box diagonal {diagonal:.3g}); "
+            "a position must lie on the surface: check the file's units and frame (a larger max_snap in "
+            "fusereg.landmarks.load_landmarks accepts it)"
+        )
+
+
+def load_landmarks(path: str | Path, points: np.ndarray | None = None, shape_name: str | None = None, max_snap: float | None = MAX_SNAP) -> Landmarks:
+    """Read a landmarks JSON file; with a per-shape table, pick ``shape_name``'s entry.
+
+    Positions are snapped to the nearest of ``points`` (N, 3) when within ``max_snap`` of the
+    bounding-box diagonal (see :func:`parse_landmarks`). Raises FileNotFoundError, or
+    FuseregError / LandmarkError naming the file (invalid JSON, a key given twice, ...).
+    """
     from fusereg.io import read_json
 
     path = Path(path)
@@ -108,4 +148,4 @@ def load_landmarks(path: str | Path, points: np.ndarray | None = None, shape_nam
         if shape_name not in table["shapes"]:
             raise LandmarkError(f"{path}: no landmarks for shape {shape_name!r}; has {sorted(table['shapes'])}")
         table = table["shapes"][shape_name]
-    return parse_landmarks(table, points, what=str(path))
+    return parse_landmarks(table, points, what=str(path), max_snap=max_snap)

@@ -5,11 +5,16 @@ and ``sample(n, rng)`` giving uniform surface samples as :class:`SurfaceSamples`
 plus the vertices and weights that interpolate any per-vertex field (such as the geodesic
 embedding) at those positions. Only sampling and geodesics depend on the representation; the
 rest of fusereg works on per-point arrays.
+
+:func:`load_shape` refuses files that no later step can use (fewer than :data:`MIN_POINTS`
+points, OFF files cut short) and warns about non-manifold meshes.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import logging
+import re
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -18,6 +23,7 @@ import numpy as np
 from fusereg.errors import ShapeError
 
 __all__ = [
+    "load_raw_scan",
     "Shape",
     "TriangleMesh",
     "PointCloud",
@@ -26,10 +32,20 @@ __all__ = [
     "save_shape",
     "MESH_SUFFIXES",
     "CLOUD_SUFFIXES",
+    "MIN_POINTS",
 ]
+
+log = logging.getLogger(__name__)
 
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
 CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".npy")
+
+#: Fewest points (mesh vertices) a loaded shape may have. potpourri3d's point-cloud heat solver
+#: builds its Laplacian on each point's 30 nearest neighbours and fails below 31 points ("k+1 is
+#: greater than number of points"); a mesh counts the same, since scan cleanup and ``kind="cloud"``
+#: may use it as the cloud of its vertices. (``fusereg register``'s cleanup then asks for
+#: ``cleanup.min_points``, 500 by default.)
+MIN_POINTS = 31
 
 
 @dataclasses.dataclass(frozen=True)
@@ -171,17 +187,103 @@ def load_shape(path: str | Path, kind: str = "auto") -> TriangleMesh | PointClou
     ``kind`` is "auto" (a file with faces is a mesh), "mesh" or "cloud". Raises
     FileNotFoundError or ShapeError with the file name and the problem.
     """
-    path = Path(path)
+    return _load(Path(path), kind, drop_non_finite=False)[0]
+
+
+def load_raw_scan(path: str | Path) -> tuple[TriangleMesh | PointCloud, int]:
+    """:func:`load_shape` for a raw scan: points with NaN or Inf coordinates (scanners write
+    them for pixels they missed) are dropped instead of refused, with the faces that use them.
+
+    Returns the shape and how many points were dropped.
+    """
+    return _load(Path(path), "auto", drop_non_finite=True)
+
+
+def _load(path: Path, kind: str, drop_non_finite: bool) -> tuple[TriangleMesh | PointCloud, int]:
     try:
-        return _read_shape(path, kind)
+        shape, dropped = _read_shape(path, kind, drop_non_finite)
     except ShapeError as exc:
         # Checks inside the shape classes know only the shape's name; say which file it was.
         if str(path) in str(exc):
             raise
         raise ShapeError(f"{path}: {exc}") from None
+    if dropped:
+        log.warning("%s: dropped %d points with NaN or Inf coordinates", path, dropped)
+    _check_size(shape, path)
+    if isinstance(shape, TriangleMesh):
+        _warn_nonmanifold(shape.faces, path)
+    return shape, dropped
 
 
-def _read_shape(path: Path, kind: str) -> TriangleMesh | PointCloud:
+def _finite(vertices, faces=None, normals=None, drop: bool = False):
+    """(vertices, faces, normals, dropped): without the non-finite points when ``drop``, faces
+    re-indexed (those touching a dropped point go too); unchanged otherwise."""
+    vertices = np.asarray(vertices, dtype=np.float64)
+    if not drop or vertices.ndim != 2:
+        return vertices, faces, normals, 0
+    keep = np.isfinite(vertices).all(axis=1)
+    dropped = int((~keep).sum())
+    if dropped == 0:
+        return vertices, faces, normals, 0
+    if faces is not None:
+        faces = np.asarray(faces)
+        new_index = np.cumsum(keep) - 1
+        faces = new_index[faces[keep[faces].all(axis=1)]]
+    normals = None if normals is None else np.asarray(normals)[keep]
+    return vertices[keep], faces, normals, dropped
+
+
+def _check_size(shape: TriangleMesh | PointCloud, path: Path) -> None:
+    # Every entry (match, run, bench, register) loads here; below the minimum, a later step fails
+    # with a message about its own internals.
+    n = len(shape.points)
+    if n < MIN_POINTS:
+        what = "vertices" if isinstance(shape, TriangleMesh) else "points"
+        raise ShapeError(
+            f"{path}: only {n} {what}, fewer than the {MIN_POINTS} fusereg needs "
+            "(point-cloud geodesics join each point to its 30 nearest neighbours)"
+        )
+
+
+def _warn_nonmanifold(faces: np.ndarray, path: Path) -> None:
+    # Accepted (scan cleanup handles them), but geodesics may cross where sheets meet.
+    from fusereg.topology import edge_face_counts
+
+    edges = int((edge_face_counts(faces)[1] > 2).sum())
+    vertices = _nonmanifold_vertex_count(faces)
+    if edges or vertices:
+        log.warning(
+            "%s: %d non-manifold edge(s) (shared by more than two triangles) and %d non-manifold vertex(es) "
+            "(where surface sheets meet at a point); geodesics may jump between the sheets there",
+            path,
+            edges,
+            vertices,
+        )
+
+
+def _nonmanifold_vertex_count(faces: np.ndarray) -> int:
+    """Vertices whose triangles form more than one fan (joined through edges at the vertex)."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import connected_components
+
+    f = np.asarray(faces, dtype=np.int64)
+    m = len(f)
+    corner_vertex = f.ravel()  # corner c = 3 * face + k
+    corners = np.arange(3 * m)
+    # Each corner touches two edges of its triangle at its vertex: (vertex, next) and (vertex, prev).
+    after, before = np.roll(f, -1, axis=1).ravel(), np.roll(f, 1, axis=1).ravel()
+    keys = np.concatenate([np.column_stack([corner_vertex, after]), np.column_stack([corner_vertex, before])])
+    owner = np.concatenate([corners, corners])
+    order = np.lexsort((keys[:, 1], keys[:, 0]))
+    keys, owner = keys[order], owner[order]
+    same = np.all(keys[1:] == keys[:-1], axis=1)  # consecutive corners sharing an edge at one vertex
+    graph = sp.coo_matrix((np.ones(int(same.sum())), (owner[:-1][same], owner[1:][same])), shape=(3 * m, 3 * m))
+    labels = connected_components(graph, directed=False)[1]
+    fans = np.unique(corner_vertex * (3 * m) + labels) // (3 * m)  # one entry per (vertex, fan)
+    return int((np.bincount(fans) > 1).sum())
+
+
+def _read_shape(path: Path, kind: str, drop_non_finite: bool = False) -> tuple[TriangleMesh | PointCloud, int]:
     if kind not in ("auto", "mesh", "cloud"):
         raise ValueError(f"kind must be 'auto', 'mesh' or 'cloud', got {kind!r}")
     if not path.is_file():
@@ -199,9 +301,12 @@ def _read_shape(path: Path, kind: str) -> TriangleMesh | PointCloud:
             arr = np.load(path, allow_pickle=False)
         except ValueError as exc:
             raise ShapeError(f"{path}: not a plain numeric .npy array ({exc})") from None
-        return PointCloud(arr, name=name)
+        arr, _, _, dropped = _finite(arr, drop=drop_non_finite)
+        return PointCloud(arr, name=name), dropped
     if suffix in (".pcd", ".xyz"):
-        return _load_cloud_open3d(path, name)
+        return _load_cloud_open3d(path, name, drop_non_finite)
+    if suffix == ".off":
+        _check_off_complete(path)
     import trimesh  # lazy: heavy import
 
     try:
@@ -223,11 +328,41 @@ def _read_shape(path: Path, kind: str) -> TriangleMesh | PointCloud:
     if kind == "cloud" or faces is None or len(faces) == 0:
         if kind == "mesh":
             raise ShapeError(f"{path}: expected a mesh but the file has no faces")
-        return PointCloud(vertices, name=name)
-    return TriangleMesh(vertices, np.asarray(faces), name=name)
+        vertices, _, _, dropped = _finite(vertices, drop=drop_non_finite)
+        return PointCloud(vertices, name=name), dropped
+    vertices, faces, _, dropped = _finite(vertices, faces, drop=drop_non_finite)
+    return TriangleMesh(vertices, np.asarray(faces), name=name), dropped
 
 
-def _load_cloud_open3d(path: Path, name: str) -> PointCloud:
+def _check_off_complete(path: Path) -> None:
+    """ShapeError when an ASCII OFF file holds fewer vertices or faces than its header promises.
+
+    Reads lines as trimesh does (comments stripped, blank lines skipped, one vertex or face per
+    line); otherwise a cut file fails in numpy ("inhomogeneous shape") or loads as a mesh in
+    pieces. Headers it does not recognise are left to trimesh.
+    """
+    text = path.read_text(errors="replace")
+    lines = [ln.split("#", 1)[0].split() for ln in text.splitlines()]
+    lines = [ln for ln in lines if ln]
+    if not lines or not re.fullmatch(r"C?OFF", lines[0][0]):
+        return
+    counts = lines[0][1:] or (lines[1] if len(lines) > 1 else [])
+    body = lines[1:] if lines[0][1:] else lines[2:]
+    try:
+        n_vertices, n_faces = int(counts[0]), int(counts[1])
+    except (IndexError, ValueError):
+        return
+    # A line cut short (the last one, usually) does not count.
+    found_v = sum(len(ln) >= 3 for ln in body[:n_vertices])
+    found_f = sum(ln[0].isdigit() and len(ln) > int(ln[0]) for ln in body[n_vertices : n_vertices + n_faces])
+    if found_v < n_vertices or found_f < n_faces:
+        raise ShapeError(
+            f"{path}: truncated: the header promises {n_vertices} vertices and {n_faces} faces, "
+            f"the file holds {found_v} vertices and {found_f} faces"
+        )
+
+
+def _load_cloud_open3d(path: Path, name: str, drop_non_finite: bool = False) -> tuple[PointCloud, int]:
     import open3d as o3d  # lazy: heavy import
 
     pcd = o3d.io.read_point_cloud(str(path))
@@ -235,7 +370,8 @@ def _load_cloud_open3d(path: Path, name: str) -> PointCloud:
     if len(pts) == 0:
         raise ShapeError(f"{path}: no points could be read (corrupt or empty file)")
     normals = np.asarray(pcd.normals) if pcd.has_normals() else None
-    return PointCloud(pts, normals, name=name)
+    pts, _, normals, dropped = _finite(pts, normals=normals, drop=drop_non_finite)
+    return PointCloud(pts, normals, name=name), dropped
 
 
 def save_shape(shape: TriangleMesh | PointCloud, path: str | Path, colors: np.ndarray | None = None) -> Path:

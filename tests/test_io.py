@@ -84,3 +84,13 @@ def test_write_npz(tmp_path):
     with np.load(path) as z:
         np.testing.assert_array_equal(z["a"], a)
         np.testing.assert_array_equal(z["b"], b)
+
+
+def test_read_json_refuses_duplicate_keys(tmp_path):
+    # json keeps the last of two equal keys without a word; a doubled landmark or setting is a mistake.
+    path = tmp_path / "dup.json"
+    path.write_text('{"a": 1, "inner": {"x": 1, "x": 2}}')
+    with pytest.raises(FuseregError, match="dup.json: duplicate key 'x'"):
+        read_json(path)
+    path.write_text('{"a": 1, "inner": {"x": 1, "y": 2}}')
+    assert read_json(path) == {"a": 1, "inner": {"x": 1, "y": 2}}

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from fusereg.errors import FuseregError, LandmarkError
+from fusereg.errors import ConfigError, FuseregError, LandmarkError
 from fusereg.landmarks import HUMAN_LANDMARKS, Landmarks, load_landmarks, parse_landmarks
 
 POINTS = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
@@ -26,7 +26,8 @@ def test_default_order_is_the_key_order():
 
 def test_positions_snap_to_the_nearest_point():
     table = {"landmarks": {"near_x": [0.9, 0.1, -0.05], "near_top": [0.8, 1.2, 0.9], "index": 2}}
-    lm = parse_landmarks(table, POINTS)
+    # 9 % and 17 % of the diagonal away: beyond the default max_snap, so it is relaxed here.
+    lm = parse_landmarks(table, POINTS, max_snap=0.2)
     np.testing.assert_array_equal(lm.indices, [1, 4, 2])
 
 
@@ -64,6 +65,46 @@ def test_out_of_range_index_is_reported_with_its_name():
 def test_two_landmarks_on_one_point():
     with pytest.raises(LandmarkError, match="same point"):
         parse_landmarks({"landmarks": {"a": 1, "b": [0.95, 0.0, 0.0]}}, POINTS)
+
+
+def test_a_position_far_off_the_surface_is_refused(tmp_path):
+    # 9 units from a shape 1.7 across; two such positions once snapped to one point, and the
+    # message said so ("same point") instead of what was wrong.
+    path = tmp_path / "far.json"
+    path.write_text(json.dumps({"landmarks": {"a": 0, "head_top": [10.0, 0.0, 0.0], "b": [20.0, 0.0, 0.0]}}))
+    with pytest.raises(LandmarkError, match=r"landmark 'head_top' is 9 from the nearest point.*5% of the shape's size.*max_snap") as exc:
+        load_landmarks(path, POINTS)
+    assert str(path) in str(exc.value) and "same point" not in str(exc.value)
+
+
+def test_max_snap_is_a_share_of_the_diagonal_and_can_be_relaxed():
+    table = {"landmarks": {"a": [1.5, 0.0, 0.0]}}  # 0.5 from (1, 0, 0): 29 % of the diagonal
+    with pytest.raises(LandmarkError, match="'a' is 0.5 from"):
+        parse_landmarks(table, POINTS)
+    np.testing.assert_array_equal(parse_landmarks(table, POINTS, max_snap=0.3).indices, [1])
+    np.testing.assert_array_equal(parse_landmarks(table, POINTS, max_snap=None).indices, [1])
+    with pytest.raises(ConfigError, match="max_snap"):
+        parse_landmarks(table, POINTS, max_snap=-1)
+
+
+def test_duplicate_landmark_names_in_a_file_are_refused(tmp_path):
+    path = tmp_path / "dup.json"
+    path.write_text('{"landmarks": {"head_top": 0, "b": 1, "head_top": 2}}')
+    with pytest.raises(FuseregError, match="duplicate key 'head_top'") as exc:
+        load_landmarks(path, POINTS)
+    assert str(path) in str(exc.value)
+
+
+def test_a_missing_landmark_names_the_file(tmp_path):
+    path = tmp_path / "two.json"
+    path.write_text(json.dumps({"landmarks": {"head_top": 0, "right_hand": 1}}))
+    lm = load_landmarks(path, POINTS)
+    with pytest.raises(LandmarkError, match=r"missing landmarks \['left_foot'\]") as exc:
+        lm.reorder(["head_top", "left_foot"])
+    assert str(path) in str(exc.value)
+    # The file is remembered through reordering, and is no part of equality or the JSON.
+    assert lm.reorder(["right_hand"]).source == str(path)
+    assert "source" not in lm.to_json()
 
 
 def test_landmarks_validation():

@@ -1,12 +1,14 @@
 """fusereg.shapes: loading meshes and clouds, validation, area-uniform sampling, interpolation."""
 
+import logging
+
 import numpy as np
 import open3d as o3d
 import pytest
 import trimesh
 
 from fusereg.errors import ShapeError
-from fusereg.shapes import PointCloud, Shape, SurfaceSamples, TriangleMesh, load_shape, save_shape
+from fusereg.shapes import MIN_POINTS, PointCloud, Shape, SurfaceSamples, TriangleMesh, load_shape, save_shape
 
 
 @pytest.fixture(scope="module")
@@ -199,6 +201,85 @@ def test_npy_of_the_wrong_shape(tmp_path):
     np.save(path, np.zeros((10, 2)))
     with pytest.raises(ShapeError, match=r"\(N, 3\)"):
         load_shape(path)
+
+
+def test_too_few_points_name_the_file_the_count_and_the_minimum(tmp_path, cloud_points):
+    # 10 points once reached potpourri3d, which failed with "k+1 is greater than number of points".
+    path = tmp_path / "tiny.npy"
+    np.save(path, cloud_points[:10])
+    with pytest.raises(ShapeError, match=rf"only 10 points, fewer than the {MIN_POINTS}") as exc:
+        load_shape(path)
+    assert str(path) in str(exc.value)
+    np.save(path, cloud_points[:MIN_POINTS])
+    assert len(load_shape(path).points) == MIN_POINTS
+
+
+def test_too_few_mesh_vertices(tmp_path):
+    path = tmp_path / "d20.off"
+    trimesh.creation.icosphere(subdivisions=0).export(path)  # 12 vertices
+    with pytest.raises(ShapeError, match=rf"d20.off: only 12 vertices, fewer than the {MIN_POINTS}"):
+        load_shape(path)
+
+
+def _off_lines(tmp_path, icosphere):
+    path = tmp_path / "ball.off"
+    icosphere.export(path)
+    lines = path.read_text().splitlines()
+    assert lines[:2] == ["OFF", "162 320 0"]
+    return lines
+
+
+def test_off_cut_in_the_vertex_block(tmp_path, icosphere):
+    lines = _off_lines(tmp_path, icosphere)
+    path = tmp_path / "cut.off"
+    path.write_text("\n".join(lines[:62]) + "\n")  # header + 60 vertices
+    with pytest.raises(ShapeError, match="cut.off: truncated: the header promises 162 vertices and 320 faces, the file holds 60 vertices and 0 faces"):
+        load_shape(path)
+    path.write_text("\n".join(lines[:62]) + "\n0.1 0.2")  # cut inside a line
+    with pytest.raises(ShapeError, match="holds 60 vertices and 0 faces"):
+        load_shape(path)
+
+
+def test_off_cut_in_the_face_block(tmp_path, icosphere):
+    lines = _off_lines(tmp_path, icosphere)
+    path = tmp_path / "cut.off"
+    path.write_text("\n".join(lines[: 2 + 162 + 100]) + "\n3 1")  # 100 faces and part of one
+    with pytest.raises(ShapeError, match="truncated: the header promises 162 vertices and 320 faces, the file holds 162 vertices and 100 faces"):
+        load_shape(path, kind="cloud")  # even when only the vertices are wanted: the file is damaged
+
+
+def test_off_with_comments_and_the_counts_on_the_header_line(tmp_path, icosphere):
+    lines = _off_lines(tmp_path, icosphere)
+    path = tmp_path / "odd.off"
+    path.write_text("# made by hand\nOFF 162 320 0\n\n" + "\n".join(lines[2:]) + "\n")
+    mesh = load_shape(path)
+    assert len(mesh.vertices) == 162 and len(mesh.faces) == 320
+
+
+def test_a_non_manifold_mesh_is_loaded_with_a_warning(tmp_path, icosphere, caplog):
+    a, b = icosphere.faces[0, :2]
+    n = len(icosphere.vertices)
+    vertices = np.vstack([icosphere.vertices, [[2, 0, 0], [3, 0, 0], [3, 1, 0]]])
+    # A fin on an edge of the sphere (three triangles on one edge), and a triangle touching the
+    # sphere at one vertex only (two sheets meeting at a point).
+    faces = np.vstack([icosphere.faces, [[a, b, n], [0, n + 1, n + 2]]])
+    path = tmp_path / "fins.ply"
+    trimesh.Trimesh(vertices, faces, process=False).export(path)
+    with caplog.at_level(logging.WARNING, logger="fusereg.shapes"):
+        mesh = load_shape(path)
+    assert len(mesh.faces) == 322
+    (record,) = [r for r in caplog.records if r.name == "fusereg.shapes"]
+    assert record.levelno == logging.WARNING
+    assert str(path) in record.getMessage()
+    assert "1 non-manifold edge" in record.getMessage() and "1 non-manifold vertex" in record.getMessage()
+
+
+def test_a_manifold_mesh_loads_without_a_warning(tmp_path, icosphere, caplog):
+    path = tmp_path / "ball.ply"
+    icosphere.export(path)
+    with caplog.at_level(logging.WARNING, logger="fusereg.shapes"):
+        load_shape(path)
+    assert not [r for r in caplog.records if r.name == "fusereg.shapes"]
 
 
 # --- validation --------------------------------------------------------------------------------
