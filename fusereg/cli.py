@@ -6,6 +6,10 @@ fusereg demo [--out DIR]
 fusereg run PIPELINE [--config F] [--set K=V] [--input NAME=PATH ...] --out DIR
 fusereg batch PIPELINE --inputs GLOB [--vary NAME] [--input NAME=PATH ...] --out DIR
 fusereg stages | fusereg graph PIPELINE
+
+Exit codes: 0 done; 2 bad input, a one-line "fusereg: error:" naming the file or key (``-v`` adds
+the traceback); 1 a bug, always with its traceback; 3 ``register``/``demo``: an implausible fit;
+130 interrupted. Output paths are checked before any work.
 """
 
 from __future__ import annotations
@@ -14,6 +18,7 @@ import argparse
 import logging
 import sys
 import time
+import traceback
 from pathlib import Path
 
 from fusereg.errors import FuseregError
@@ -251,13 +256,19 @@ def _graph(args):
     return load_graph(_pipeline_path(args.pipeline), args.config, args.set or [])
 
 
+_SHIPPED_GRAPHS = Path(__file__).resolve().parents[1] / "pipelines"
+
+
 def _pipeline_path(name: str) -> Path:
     # A bare name (match_meshes) means the graph shipped in pipelines/ next to the package.
     path = Path(name)
-    if path.is_file() or path.suffix or "/" in name:
+    if path.is_file():
         return path
-    shipped = Path(__file__).resolve().parents[1] / "pipelines" / f"{name}.yaml"
-    return shipped if shipped.is_file() else path
+    shipped = _SHIPPED_GRAPHS / f"{name}.yaml"
+    if not path.suffix and "/" not in name and shipped.is_file():
+        return shipped
+    names = ", ".join(sorted(p.stem for p in _SHIPPED_GRAPHS.glob("*.yaml"))) or "none found"
+    raise FileNotFoundError(f"{name}: no such graph file, nor a shipped graph of that name; shipped graphs ({_SHIPPED_GRAPHS}): {names}")
 
 
 def cmd_run(args) -> int:
@@ -344,6 +355,8 @@ def _add_common(p: argparse.ArgumentParser, engine: bool = True) -> None:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    # Each command's output paths are set_defaults(outputs={DEST: True for a folder, False for a
+    # file}), checked by _check_outputs before the command runs.
     parser = argparse.ArgumentParser(prog="fusereg", description="FUSE shape correspondence and scan registration")
     from fusereg import __version__
 
@@ -358,7 +371,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-render", action="store_true", help="skip the picture")
     _add_common(p)
-    p.set_defaults(func=cmd_match)
+    p.set_defaults(func=cmd_match, outputs={"out": True})
 
     p = sub.add_parser("demo", help="the main job on a known body: Anny body -> virtual scan -> fitted body and re-posed scan")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
@@ -366,7 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose", default="T", help="target pose of the re-posed scan: T, A, rest (default T)")
     p.add_argument("--match", action="store_true", help="instead: FUSE between two generated Anny bodies (the correspondence demo)")
     _add_common(p)
-    p.set_defaults(func=cmd_demo)
+    p.set_defaults(func=cmd_demo, outputs={"out": True})
 
     p = sub.add_parser(
         "register",
@@ -383,7 +396,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="NODE.PARAM=VALUE or PARAM=VALUE (repeatable), e.g. fit.refine_rounds=2")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_register)
+    p.set_defaults(func=cmd_register, outputs={"out": True})
 
     p = sub.add_parser("run", help="run a pipeline graph (cached, resumable)")
     _add_graph_args(p)
@@ -391,7 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder (nodes/, run.json, report.md)")
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_run)
+    p.set_defaults(func=cmd_run, outputs={"out": True})
 
     p = sub.add_parser("batch", help="run a pipeline once per input file, in parallel or on a Dask cluster")
     _add_graph_args(p)
@@ -403,7 +416,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--scheduler", help="dask.distributed scheduler address, e.g. tcp://host:8786")
     p.add_argument("--threads", type=int, default=1, help="torch threads per task (default 1)")
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_batch)
+    p.set_defaults(func=cmd_batch, outputs={"out": True})
 
     p = sub.add_parser("stages", help="list the registered pipeline stages and their parameters")
     _add_common(p, engine=False)
@@ -423,7 +436,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--methods", default="fuse,fuse_anchor,knn,ot", help="comma-separated: fuse, fuse_anchor, knn, ot")
     p.add_argument("--no-geodesic", action="store_true", help="skip geodesic errors (saves one heat solve per target point)")
     _add_common(p)
-    p.set_defaults(func=cmd_bench_match)
+    p.set_defaults(func=cmd_bench_match, outputs={"out": False})
 
     p = bench.add_parser("scans", help="virtual scans of a dataset registered to a template (FUSE vs KNN, landmarks)")
     p.add_argument("--dataset", required=True, help="meshes with the template's connectivity and landmarks.json (e.g. ../shared/data/faust)")
@@ -437,7 +450,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override one setting, e.g. cleanup.target_points=30000")
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_bench_scans)
+    p.set_defaults(func=cmd_bench_scans, outputs={"out": False})
 
     p = bench.add_parser("body", help="fusereg register on virtual scans of known bodies (Anny, FAUST): fit and re-posing errors")
     p.add_argument("--dataset", help="folder of FAUST-like meshes to scan too (body-scanner profile)")
@@ -453,7 +466,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="graph settings, as for fusereg register (repeatable)")
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_bench_body)
+    p.set_defaults(func=cmd_bench_body, outputs={"out": False, "work": True})
 
     p = bench.add_parser("register-pairs", help="register every shape of a dataset, then map every pair through the two fits (vs direct FUSE)")
     p.add_argument("--dataset", required=True, help="folder of meshes with known correspondence and landmarks.json (e.g. ../shared/data/faust)")
@@ -464,7 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", action="append", metavar="KEY=VALUE", help="graph settings, as for fusereg register (repeatable)")
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_bench_pairs)
+    p.set_defaults(func=cmd_bench_pairs, outputs={"out": False, "work": True})
 
     p = bench.add_parser("landmarks", help="which scorer picks the right landmark labelling (detection only; dataset shapes and Anny bodies)")
     p.add_argument("--dataset", help="folder of meshes with landmarks.json (e.g. ../shared/data/faust)")
@@ -475,14 +488,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_bench_landmarks)
+    p.set_defaults(func=cmd_bench_landmarks, outputs={"out": False})
 
     lm = sub.add_parser("landmarks", help="landmark tools").add_subparsers(dest="landmarks", required=True)
     p = lm.add_parser("pick", help="pick a scan's landmarks by clicking (needs a screen)")
     p.add_argument("scan", help="the scan or mesh")
     p.add_argument("--out", required=True, help="landmarks JSON to write (positions, in the format of fusereg.landmarks)")
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_landmarks_pick)
+    p.set_defaults(func=cmd_landmarks_pick, outputs={"out": False})
 
     p = bench.add_parser("pipeline", help="overhead of fusereg run: fresh run, unchanged reruns, one changed parameter")
     p.add_argument("--dataset", required=True, help="folder of meshes with landmarks.json; its first two shapes are used")
@@ -491,21 +504,43 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", help="settings file for the graph (e.g. sample_configs/preview.yaml)")
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_bench_pipeline)
+    p.set_defaults(func=cmd_bench_pipeline, outputs={"out": False, "run_dir": True})
     return parser
+
+
+def _check_outputs(args) -> None:
+    """Refuse output paths that cannot be written before any work: a file where a folder goes
+    (or the reverse) otherwise fails only when the results are written, after all the computing."""
+    from fusereg.io import check_output_path
+
+    for dest, folder in getattr(args, "outputs", {}).items():
+        if getattr(args, dest, None):
+            check_output_path(getattr(args, dest), "--" + dest.replace("_", "-"), folder)
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     _setup(args)
     try:
+        _check_outputs(args)
         return args.func(args)
-    except (FuseregError, FileNotFoundError) as exc:
+    except (FuseregError, OSError) as exc:
+        # Bad input or a file that cannot be read or written: one line to act on (-v: where).
+        if args.verbose:
+            traceback.print_exc()
         print(f"fusereg: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("fusereg: interrupted", file=sys.stderr)
         return 130
+    except Exception as exc:
+        # A bug: always the traceback, which is what a fix needs. A node's message names its node.
+        from fusereg.pipeline import NodeBug
+
+        traceback.print_exc()
+        what = str(exc) if isinstance(exc, NodeBug) else f"{type(exc).__name__}: {exc}"
+        print(f"fusereg: internal error: {what}\n(a bug in fusereg, not in your input: please report it with the traceback above)", file=sys.stderr)
+        return 1
 
 
 if __name__ == "__main__":

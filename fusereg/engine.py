@@ -75,7 +75,12 @@ def default_cache_dir() -> Path:
 
 
 class FlowCache:
-    """Trained flows on disk, one safetensors file per (shape content, landmarks, settings)."""
+    """Trained flows on disk, one safetensors file per (shape content, landmarks, settings).
+
+    Each file records its key in its metadata (``cache_key``); a file whose recorded key is not
+    the one it is stored under (copied or renamed by hand, or written before keys were recorded)
+    is not trusted: :meth:`load` warns and returns None, so the flow is retrained.
+    """
 
     def __init__(self, root: str | Path | None = None):
         self.root = Path(root) if root is not None else default_cache_dir() / "flows"
@@ -107,12 +112,21 @@ class FlowCache:
         if not path.is_file():
             return None
         try:
-            return ShapeFlow.load(path)
+            flow = ShapeFlow.load(path)
         except CheckpointError as exc:
             log.warning("ignoring unreadable cached flow (%s); it will be retrained", exc)
             return None
+        # The key hashes everything the flow depends on, so the file's own key is the check.
+        recorded = flow.meta.get("cache_key")
+        if recorded != key:
+            found = "records no key" if recorded is None else f"was stored for key {recorded}"
+            shape, points = flow.meta.get("shape"), flow.meta.get("points", "?")
+            log.warning("ignoring cached flow %s: it %s (shape %r, %s points), not for this file's key; it will be retrained", path, found, shape, points)
+            return None
+        return flow
 
     def save(self, key: str, flow: ShapeFlow) -> Path:
+        flow.meta["cache_key"] = key  # checked by load
         return flow.save(self.path(key))
 
 
@@ -176,7 +190,7 @@ def train_shape_flow(
     """
     name = getattr(shape, "name", "shape")
     samples = shape.sample(train.pool_size, np.random.default_rng(train.seed))
-    meta = {"embedding": gfe.spec.to_dict(), "shape": name, "gfe_scale": gfe.scale}
+    meta = {"embedding": gfe.spec.to_dict(), "shape": name, "points": len(shape.points), "gfe_scale": gfe.scale}
     data = gfe.at(samples)[:, : len(gfe.spec.landmarks)]
     return train_flow(data, arch, train, meta, show_progress, desc=name, init=init)
 

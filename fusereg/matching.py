@@ -100,7 +100,8 @@ def match_files(
 
     Args:
         source_path, target_path: meshes or point clouds (see :func:`fusereg.shapes.load_shape`).
-        out_dir: output folder, created if missing.
+        out_dir: output folder, created if missing (an existing file there is refused before
+            any work).
         config: FUSE settings.
         source_landmarks: landmarks JSON of the source (a per-shape table is looked up by the
             file's stem; see :mod:`fusereg.landmarks`), or :class:`Landmarks`.
@@ -120,7 +121,10 @@ def match_files(
     if source_landmarks is None:
         raise ValueError("source_landmarks is required: a landmarks JSON file or Landmarks")
     target_landmarks = source_landmarks if target_landmarks is None else target_landmarks
-    source_path, target_path, out_dir = Path(source_path), Path(target_path), Path(out_dir)
+    source_path, target_path = Path(source_path), Path(target_path)
+    from fusereg.io import check_output_path
+
+    out_dir = check_output_path(out_dir)
     t_start = time.perf_counter()
 
     source, target = load_shape(source_path), load_shape(target_path)

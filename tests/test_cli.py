@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -190,3 +191,40 @@ def test_version(capsys):
         main(["--version"])
     assert exc.value.code == 0
     assert capsys.readouterr().out.strip() == f"fusereg {__version__}"
+
+
+# --- output paths are checked before any work --------------------------------------------------
+
+
+def _out_cases(ds, tmp):
+    """case -> (argv, the flag, its value, the existing path in the way)."""
+    lm, src, tgt = str(ds / "landmarks.json"), str(ds / "capsule_0.off"), str(ds / "capsule_1.off")
+    graph_inputs = ["--input", f"source={src}", "--input", f"target={tgt}", "--input", f"landmarks={lm}"]
+    folder, file = tmp / "a_folder", tmp / "a_file.txt"
+    cases = {
+        "match": (["match", src, tgt, "--landmarks", lm, "--cache", str(tmp / "cache")], "--out", file, file),
+        "match_below_a_file": (["match", src, tgt, "--landmarks", lm, "--cache", str(tmp / "cache")], "--out", file / "sub", file),
+        "run": (["run", "match_meshes", *graph_inputs], "--out", file, file),
+        "batch": (["batch", "match_meshes", "--inputs", src, *graph_inputs[2:]], "--out", file, file),
+        "demo": (["demo"], "--out", file, file),
+        "demo_match": (["demo", "--match"], "--out", file, file),
+        "register": (["register", src], "--out", file, file),
+        "bench_match": (["bench", "match", "--dataset", str(ds)], "--out", folder, folder),
+        "bench_body_work": (["bench", "body", "--anny", "0"], "--work", file, file),
+        "bench_pipeline_run_dir": (["bench", "pipeline", "--dataset", str(ds)], "--run-dir", file, file),
+    }
+    return {k: ([*argv, flag, str(value)], flag, value, culprit) for k, (argv, flag, value, culprit) in cases.items()}
+
+
+@pytest.mark.parametrize("case", list(_out_cases(Path("d"), Path("t"))))
+def test_an_unusable_output_path_is_refused_before_any_work(case, capsule_dataset, tmp_path, capsys):
+    (tmp_path / "a_folder").mkdir()
+    (tmp_path / "a_file.txt").write_text("keep me")
+    argv, flag, value, culprit = _out_cases(capsule_dataset, tmp_path)[case]
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    expected = "is an existing folder, not a file" if culprit.is_dir() else "is an existing file, not a folder"
+    assert err.startswith(f"fusereg: error: {flag} {value}") and f"{culprit} {expected}" in err
+    assert "Traceback" not in err
+    assert not (tmp_path / "cache").exists()  # no flow was trained
+    assert (tmp_path / "a_file.txt").read_text() == "keep me"

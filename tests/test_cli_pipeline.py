@@ -12,6 +12,7 @@ from pathlib import Path
 import pytest
 
 from fusereg.cli import main
+from fusereg.shapes import PointCloud, TriangleMesh
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -122,3 +123,67 @@ def test_picked_positions_become_a_landmarks_file(tmp_path):
     assert lm.indices.tolist() == [3, 10, 20, 30, 40]  # snapped to the nearest points
     with pytest.raises(LandmarkError, match="picked 2 points, need 5"):
         picks_to_table(pts[:2])
+
+
+# --- errors: what a user sees ---------------------------------------------------------------------
+
+
+def test_unknown_graph_name_lists_the_shipped_graphs(tmp_path, capsys):
+    for argv in (["run", "nonexistent_graph", "--out", str(tmp_path / "o")], ["graph", "nonexistent_graph"]):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert "nonexistent_graph: no such graph file" in err
+        for shipped in ("match_meshes", "scan_to_body", "scan_to_template"):
+            assert shipped in err
+    assert not (tmp_path / "o").exists()
+
+
+def test_bad_node_name_names_the_graph_file(tmp_path, capsys):
+    path = tmp_path / "escape.yaml"
+    path.write_text("inputs: {source: {}}\nnodes:\n  ../up: {stage: load_shape, inputs: {path: inputs.source}}\n")
+    assert main(["graph", str(path)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"fusereg: error: {path}: nodes: node name '../up' is not allowed") and "Traceback" not in err
+
+
+@pytest.fixture()
+def failing_graph(tmp_path, monkeypatch, capsule_dataset):
+    """A two-node graph whose second node raises what the test asks for; its --input and file."""
+    from fusereg.errors import LandmarkError
+    from fusereg.pipeline import register_stage, registry, stage_names
+
+    stage_names()  # the built-ins first, so the copy holds them
+    monkeypatch.setattr(registry, "_STAGES", dict(registry._STAGES))
+    raised = {"bug": ZeroDivisionError("division by zero"), "bad_input": LandmarkError("lm.json: no head_top")}
+
+    def make(kind):
+        def test_fails(shape: TriangleMesh | PointCloud) -> TriangleMesh:
+            raise raised[kind]
+
+        register_stage(f"test_fails_{kind}", test_fails, "shape")
+        path = tmp_path / f"{kind}.yaml"
+        path.write_text(
+            "inputs: {source: {}}\nnodes:\n  load: {stage: load_shape, inputs: {path: inputs.source}}\n"
+            f"  broken: {{stage: test_fails_{kind}, inputs: {{shape: load}}}}\n"
+        )
+        return ["run", str(path), "--input", f"source={capsule_dataset / 'capsule_0.off'}", "--out", str(tmp_path / kind)]
+
+    return make
+
+
+def test_a_bug_in_a_stage_shows_its_traceback(failing_graph, capsys):
+    assert main(failing_graph("bug")) == 1
+    err = capsys.readouterr().err
+    assert "Traceback" in err and "raise raised[kind]" in err  # the stage's own frame
+    assert "fusereg: internal error: node 'broken' (stage test_fails_bug) raised ZeroDivisionError: division by zero" in err
+    assert "a bug in fusereg" in err
+
+
+def test_bad_input_in_a_stage_is_one_line_and_its_traceback_with_verbose(failing_graph, capsys):
+    argv = failing_graph("bad_input")
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.strip() == "fusereg: error: node 'broken' (stage test_fails_bad_input): lm.json: no head_top"
+    assert main([*argv, "-v"]) == 2
+    err = capsys.readouterr().err
+    assert "Traceback" in err and err.rstrip().endswith("fusereg: error: node 'broken' (stage test_fails_bad_input): lm.json: no head_top")

@@ -106,3 +106,32 @@ def test_point_clouds_embed_too(ellipsoid, small_config):
 def test_fuse_config_default_sections():
     config = FuseConfig()
     assert set(config.to_dict()) == {"embedding", "arch", "train", "ode"}
+
+
+def test_a_cached_flow_of_another_key_is_retrained(ellipsoid, small_config, tmp_path, caplog):
+    mesh, lm = ellipsoid
+    cache = FlowCache(tmp_path / "flows")
+    embed_shape(mesh, lm, small_config, cache, show_progress=False)
+    other = PointCloud(mesh.vertices, name="dots")  # another shape: another key
+    a_path, b_path = cache.path(FlowCache.key(mesh, lm, small_config)), cache.path(FlowCache.key(other, lm, small_config))
+    b_path.write_bytes(a_path.read_bytes())  # a valid flow, of the wrong shape
+    with caplog.at_level(logging.WARNING, logger="fusereg.engine"):
+        p = embed_shape(other, lm, small_config, cache, show_progress=False)
+    assert not p.cached and p.train_s > 0
+    (record,) = [r for r in caplog.records if r.levelno == logging.WARNING]
+    message = record.getMessage()
+    assert str(b_path) in message and "was stored for key" in message and "'ellipsoid'" in message and "retrain" in message
+    assert ShapeFlow.load(b_path).meta["cache_key"] == b_path.stem  # replaced by its own flow
+    assert embed_shape(other, lm, small_config, cache, show_progress=False).cached
+
+
+def test_a_cached_flow_without_a_recorded_key_is_retrained(ellipsoid, small_config, tmp_path, caplog):
+    mesh, lm = ellipsoid
+    cache = FlowCache(tmp_path / "flows")
+    flow = embed_shape(mesh, lm, small_config, cache, show_progress=False).flow
+    key = FlowCache.key(mesh, lm, small_config)
+    del flow.meta["cache_key"]
+    flow.save(cache.path(key))  # as written before keys were recorded
+    with caplog.at_level(logging.WARNING, logger="fusereg.engine"):
+        assert cache.load(key) is None
+    assert "records no key" in caplog.text

@@ -59,3 +59,14 @@ def test_landmark_objects_are_checked_against_the_shape(capsule_dataset, capsule
 def test_software_versions():
     v = software_versions()
     assert {"fusereg", "python", "platform", "numpy", "torch"} <= set(v)
+
+
+def test_match_files_checks_its_folder_first(capsule_dataset, tmp_path, monkeypatch):
+    from fusereg import matching
+    from fusereg.errors import FuseregError
+
+    monkeypatch.setattr(matching, "match_shapes", lambda *a, **k: pytest.fail("computed before checking the output folder"))
+    file = tmp_path / "f"
+    file.write_text("")
+    with pytest.raises(FuseregError, match=f"output folder {file} is an existing file, not a folder"):
+        matching.match_files(capsule_dataset / "capsule_0.off", capsule_dataset / "capsule_1.off", file, source_landmarks=capsule_dataset / "landmarks.json")

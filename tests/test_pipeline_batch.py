@@ -10,7 +10,8 @@ import pytest
 import trimesh
 
 from fusereg.errors import ConfigError
-from fusereg.pipeline import load_graph, run_batch, run_graph
+from fusereg.pipeline import load_graph, parse_graph, register_stage, run_batch, run_graph
+from fusereg.shapes import PointCloud, TriangleMesh
 
 REPO = Path(__file__).resolve().parents[1]
 MATCH = REPO / "pipelines" / "match_meshes.yaml"
@@ -111,3 +112,18 @@ def test_batch_argument_errors(tmp_path, scans):
         run_batch(_graph(), sources, tmp_path, vary="scan", fixed=fixed)
     with pytest.raises(ConfigError, match="varies over the batch"):
         run_batch(_graph(), sources, tmp_path, fixed={**fixed, "source": sources[0]})
+
+
+def test_a_bug_in_one_input_is_reported_with_its_traceback(tmp_path, scans):
+    def test_batch_bug(shape: TriangleMesh | PointCloud) -> TriangleMesh:
+        return 1 / 0
+
+    register_stage("test_batch_bug", test_batch_bug, "shape")
+    data = {
+        "inputs": {"source": {}},
+        "nodes": {"load": {"stage": "load_shape", "inputs": {"path": "inputs.source"}}, "bad": {"stage": "test_batch_bug", "inputs": {"shape": "load"}}},
+    }
+    result = run_batch(parse_graph(data, "t.yaml"), scans[0][:1], tmp_path, workers=1)
+    (item,) = result.items
+    assert item.status == "failed" and "node 'bad' (stage test_batch_bug) raised ZeroDivisionError" in item.error
+    assert "a bug in fusereg" in item.error and "Traceback" in item.error and "return 1 / 0" in item.error

@@ -152,6 +152,28 @@ def test_a_node_named_inputs_is_refused():
     assert msg.startswith(f"{SOURCE}: nodes.inputs:") and "reserved" in msg
 
 
+@pytest.mark.parametrize("bad", ["../evil", "a/b", "a.b", ".tmp-x", "", "1st", "with space", 7])
+def test_node_names_are_identifier_like(bad):
+    # A node's name is its folder under nodes/: a path in it would escape or break the run.
+    data = mini()
+    data["nodes"]["gfe"]["inputs"]["shape"] = "shape"
+    data["nodes"][bad] = {"stage": "load_shape", "inputs": {"path": "inputs.mesh"}}
+    msg = config_error(data)
+    assert msg.startswith(f"{SOURCE}: nodes: node name {bad!r}") and "letters, digits" in msg
+
+
+def test_node_names_may_have_digits_underscores_and_dashes():
+    data = mini()
+    data["nodes"]["_shape-2"] = {"stage": "load_shape", "inputs": {"path": "inputs.mesh"}}
+    assert "_shape-2" in parse_graph(data, source=SOURCE).nodes
+
+
+def test_graph_input_names_are_identifier_like():
+    data = mini()
+    data["inputs"]["a=b"] = {}
+    assert config_error(data).startswith(f"{SOURCE}: inputs: input name 'a=b'")
+
+
 def test_unknown_input_port():
     data = mini()
     data["nodes"]["gfe"]["inputs"]["mesh"] = "shape"

@@ -252,3 +252,29 @@ def test_nothing_half_written_when_a_stage_raises(tmp_path, inputs):
     assert (tmp_path / "nodes" / "load" / "manifest.json").is_file()
     assert not (tmp_path / "nodes" / "bad").exists()
     assert not [p for p in (tmp_path / "nodes").iterdir() if p.name.startswith(".")]
+
+
+def test_a_bug_in_a_stage_is_not_reported_as_bad_input(tmp_path, inputs):
+    from fusereg.pipeline import NodeBug
+
+    def test_buggy(shape: TriangleMesh | PointCloud) -> TriangleMesh:
+        return {}["missing"]
+
+    register_stage("test_buggy", test_buggy, "shape")
+    data = {
+        "inputs": {"source": {}},
+        "nodes": {"load": {"stage": "load_shape", "inputs": {"path": "inputs.source"}}, "bad": {"stage": "test_buggy", "inputs": {"shape": "load"}}},
+    }
+    with pytest.raises(NodeBug, match=r"node 'bad' \(stage test_buggy\) raised KeyError: 'missing'") as exc:
+        run_graph(parse_graph(data, "t.yaml"), {"source": inputs["source"]}, tmp_path)
+    assert not isinstance(exc.value, FuseregError) and isinstance(exc.value.__cause__, KeyError)
+    assert not (tmp_path / "nodes" / "bad").exists()
+
+
+def test_an_out_dir_that_is_a_file_is_refused_before_any_work(tmp_path, inputs):
+    out = tmp_path / "out"
+    out.write_text("")
+    with pytest.raises(FuseregError, match=f"output folder {out} is an existing file, not a folder"):
+        run_graph(_graph(), inputs, out)
+    with pytest.raises(FuseregError, match=f"output folder {out / 'sub'}: {out} is an existing file"):
+        run_graph(_graph(), inputs, out / "sub")

@@ -43,6 +43,7 @@ from pathlib import Path
 import numpy as np
 
 from fusereg.errors import ConfigError, FuseregError
+from fusereg.pipeline.runner import NodeBug
 from fusereg.scan_demo import SCAN_DISTANCE
 
 __all__ = ["BodyBenchOptions", "run_body_benchmark", "format_body_table", "landmarks_agree", "SUCCESS_SCAN_MM", "SUCCESS_V2V_MM", "SILENT_V2V_MM"]
@@ -213,9 +214,10 @@ def run_body_benchmark(
                 if fit is not None:
                     rec["scan_to_fit_mm"] = float(1000 * closest_surface(fit.vertices, fit.faces, points)[2].mean())
                     rec["truth_wrong"] = not landmarks_agree(fit.vertices[body.landmarks().indices], faust_lm[k])
-        except FuseregError as exc:
+        except (FuseregError, NodeBug) as exc:
+            # A bug in one case is recorded (with its traceback in the log), not the end of a long bench.
             rec.update(status="error", reasons=[str(exc).splitlines()[0]])
-            log.warning("body bench: %s %s raised: %s", rec.get("name", k), profile, rec["reasons"][0])
+            log.warning("body bench: %s %s raised: %s", rec.get("name", k), profile, rec["reasons"][0], exc_info=isinstance(exc, NodeBug))
         rec["case_s"] = time.perf_counter() - t0
         scan_mm = rec.get("scan_to_fit_mm", rec.get("scan_to_fit_mm_cleaned"))
         rec["success"] = bool(

@@ -37,6 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from fusereg.errors import ConfigError, FuseregError
+from fusereg.pipeline.runner import NodeBug
 
 __all__ = ["PairsBenchOptions", "run_pairs_benchmark", "format_pairs_table"]
 
@@ -162,8 +163,8 @@ def run_pairs_benchmark(
         mesh, lm = data.load(name)
         try:
             regs[name] = _register(mesh, mesh.vertices[lm.reorder(HUMAN_LANDMARKS).indices], k, opts, data.paths[data.names.index(name)], work, overrides)
-        except FuseregError as exc:
-            log.warning("pairs bench: %s raised: %s", name, exc)
+        except (FuseregError, NodeBug) as exc:  # a bug in one case is recorded, with its traceback in the log
+            log.warning("pairs bench: %s raised: %s", name, exc, exc_info=isinstance(exc, NodeBug))
             rec = {"name": name, "status": "error", "reasons": [str(exc).splitlines()[0]], "silent_failure": False}
             regs[name] = _unregistered(rec, mesh)
         log.info("%s: %s", name, regs[name].record["status"])

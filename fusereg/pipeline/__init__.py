@@ -11,13 +11,14 @@
 from fusereg.pipeline.batch import BatchItem, BatchResult, run_batch
 from fusereg.pipeline.graph import Graph, Node, Ref, load_graph, parse_graph
 from fusereg.pipeline.registry import StageSpec, get_stage, register_stage, stage_names
-from fusereg.pipeline.runner import NodeError, NodeResult, RunResult, run_graph
+from fusereg.pipeline.runner import NodeBug, NodeError, NodeResult, RunResult, run_graph
 
 __all__ = [
     "BatchItem",
     "BatchResult",
     "Graph",
     "Node",
+    "NodeBug",
     "NodeError",
     "NodeResult",
     "Ref",

@@ -83,8 +83,11 @@ def _run_item(graph: Graph, inputs: dict, out_dir: str, shared: str, threads: in
         return {"status": "ok", "seconds": time.perf_counter() - t0, "executed": result.executed, "error": ""}
     except (FuseregError, FileNotFoundError, OSError) as exc:
         return {"status": "failed", "seconds": time.perf_counter() - t0, "executed": [], "error": str(exc)}
-    except Exception as exc:  # a bug: still report it with its type, and go on with the others
-        return {"status": "failed", "seconds": time.perf_counter() - t0, "executed": [], "error": f"{type(exc).__name__}: {exc}"}
+    except Exception as exc:  # a bug: report it with its traceback (what a fix needs), and go on with the others
+        import traceback
+
+        error = f"{type(exc).__name__}: {exc} (a bug in fusereg)\n{traceback.format_exc().rstrip()}"
+        return {"status": "failed", "seconds": time.perf_counter() - t0, "executed": [], "error": error}
 
 
 def _run_shared(graph: Graph, inputs: dict, out_dir: str, threads: int | None) -> list[str]:
@@ -122,7 +125,9 @@ def run_batch(
             a local process pool.
         threads: torch threads per task (1 keeps parallel tasks from fighting over cores).
     """
-    out_dir = Path(out_dir)
+    from fusereg.io import check_output_path
+
+    out_dir = check_output_path(out_dir)
     vary = batch_input_name(graph, vary)
     fixed = {k: str(v) for k, v in (fixed or {}).items()}
     if vary in fixed:

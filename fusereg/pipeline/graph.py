@@ -24,13 +24,16 @@ output. Settings on top of the graph's own ``params`` come from a config file an
       target_flow: {train: {steps: 200}}
 
 ``--set NODE.PARAM[.FIELD]=VALUE`` sets one node's value, ``--set PARAM[.FIELD]=VALUE`` every
-node's. Unknown stages, nodes, inputs, parameters, ill-typed values, cycles and dangling inputs
-are errors that name the file and the key, raised by :func:`load_graph` before any work.
+node's. Node and input names are letters, digits, ``_`` and ``-``, starting with a letter or
+``_`` (a node's name is its folder under ``nodes/``). Unknown stages, nodes, inputs, parameters,
+bad names, ill-typed values, cycles and dangling inputs are errors that name the file and the key,
+raised by :func:`load_graph` before any work.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import re
 from pathlib import Path
 
 from fusereg.config import _coerce, build_dataclass, load_config_file
@@ -41,6 +44,10 @@ __all__ = ["Ref", "GraphInput", "Node", "Graph", "load_graph", "parse_graph", "c
 
 _GRAPH_KEYS = ("name", "description", "inputs", "nodes")
 _NODE_KEYS = ("stage", "inputs", "params", "description")
+# A node's name is its folder under nodes/ and a word of references and --set: no path
+# separators, dots or leading dot (a hidden .tmp-/.old- folder is the runner's).
+_NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
+_NAME_RULE = "letters, digits, '_' and '-', starting with a letter or '_'"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -125,6 +132,11 @@ def _check_keys(d: dict, allowed, where: str) -> None:
     unknown = sorted(set(d) - set(allowed))
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; allowed: {list(allowed)}")
+
+
+def _check_name(name, what: str, where: str) -> None:
+    if not isinstance(name, str) or not _NAME.fullmatch(name):
+        raise ConfigError(f"{where}: {what} name {name!r} is not allowed; use {_NAME_RULE}")
 
 
 def _parse_ref(text, where: str) -> Ref:
@@ -235,6 +247,7 @@ def parse_graph(data: dict, source: str = "<graph>", config: dict | None = None,
     name = data.get("name") or Path(source).stem
     inputs = {}
     for key, decl in _mapping(data.get("inputs"), f"{source}: inputs").items():
+        _check_name(key, "input", f"{source}: inputs")
         decl = _mapping(decl, f"{source}: inputs.{key}")
         _check_keys(decl, ("description", "optional"), f"{source}: inputs.{key}")
         inputs[key] = GraphInput(key, str(decl.get("description", "")), bool(decl.get("optional", False)))
@@ -243,6 +256,8 @@ def parse_graph(data: dict, source: str = "<graph>", config: dict | None = None,
         raise ConfigError(f"{source}: the graph has no nodes")
     if "inputs" in raw_nodes:
         raise ConfigError(f"{source}: nodes.inputs: 'inputs' is reserved for graph inputs; rename the node")
+    for node in raw_nodes:
+        _check_name(node, "node", f"{source}: nodes")
 
     stages, wiring, graph_params = {}, {}, {}
     for node, spec in raw_nodes.items():
@@ -330,6 +345,8 @@ def _topological(wiring: dict[str, dict[str, Ref]], source: str) -> list[str]:
 def load_graph(path: str | Path, config: str | Path | dict | None = None, overrides: list[str] = ()) -> Graph:
     """Read and validate a graph file, with an optional settings file (or mapping) and ``--set`` items."""
     path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: no such graph file")
     data = load_config_file(path)
     origin = "config"
     if isinstance(config, (str, Path)):

@@ -35,7 +35,7 @@ from fusereg.io import read_json, write_json
 from fusereg.pipeline.graph import Graph, Node, Ref
 from fusereg.pipeline.kinds import KINDS, file_hash
 
-__all__ = ["NodeResult", "RunResult", "NodeError", "run_graph", "node_key", "MANIFEST_FORMAT"]
+__all__ = ["NodeResult", "RunResult", "NodeError", "NodeBug", "run_graph", "node_key", "MANIFEST_FORMAT"]
 
 log = logging.getLogger(__name__)
 
@@ -43,7 +43,14 @@ MANIFEST_FORMAT = "fusereg.node/1"
 
 
 class NodeError(FuseregError):
-    """A stage failed; the message names the node and its stage."""
+    """A stage refused its input (or a file it reads or writes); the message names the node and
+    its stage, ``__cause__`` is the stage's own error."""
+
+
+class NodeBug(RuntimeError):
+    """A stage raised an unexpected exception: a bug, not bad input, so not a FuseregError (the
+    command line shows its traceback). The message names the node, its stage and the exception;
+    ``__cause__`` is the exception with the stage's traceback."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -212,10 +219,13 @@ def run_graph(
         threads: torch CPU threads for the stages that compute (None: torch's default).
 
     Raises:
-        ConfigError / FileNotFoundError for bad inputs (before any work); NodeError when a stage
-        fails (the nodes finished before it stay valid for the next run).
+        ConfigError / FileNotFoundError / FuseregError for bad inputs or an ``out_dir`` that
+        cannot be a folder (before any work); NodeError when a stage refuses its input, NodeBug
+        when it raises anything else (the nodes finished before it stay valid for the next run).
     """
-    out_dir = Path(out_dir)
+    from fusereg.io import check_output_path
+
+    out_dir = check_output_path(out_dir)
     t_start = time.perf_counter()
     paths = _check_inputs(graph, inputs)
     input_hashes = {name: file_hash(p) for name, p in paths.items()}
@@ -277,10 +287,10 @@ def _execute(node: Node, key: str, input_hashes: dict, kwargs: dict, nodes_dir: 
     t0 = time.perf_counter()
     try:
         produced = node.stage.function(**kwargs, **node.params)
-    except FuseregError as exc:
+    except (FuseregError, OSError) as exc:  # bad input, or a file that cannot be read or written
         raise NodeError(f"node {node.name!r} (stage {node.stage.name}): {exc}") from exc
-    except Exception as exc:  # a bug or a library error: keep the type for the user
-        raise NodeError(f"node {node.name!r} (stage {node.stage.name}) failed: {type(exc).__name__}: {exc}") from exc
+    except Exception as exc:  # anything else is a bug: kept apart so that its traceback is shown
+        raise NodeBug(f"node {node.name!r} (stage {node.stage.name}) raised {type(exc).__name__}: {exc}") from exc
     seconds = time.perf_counter() - t0
     outputs = node.stage.outputs
     produced = produced if len(outputs) > 1 else (produced,)
