@@ -247,6 +247,7 @@ class _Attempts:
         reuse = (self.folder(chosen, anchored),) if (chosen, anchored) != (0, False) else ()
         run = run_graph(self.graph(chosen, anchored), self.inputs, self.out_dir / "run", reuse=reuse, threads=self.threads)
         summary = read_json(run.output("summary")) | {"attempts": attempts, "chosen_hypothesis": chosen, "anchored": anchored}
+        summary["input"] = input_summary(read_json(run.output("cleaned", "report")))
         if reasons:
             return self.failed(reasons, attempts, run, summary)
         return _export(run, self.out_dir, summary)
@@ -315,6 +316,30 @@ def _export(run, out_dir: Path, summary: dict) -> Registration:
     return Registration(out_dir, files, summary, run)
 
 
+def input_summary(cleanup: dict) -> dict:
+    """What the user must know of how the input was read: its units (every output is in metres,
+    but ``landmarks.json``), and what cleanup dropped or changed."""
+    out = {k: cleanup[k] for k in ("units", "units_how", "scale", "representation", "note", "input_points", "final_points") if k in cleanup}
+    out["dropped_non_finite"] = int(cleanup.get("dropped_non_finite", 0))
+    return out
+
+
+def _input_lines(info: dict | None) -> list[str]:
+    """report.md's lines on the input: units always (a scan in mm gives outputs in metres)."""
+    if not info:
+        return []
+    how = "detected" if info.get("units_how") == "auto" else "given"
+    lines = [f"Input: units {info['units']} ({how})"]
+    if info["units"] != "m":
+        lines[0] += f", scaled by {info['scale']:g}: every output is in metres, except landmarks.json (in the scan's {info['units']})"
+    lines[0] += f"; {info.get('input_points')} points -> {info.get('final_points')} after cleanup, as a {info.get('representation', 'cloud')}."
+    if info.get("note"):
+        lines.append(f"Cleanup: {info['note']}.")
+    if info.get("dropped_non_finite"):
+        lines.append(f"Cleanup dropped {info['dropped_non_finite']} points with NaN or Inf coordinates.")
+    return lines + [""]
+
+
 def _landmarks_file(fitted: dict, cleanup: dict) -> dict:
     """landmarks.json: the fitted body's landmarks as positions in the scan file's frame and units
     (the cleaned scan is the file's, scaled to metres), in the landmarks file format."""
@@ -338,6 +363,7 @@ def write_report(path: Path, summary: dict, run, extra: str = "") -> Path:
         lines += [f"- {r}" for r in summary["reasons"]] + [""]
     if status != "ok":
         lines += ["This registration is not to be used: no result files were written. The pictures show its best attempt.", ""]
+    lines += _input_lines(summary.get("input"))
     lm = summary.get("landmarks")
     if lm:
         parts = ", ".join(f"{k} {v:.2f}" for k, v in lm.get("parts", {}).items())

@@ -240,25 +240,33 @@ def render_error_map(
     return viz.picture_of(viz.render_error, source.points, faces, values, title=f"{label}: {source.name}", label=label, up=up, front=front)
 
 
-def load_scan(path: Path) -> Shape:
+def load_scan(path: Path) -> tuple[Shape, dict]:
     """Read a raw scan: a point cloud, or a mesh (which :func:`clean_scan` keeps a mesh when it is
-    clean enough, and otherwise cleans as the cloud of its vertices)."""
-    from fusereg.shapes import load_shape as _load
+    clean enough, and otherwise cleans as the cloud of its vertices). Points with NaN or Inf
+    coordinates (pixels a scanner missed) are dropped; ``report`` says how many."""
+    from fusereg.shapes import load_raw_scan
 
-    return _load(path)
+    scan, dropped = load_raw_scan(path)
+    return scan, {"dropped_non_finite": dropped}
 
 
-def clean_scan(scan: Shape, *, cleanup: CleanupConfig = CleanupConfig()) -> tuple[Shape, dict]:
+def clean_scan(scan: Shape, loaded: dict | None = None, *, cleanup: CleanupConfig = CleanupConfig()) -> tuple[Shape, dict]:
     """Scan cleanup (units, floor, clutter, outliers, downsampling, normals; see fusereg.cleanup).
 
     A mesh stays a mesh when it passes :func:`fusereg.cleanup.clean_mesh`'s tests; the report's
-    ``representation`` says which it became, and ``note`` why a mesh became a cloud.
+    ``representation`` says which it became, and ``note`` why a mesh became a cloud. ``loaded``
+    (:func:`load_scan`'s report) adds the points dropped on reading.
     """
     from fusereg.cleanup import clean_mesh, clean_point_cloud
 
     cleaned, report = clean_mesh(scan, cleanup) if isinstance(scan, TriangleMesh) else clean_point_cloud(scan, cleanup)
     log.info("%s", report.summary())
-    return cleaned, report.to_dict()
+    out = report.to_dict()
+    dropped = int((loaded or {}).get("dropped_non_finite", 0))
+    if dropped:  # a first step, so that input_points minus what each step removed stays final_points
+        out["steps"] = [{"name": "non_finite", "removed": dropped, "remaining": out["input_points"], "seconds": 0.0}, *out["steps"]]
+        out["input_points"] += dropped
+    return cleaned, out | {"dropped_non_finite": dropped}
 
 
 def detect_landmarks(
@@ -583,8 +591,8 @@ STAGES = {
     "evaluate": (evaluate, ("metrics",), 1),
     "render_correspondence": (render_correspondence, ("picture",), 2),  # 2: body-oriented view
     "render_error_map": (render_error_map, ("picture",), 1),
-    "load_scan": (load_scan, ("scan",), 2),  # 2: meshes stay meshes
-    "clean_scan": (clean_scan, ("scan", "report"), 2),
+    "load_scan": (load_scan, ("scan", "report"), 3),  # 2: meshes stay meshes; 3: NaN points dropped
+    "clean_scan": (clean_scan, ("scan", "report"), 3),  # 3: points dropped on reading
     "detect_landmarks": (detect_landmarks, ("landmarks", "scan_embedding", "template_embedding", "report"), 3),  # 3: labelling over hypotheses
     "template_correspondence": (template_correspondence, ("correspondence",), 1),
     "color_by_template": (color_by_template, ("colored",), 1),

@@ -25,7 +25,7 @@ nodes:
     inputs: {path: inputs.scan}
   cleaned:
     stage: clean_scan
-    inputs: {scan: raw_scan}
+    inputs: {scan: raw_scan.scan, loaded: raw_scan.report}
   template:
     stage: body_template
     inputs: {model_file: inputs.body_model}

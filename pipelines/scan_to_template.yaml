@@ -20,7 +20,7 @@ nodes:
     inputs: {path: inputs.scan}
   cleaned:
     stage: clean_scan
-    inputs: {scan: raw_scan}
+    inputs: {scan: raw_scan.scan, loaded: raw_scan.report}
   template:
     stage: load_shape
     inputs: {path: inputs.template}

@@ -23,7 +23,7 @@ from fusereg.errors import ConfigError, FuseregError
 from fusereg.fitting import closest_surface
 from fusereg.landmarks import load_landmarks
 from fusereg.pipeline.kinds import KINDS
-from fusereg.registration import FAILED_EXIT_CODE, register_scan
+from fusereg.registration import FAILED_EXIT_CODE, input_summary, register_scan, write_report
 from fusereg.reposing import target_params
 from fusereg.scanner import PROFILES, load_scan_truth, save_scan, scan_mesh
 from fusereg.shapes import load_shape
@@ -117,6 +117,15 @@ def test_register_writes_every_documented_file(anny_body, registered):
     assert f"| scan points | {n} |" in report
     for picture in ("fit.png", "residuals.png", "correspondence.png", "reposed.png"):
         assert f"({picture})" in report
+    assert summary["input"]["units"] == "m" and summary["input"]["dropped_non_finite"] == 0
+    assert "Input: units m (detected)" in report
+
+
+def test_the_report_says_when_the_scan_was_not_in_metres(tmp_path):
+    cleanup = {"units": "mm", "units_how": "auto", "scale": 0.001, "representation": "cloud", "note": "", "input_points": 9000, "final_points": 5000}
+    summary = {"status": "ok", "input": input_summary(cleanup)}
+    report = write_report(tmp_path / "report.md", summary, None).read_text()
+    assert "units mm (detected), scaled by 0.001: every output is in metres, except landmarks.json" in report
 
 
 def test_registered_body_is_near_the_truth(anny_body, truth, registered):

@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from fusereg import stages
 from fusereg.cleanup import CleanupConfig
 from fusereg.engine import FlowCache, flow_key
-from fusereg.errors import LandmarkError
+from fusereg.errors import LandmarkError, ShapeError
 from fusereg.flow import ArchConfig, TrainConfig
 from fusereg.landmarks import Landmarks
 from fusereg.scanner import PROFILES, save_scan, scan_mesh
@@ -99,8 +99,8 @@ def fuse_map(embedded, template) -> TemplateCorrespondence:
 def test_a_mesh_scan_stays_a_mesh_and_becomes_a_cloud_only_when_asked(tmp_path, template, caplog):
     path = tmp_path / "body.ply"
     trimesh.Trimesh(template.vertices, template.faces, process=False).export(path)
-    mesh = stages.load_scan(path)
-    assert isinstance(mesh, TriangleMesh) and mesh.name == "body"
+    mesh, loaded = stages.load_scan(path)
+    assert isinstance(mesh, TriangleMesh) and mesh.name == "body" and loaded == {"dropped_non_finite": 0}
     cleaned, report = stages.clean_scan(mesh)
     assert isinstance(cleaned, TriangleMesh) and report["representation"] == "mesh"
     np.testing.assert_allclose(cleaned.vertices, template.vertices, atol=1e-6)  # PLY keeps float32
@@ -119,9 +119,42 @@ def test_load_scan_returns_a_cloud_as_it_is(tmp_path, scan, caplog):
     path = tmp_path / "scan.npy"
     np.save(path, scan.points)
     with caplog.at_level(logging.INFO, logger="fusereg.stages"):
-        cloud = stages.load_scan(path)
+        cloud, _ = stages.load_scan(path)
     assert isinstance(cloud, PointCloud) and cloud.name == "scan"
     np.testing.assert_array_equal(cloud.points, scan.points)
+
+
+def test_points_a_scanner_missed_are_dropped_and_counted(tmp_path, scan):
+    # Scanners write NaN for pixels without a return: cleanup drops them, the report counts them.
+    points = scan.points.copy()
+    points[::50] = np.nan
+    path = tmp_path / "holes.npy"
+    np.save(path, points)
+    cloud, loaded = stages.load_scan(path)
+    n_bad = len(points[::50])
+    assert loaded == {"dropped_non_finite": n_bad} and len(cloud.points) == len(points) - n_bad
+    _, report = stages.clean_scan(cloud, loaded, cleanup=CleanupConfig(target_points=1500))
+    assert report["dropped_non_finite"] == n_bad and report["input_points"] == len(points)
+    assert report["steps"][0] == {"name": "non_finite", "removed": n_bad, "remaining": len(points) - n_bad, "seconds": 0.0}
+    assert report["input_points"] - sum(s["removed"] for s in report["steps"]) == report["final_points"]
+
+
+def test_a_mesh_scan_with_nan_vertices_loses_them_and_their_faces(tmp_path, template):
+    vertices = template.vertices.copy()
+    vertices[7] = np.nan
+    path = tmp_path / "holes.obj"
+    trimesh.Trimesh(vertices, template.faces, process=False).export(path)
+    mesh, loaded = stages.load_scan(path)
+    assert loaded["dropped_non_finite"] == 1 and len(mesh.vertices) == len(vertices) - 1
+    assert len(mesh.faces) == len(template.faces) - int((template.faces == 7).any(axis=1).sum())
+    assert np.isfinite(mesh.vertices).all()
+
+
+def test_a_scan_that_is_all_nan_is_refused(tmp_path, scan):
+    path = tmp_path / "blank.npy"
+    np.save(path, np.full_like(scan.points, np.nan))
+    with pytest.raises(ShapeError, match="blank.npy"):
+        stages.load_scan(path)
 
 
 def test_load_scan_of_a_missing_file(tmp_path):
