@@ -187,3 +187,16 @@ def test_bad_input_in_a_stage_is_one_line_and_its_traceback_with_verbose(failing
     assert main([*argv, "-v"]) == 2
     err = capsys.readouterr().err
     assert "Traceback" in err and err.rstrip().endswith("fusereg: error: node 'broken' (stage test_fails_bad_input): lm.json: no head_top")
+
+
+def test_a_missing_landmark_in_run_names_the_users_file(tmp_path, capsule_dataset, tiny_config, capsys):
+    table = json.loads((capsule_dataset / "landmarks.json").read_text())
+    name = table["order"][-1] if "order" in table else list(table["landmarks"])[-1]
+    del table["landmarks"][name]
+    table.pop("order", None)
+    short = tmp_path / "short.json"
+    short.write_text(json.dumps(table))
+    argv = ["run", "match_meshes", "--config", str(tiny_config), *_inputs(capsule_dataset)[:4], "--input", f"landmarks={short}"]
+    assert main(argv + ["--out", str(tmp_path / "o"), "--threads", "1"]) == 2
+    err = capsys.readouterr().err
+    assert f"{short}: missing landmarks ['{name}']" in err, err
