@@ -256,19 +256,16 @@ def _graph(args):
     return load_graph(_pipeline_path(args.pipeline), args.config, args.set or [])
 
 
-_SHIPPED_GRAPHS = Path(__file__).resolve().parents[1] / "pipelines"
-
-
 def _pipeline_path(name: str) -> Path:
-    # A bare name (match_meshes) means the graph shipped in pipelines/ next to the package.
+    # A bare name (match_meshes) means the graph shipped with fusereg (pipelines/).
+    from fusereg.pipeline.graph import shipped_graph, shipped_graphs
+
     path = Path(name)
     if path.is_file():
         return path
-    shipped = _SHIPPED_GRAPHS / f"{name}.yaml"
-    if not path.suffix and "/" not in name and shipped.is_file():
-        return shipped
-    names = ", ".join(sorted(p.stem for p in _SHIPPED_GRAPHS.glob("*.yaml"))) or "none found"
-    raise FileNotFoundError(f"{name}: no such graph file, nor a shipped graph of that name; shipped graphs ({_SHIPPED_GRAPHS}): {names}")
+    if not path.suffix and "/" not in name and name in shipped_graphs():
+        return shipped_graph(name)
+    raise FileNotFoundError(f"{name}: no such graph file, nor a shipped graph of that name; shipped graphs: {', '.join(shipped_graphs()) or 'none found'}")
 
 
 def cmd_run(args) -> int:

@@ -45,13 +45,14 @@ import numpy as np
 from fusereg.body.model import NAMED_POSES
 from fusereg.errors import ConfigError, LandmarkError
 from fusereg.io import atomic_path, read_json, write_json, write_npz
+from fusereg.pipeline.graph import shipped_graph
 
 __all__ = ["Registration", "register_scan", "write_report", "GRAPH", "FAILED_EXIT_CODE", "ANCHOR_WEIGHT"]
 
 log = logging.getLogger(__name__)
 
 #: The graph ``register`` runs.
-GRAPH = Path(__file__).resolve().parents[1] / "pipelines" / "scan_to_body.yaml"
+GRAPH = shipped_graph("scan_to_body")
 #: Exit code of ``fusereg register`` when the registration failed its tests (2: bad input).
 FAILED_EXIT_CODE = 3
 

@@ -15,10 +15,11 @@ import time
 from pathlib import Path
 
 from fusereg.dataset import load_dataset
+from fusereg.pipeline.graph import shipped_graph
 
 __all__ = ["run_pipeline_benchmark", "format_pipeline_table"]
 
-_GRAPH = Path(__file__).resolve().parents[2] / "pipelines" / "match_meshes.yaml"
+_GRAPH = shipped_graph("match_meshes")
 
 
 def _run(cmd: list[str]) -> float:

@@ -40,7 +40,7 @@ from fusereg.config import _coerce, build_dataclass, load_config_file
 from fusereg.errors import ConfigError
 from fusereg.pipeline.registry import StageSpec, get_stage
 
-__all__ = ["Ref", "GraphInput", "Node", "Graph", "load_graph", "parse_graph", "config_layers"]
+__all__ = ["Ref", "GraphInput", "Node", "Graph", "load_graph", "parse_graph", "config_layers", "shipped_graph", "shipped_graphs"]
 
 _GRAPH_KEYS = ("name", "description", "inputs", "nodes")
 _NODE_KEYS = ("stage", "inputs", "params", "description")
@@ -48,6 +48,28 @@ _NODE_KEYS = ("stage", "inputs", "params", "description")
 # separators, dots or leading dot (a hidden .tmp-/.old- folder is the runner's).
 _NAME = re.compile(r"[A-Za-z_][A-Za-z0-9_-]*")
 _NAME_RULE = "letters, digits, '_' and '-', starting with a letter or '_'"
+
+
+def _graphs_dir() -> Path:
+    # Installed, the graphs are the package data fusereg/graphs (pyproject.toml maps pipelines/
+    # there); in a checkout (editable install, PYTHONPATH) they are pipelines/ beside the package.
+    package = Path(__file__).resolve().parents[1]
+    installed = package / "graphs"
+    return installed if installed.is_dir() else package.parent / "pipelines"
+
+
+def shipped_graphs() -> dict[str, Path]:
+    """The graphs shipped with fusereg: name -> file (``pipelines/*.yaml``)."""
+    return {p.stem: p for p in sorted(_graphs_dir().glob("*.yaml"))}
+
+
+def shipped_graph(name: str) -> Path:
+    """The file of the shipped graph ``name`` (e.g. "scan_to_body"); ConfigError listing the
+    shipped graphs when there is none of that name."""
+    graphs = shipped_graphs()
+    if name not in graphs:
+        raise ConfigError(f"{name}: no shipped graph of that name; shipped graphs ({_graphs_dir()}): {', '.join(graphs) or 'none found'}")
+    return graphs[name]
 
 
 @dataclasses.dataclass(frozen=True)
