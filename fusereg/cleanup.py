@@ -301,7 +301,7 @@ def clean_mesh(mesh: TriangleMesh, config: CleanupConfig = CleanupConfig()) -> t
     """
     import open3d as o3d  # lazy: heavy import
 
-    from fusereg.topology import components, nonmanifold_share
+    from fusereg.topology import components, largest_component, nonmanifold_share
 
     t_start = time.perf_counter()
     name = mesh.name
@@ -356,8 +356,7 @@ def clean_mesh(mesh: TriangleMesh, config: CleanupConfig = CleanupConfig()) -> t
         m.remove_unreferenced_vertices()
         pts, faces = np.asarray(m.vertices).copy(), np.asarray(m.triangles).astype(np.int64)
         # Decimation may split off slivers; the geodesics need one piece.
-        labels = components(faces, len(pts))
-        pts, faces = _submesh(pts, faces, labels == np.bincount(labels).argmax())
+        pts, faces = _submesh(pts, faces, largest_component(faces, len(pts)))
         steps.append(CleanupStep("decimate", before - len(pts), len(pts), time.perf_counter() - t0))
 
     out = TriangleMesh(pts, faces, name=name)

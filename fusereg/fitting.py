@@ -61,9 +61,9 @@ import numpy as np
 from fusereg.alignment import umeyama
 from fusereg.body.model import BodyParams, ParametricBody
 from fusereg.errors import ConfigError, FuseregError
-from fusereg.shapes import TriangleMesh
+from fusereg.shapes import TriangleMesh, surface_points
 
-__all__ = ["FitConfig", "BodyFit", "fit_body", "surface_points", "closest_surface"]
+__all__ = ["FitConfig", "BodyFit", "fit_body", "closest_surface"]
 
 log = logging.getLogger(__name__)
 
@@ -179,11 +179,6 @@ class BodyFit:
 def _anneal(start: float, end: float, k: int, n: int) -> float:
     """Step k of n on a geometric schedule from ``start`` to ``end`` (``start`` when n is 1)."""
     return start if n <= 1 else start * (end / start) ** (k / (n - 1))
-
-
-def surface_points(vertices: np.ndarray, faces: np.ndarray, triangle: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
-    """(P, 3) points given by triangle index and barycentric weights on a mesh."""
-    return np.einsum("pk,pkd->pd", barycentric, vertices[faces[triangle]])
 
 
 def closest_surface(vertices: np.ndarray, faces: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -97,21 +97,21 @@ def filtered_local_triangulation(points: np.ndarray, normals: np.ndarray, max_an
     ok = (np.sum(a * b, 1) >= cos_min) & (np.sum(a * c, 1) >= cos_min) & (np.sum(b * c, 1) >= cos_min)
     faces, tree = tri[ok], None
     for _ in range(3):
-        labels, cut = _cut_off(faces, len(points))
+        main, cut = _cut_off(faces, len(points))
         if not len(cut):
             break
         # Restoring a cut point's own fan would bring back the very triangles that cross the gap.
         if tree is None:
             tree = cKDTree(points)
-        faces = np.vstack([faces, _bridges(tree, n, labels, cut, cos_min)])
-        labels, cut = _cut_off(faces, len(points))
+        faces = np.vstack([faces, _bridges(tree, n, main, cut, cos_min)])
+        _, cut = _cut_off(faces, len(points))
         if not len(cut):
             break
         still = np.zeros(len(points), dtype=bool)
         still[cut] = True  # no neighbour to join facing their way (flipped normals): whole fans
         faces = np.vstack([faces, tri[~ok & still[tri[:, 0]]]])
     else:
-        labels, cut = _cut_off(faces, len(points))
+        _, cut = _cut_off(faces, len(points))
     if len(cut):
         log.warning("%s: the normal filter (%.0f deg) splits the cloud; using unfiltered neighbourhoods", name, max_angle)
         faces = tri
@@ -121,19 +121,18 @@ def filtered_local_triangulation(points: np.ndarray, normals: np.ndarray, max_an
 
 
 def _cut_off(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(component label of each point, indices of the points outside the largest component)."""
-    from fusereg.topology import components
+    """((n,) bool: the points of the largest component, indices of the points outside it)."""
+    from fusereg.topology import largest_component
 
-    labels = components(faces, n)
-    return labels, np.nonzero(labels != np.bincount(labels).argmax())[0]
+    main = largest_component(faces, n)
+    return main, np.nonzero(~main)[0]
 
 
-def _bridges(tree, normals: np.ndarray, labels: np.ndarray, cut: np.ndarray, cos_min: float, k: int = 16) -> np.ndarray:
-    """(B, 3) triangles joining cut-off points to their two nearest main-piece points among
-    ``k`` neighbours whose normals agree with theirs (and with each other)."""
-    main = np.bincount(labels).argmax()
+def _bridges(tree, normals: np.ndarray, main: np.ndarray, cut: np.ndarray, cos_min: float, k: int = 16) -> np.ndarray:
+    """(B, 3) triangles joining cut-off points to their two nearest main-piece points (``main``:
+    (N,) bool) among ``k`` neighbours whose normals agree with theirs (and with each other)."""
     _, nn = tree.query(tree.data[cut], k=min(k, tree.n))
-    agree = (labels[nn] == main) & (np.einsum("mkd,md->mk", normals[nn], normals[cut]) >= cos_min)
+    agree = main[nn] & (np.einsum("mkd,md->mk", normals[nn], normals[cut]) >= cos_min)
     rows = np.arange(len(cut))
     first, has_first = nn[rows, np.argmax(agree, axis=1)], agree.any(axis=1)
     agree &= (nn != first[:, None]) & (np.einsum("mkd,md->mk", normals[nn], normals[first]) >= cos_min)

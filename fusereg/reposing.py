@@ -2,7 +2,8 @@
 
 Every scan point x has a template surface point p (triangle and barycentric coordinates, from
 :mod:`fusereg.template`), and so skinning weights w(p), the barycentric blend of the model's
-per-vertex weights. Two ways to move the scan from the fitted pose to a target pose:
+per-vertex weights (the skinning itself: :mod:`fusereg.body.lbs`). Two ways to move the scan
+from the fitted pose to a target pose:
 
 ``lbs`` (inverse then forward linear blend skinning)
     c = (sum_j w_j T_j)^-1 x                      the scan point in the rest pose (canonical)
@@ -28,41 +29,14 @@ import dataclasses
 
 import numpy as np
 
+from fusereg.body.lbs import skin, transfer_weights, unskin
 from fusereg.body.model import BodyOutput, BodyParams, ParametricBody
 from fusereg.errors import FuseregError
-from fusereg.fitting import surface_points
+from fusereg.shapes import surface_points
 
-__all__ = ["transfer_weights", "skin", "unskin", "Reposed", "repose_scan", "target_params", "REPOSE_METHODS"]
+__all__ = ["Reposed", "repose_scan", "target_params", "REPOSE_METHODS"]
 
 REPOSE_METHODS = ("lbs", "offsets")
-
-
-def transfer_weights(weights: np.ndarray, faces: np.ndarray, triangle: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
-    """(P, J) skinning weights of surface points, blended from their triangle's corner weights."""
-    return np.einsum("pk,pkj->pj", barycentric, weights[faces[triangle]])
-
-
-def _blend(weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:
-    return np.einsum("pj,jab->pab", weights, transforms)
-
-
-def skin(points: np.ndarray, weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:
-    """Linear blend skinning of rest-pose points: (P, 3), (P, J), (J, 4, 4) -> (P, 3)."""
-    m = _blend(weights, transforms)
-    return np.einsum("pab,pb->pa", m[:, :3, :3], points) + m[:, :3, 3]
-
-
-def unskin(points: np.ndarray, weights: np.ndarray, transforms: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`skin` with the same weights and transforms: posed points -> rest pose.
-
-    Raises FuseregError where a point's blended transform is singular (weights that blend
-    opposite rotations), which a real skeleton's neighbouring bones do not produce.
-    """
-    m = _blend(weights, transforms)
-    a = m[:, :3, :3]
-    if np.any(np.abs(np.linalg.det(a)) < 1e-9):
-        raise FuseregError("unskin: a blended skinning transform is singular; cannot undo the pose")
-    return np.linalg.solve(a, (points - m[:, :3, 3])[..., None])[..., 0]
 
 
 def target_params(fitted: BodyParams, pose: np.ndarray) -> BodyParams:

@@ -55,7 +55,7 @@ from pathlib import Path
 import numpy as np
 
 from fusereg.errors import ConfigError, FuseregError, ShapeError
-from fusereg.shapes import PointCloud, TriangleMesh
+from fusereg.shapes import PointCloud, TriangleMesh, surface_points
 
 __all__ = [
     "PROFILES",
@@ -290,8 +290,7 @@ class VirtualScan:
             raise ShapeError(f"vertices: expected shape (Nv, 3) covering the faces, got {vertices.shape}")
         out = np.full((len(self), 3), np.nan)
         body = self.triangle >= 0
-        corners = vertices[faces[self.triangle[body]]]  # (n, 3 corners, 3)
-        out[body] = np.einsum("nk,nkd->nd", self.barycentric[body], corners)
+        out[body] = surface_points(vertices, faces, self.triangle[body], self.barycentric[body])
         return out
 
     def nearest_vertex(self, faces: np.ndarray, vertices: np.ndarray | None = None) -> np.ndarray:
@@ -489,7 +488,7 @@ def scan_mesh(
     corners = verts[faces[triangle[body]]]
     uv = ans["primitive_uvs"].numpy()[hit[body]].astype(np.float64)
     bary[body] = _refine_hits(origins[body], d[body], corners, uv)
-    truth[body] = np.einsum("nk,nkd->nd", bary[body], corners)
+    truth[body] = surface_points(verts, faces, triangle[body], bary[body])
     face_n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
     normals[body] = face_n / np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-300)
     fl = ~body

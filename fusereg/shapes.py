@@ -6,6 +6,9 @@ plus the vertices and weights that interpolate any per-vertex field (such as the
 embedding) at those positions. Only sampling and geodesics depend on the representation; the
 rest of fusereg works on per-point arrays.
 
+A point on a mesh is a triangle and barycentric weights; :func:`blend` evaluates any per-vertex
+field there (positions, skinning weights, embeddings) and :func:`surface_points` the positions.
+
 :func:`load_shape` refuses files that no later step can use (fewer than :data:`MIN_POINTS`
 points, OFF files cut short) and warns about non-manifold meshes.
 """
@@ -28,6 +31,8 @@ __all__ = [
     "TriangleMesh",
     "PointCloud",
     "SurfaceSamples",
+    "blend",
+    "surface_points",
     "load_shape",
     "save_shape",
     "MESH_SUFFIXES",
@@ -66,9 +71,30 @@ class SurfaceSamples:
 
     def interpolate(self, field: np.ndarray) -> np.ndarray:
         """Blend a per-vertex field (N, ...) to the samples: (n, ...)."""
-        field = np.asarray(field)
-        w = self.weights.reshape(self.weights.shape + (1,) * (field.ndim - 1))
-        return (field[self.vertex_ids] * w).sum(axis=1)
+        return blend(field, self.vertex_ids, self.weights)
+
+
+def blend(field: np.ndarray, vertex_ids: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """A per-vertex field at points that blend vertices: ``sum_k weights[:, k] field[vertex_ids[:, k]]``.
+
+    Args:
+        field: (N, ...) values at the N vertices (positions, skinning weights, an embedding).
+        vertex_ids: (n, k) the vertices each point blends; on a mesh the corners of its
+            triangle, ``faces[triangle]`` (k = 3).
+        weights: (n, k) their weights; on a mesh the barycentric coordinates (rows sum to 1).
+
+    Returns:
+        (n, ...) the blended values, in the field's units.
+    """
+    field = np.asarray(field)
+    weights = np.asarray(weights)
+    return (field[vertex_ids] * weights.reshape(weights.shape + (1,) * (field.ndim - 1))).sum(axis=1)
+
+
+def surface_points(vertices: np.ndarray, faces: np.ndarray, triangle: np.ndarray, barycentric: np.ndarray) -> np.ndarray:
+    """(P, 3) points on a mesh (``vertices`` (N, 3), ``faces`` (M, 3)) given by triangle index
+    (P,) and barycentric weights (P, 3)."""
+    return blend(vertices, faces[triangle], barycentric)
 
 
 @runtime_checkable
@@ -136,8 +162,7 @@ class TriangleMesh:
         u[fold], v[fold] = 1 - u[fold], 1 - v[fold]
         weights = np.stack([1 - u - v, u, v], axis=1)
         vertex_ids = self.faces[face_ids]
-        points = (self.vertices[vertex_ids] * weights[..., None]).sum(axis=1)
-        return SurfaceSamples(points, vertex_ids, weights, face_ids)
+        return SurfaceSamples(blend(self.vertices, vertex_ids, weights), vertex_ids, weights, face_ids)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -247,10 +272,10 @@ def _check_size(shape: TriangleMesh | PointCloud, path: Path) -> None:
 
 def _warn_nonmanifold(faces: np.ndarray, path: Path) -> None:
     # Accepted (scan cleanup handles them), but geodesics may cross where sheets meet.
-    from fusereg.topology import edge_face_counts
+    from fusereg.topology import edge_face_counts, nonmanifold_vertex_count
 
     edges = int((edge_face_counts(faces)[1] > 2).sum())
-    vertices = _nonmanifold_vertex_count(faces)
+    vertices = nonmanifold_vertex_count(faces)
     if edges or vertices:
         log.warning(
             "%s: %d non-manifold edge(s) (shared by more than two triangles) and %d non-manifold vertex(es) "
@@ -259,28 +284,6 @@ def _warn_nonmanifold(faces: np.ndarray, path: Path) -> None:
             edges,
             vertices,
         )
-
-
-def _nonmanifold_vertex_count(faces: np.ndarray) -> int:
-    """Vertices whose triangles form more than one fan (joined through edges at the vertex)."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    f = np.asarray(faces, dtype=np.int64)
-    m = len(f)
-    corner_vertex = f.ravel()  # corner c = 3 * face + k
-    corners = np.arange(3 * m)
-    # Each corner touches two edges of its triangle at its vertex: (vertex, next) and (vertex, prev).
-    after, before = np.roll(f, -1, axis=1).ravel(), np.roll(f, 1, axis=1).ravel()
-    keys = np.concatenate([np.column_stack([corner_vertex, after]), np.column_stack([corner_vertex, before])])
-    owner = np.concatenate([corners, corners])
-    order = np.lexsort((keys[:, 1], keys[:, 0]))
-    keys, owner = keys[order], owner[order]
-    same = np.all(keys[1:] == keys[:-1], axis=1)  # consecutive corners sharing an edge at one vertex
-    graph = sp.coo_matrix((np.ones(int(same.sum())), (owner[:-1][same], owner[1:][same])), shape=(3 * m, 3 * m))
-    labels = connected_components(graph, directed=False)[1]
-    fans = np.unique(corner_vertex * (3 * m) + labels) // (3 * m)  # one entry per (vertex, fan)
-    return int((np.bincount(fans) > 1).sum())
 
 
 def _read_shape(path: Path, kind: str, drop_non_finite: bool = False) -> tuple[TriangleMesh | PointCloud, int]:

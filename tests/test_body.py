@@ -2,14 +2,13 @@
 
 import numpy as np
 import pytest
-import scipy.sparse as sp
-from scipy.sparse.csgraph import connected_components
 
 from fusereg.body import BODY_MODELS, PHENOTYPE_RANGES, AnnyBody, create_body, random_body
 from fusereg.errors import ConfigError
 from fusereg.geodesics import HeatGeodesicSolver
 from fusereg.landmarks import HUMAN_LANDMARKS
 from fusereg.shapes import TriangleMesh
+from fusereg.topology import components
 
 
 @pytest.fixture(scope="module")
@@ -62,9 +61,7 @@ def test_landmarks_refuse_a_foreign_mesh(anny_body, sphere):
 
 def test_the_skin_is_one_piece(anny_body, neutral):
     f = neutral.faces
-    e = np.concatenate([f[:, [0, 1]], f[:, [1, 2]], f[:, [2, 0]]])
-    graph = sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(anny_body.n_vertices,) * 2)
-    assert connected_components(graph, directed=False)[0] == 1
+    assert components(f, anny_body.n_vertices).max() == 0
     assert len(np.unique(f)) == anny_body.n_vertices  # no stray vertices
     solver = HeatGeodesicSolver(neutral)
     lm = anny_body.landmarks(neutral)

@@ -15,9 +15,10 @@ from scipy.spatial.transform import Rotation
 
 from fusereg.body import random_body
 from fusereg.errors import ConfigError, FuseregError
-from fusereg.fitting import BodyFit, FitConfig, fit_body, surface_points
+from fusereg.fitting import BodyFit, FitConfig, fit_body
 from fusereg.pipeline.kinds import KINDS, file_hash
 from fusereg.scanner import scan_mesh
+from fusereg.shapes import surface_points
 
 # No nearest-surface rounds: on exact correspondences they add seconds, not accuracy (measured:
 # 2.4 mm mean vertex error without, 2.2-3.5 mm with 1-4 rounds). About 7 s a fit on one CPU thread.

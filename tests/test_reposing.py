@@ -1,5 +1,5 @@
-"""fusereg.reposing and the pose side of fusereg.body.model: skinning both ways, re-posing a scan,
-named poses, pose files and body parameters."""
+"""fusereg.reposing and the pose side of fusereg.body.model: re-posing a scan, named poses, pose
+files and body parameters (the skinning itself: test_body_lbs.py)."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from scipy.spatial.transform import Rotation
 from fusereg.body import NAMED_POSES, BodyParams, random_body
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.fitting import closest_surface
-from fusereg.reposing import repose_scan, skin, target_params, transfer_weights, unskin
+from fusereg.reposing import repose_scan, target_params
 from fusereg.scanner import scan_mesh
 
 
@@ -45,51 +45,6 @@ def arms(anny_body):
         below = np.degrees(np.arctan2(-d[:, 2], np.linalg.norm(d[:, :2], axis=1)))
         out[name] = {"hand_z": hands[:, 2], "shoulder_z": shoulder[:, 2], "below_deg": below, "hand_x": hands[:, 0]}
     return out
-
-
-# -- skinning -------------------------------------------------------------------------------------
-
-
-def _random_setup(body, seed):
-    """Random surface points' skinning weights and the transforms of a random pose with global motion."""
-    rng = np.random.default_rng(seed)
-    triangle = rng.integers(0, len(body.faces), 500)
-    weights = transfer_weights(body.weights, body.faces, triangle, rng.dirichlet(np.ones(3), 500))
-    _, pose_dict = random_body(seed, body)
-    params = body.params(pose=_pose_array(body, pose_dict), rotation=rng.normal(size=3), translation=rng.normal(size=3), scale=1.3)
-    return rng, weights, body.forward(params)
-
-
-def test_transferred_weights_are_convex_blends(anny_body):
-    _, weights, _ = _random_setup(anny_body, 0)
-    assert weights.shape == (500, anny_body.n_joints)
-    np.testing.assert_allclose(weights.sum(axis=1), 1.0, atol=1e-9)
-    assert (weights >= -1e-12).all()
-    # At a corner (barycentric (1, 0, 0)), a surface point has that vertex's weights.
-    v = anny_body.faces[10, 0]
-    np.testing.assert_allclose(transfer_weights(anny_body.weights, anny_body.faces, np.array([10]), np.array([[1.0, 0, 0]]))[0], anny_body.weights[v])
-
-
-def test_unskin_then_skin_returns_the_points(anny_body):
-    rng, weights, posed = _random_setup(anny_body, 1)
-    points = rng.normal(size=(500, 3))
-    np.testing.assert_allclose(skin(unskin(points, weights, posed.transforms), weights, posed.transforms), points, atol=1e-9)
-    np.testing.assert_allclose(unskin(skin(points, weights, posed.transforms), weights, posed.transforms), points, atol=1e-9)
-    # ... and the pose did move them (the test would pass trivially for identity transforms).
-    assert np.linalg.norm(skin(points, weights, posed.transforms) - points, axis=1).min() > 0.01
-
-
-def test_skin_reproduces_the_model_forward_pass(anny_body):
-    # numpy LBS of the rest vertices with the forward pass's transforms is the posed body.
-    _, _, posed = _random_setup(anny_body, 2)
-    np.testing.assert_allclose(skin(posed.rest_vertices, anny_body.weights, posed.transforms), posed.vertices, atol=1e-9)
-
-
-def test_unskin_refuses_a_singular_blend():
-    flip = np.eye(4)
-    flip[:3, :3] = Rotation.from_rotvec([0, 0, np.pi]).as_matrix()  # half-and-half with identity: rank 1 in x, y
-    with pytest.raises(FuseregError, match="singular"):
-        unskin(np.zeros((1, 3)), np.array([[0.5, 0.5]]), np.stack([np.eye(4), flip]))
 
 
 # -- re-posing a scan ---------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""fusereg.shapes: loading meshes and clouds, validation, area-uniform sampling, interpolation."""
+"""fusereg.shapes: loading meshes and clouds, validation, area-uniform sampling, interpolation, barycentric blends."""
 
 import logging
 
@@ -8,7 +8,7 @@ import pytest
 import trimesh
 
 from fusereg.errors import ShapeError
-from fusereg.shapes import MIN_POINTS, PointCloud, Shape, SurfaceSamples, TriangleMesh, load_shape, save_shape
+from fusereg.shapes import MIN_POINTS, PointCloud, Shape, SurfaceSamples, TriangleMesh, blend, load_shape, save_shape, surface_points
 
 
 @pytest.fixture(scope="module")
@@ -360,6 +360,21 @@ def test_interpolate_reproduces_a_linear_field_exactly(sphere):
     np.testing.assert_allclose(s.interpolate(field), s.points @ a + b, atol=1e-12)
     # 1-D fields come back 1-D
     np.testing.assert_allclose(s.interpolate(field[:, 0]), s.points @ a[:, 0] + b[0], atol=1e-12)
+
+
+def test_blend_weighs_the_named_vertices():
+    field = np.array([[0.0, 1.0], [10.0, 20.0], [100.0, 300.0]])
+    out = blend(field, np.array([[0, 1], [2, 2]]), np.array([[0.25, 0.75], [0.5, 0.5]]))
+    np.testing.assert_array_equal(out, [[7.5, 15.25], [100.0, 300.0]])
+    # Any trailing shape: (N,) gives (n,), (N, 2, 2) gives (n, 2, 2).
+    np.testing.assert_array_equal(blend(field[:, 0], np.array([[1, 2]]), np.array([[0.5, 0.5]])), [55.0])
+    assert blend(np.zeros((3, 2, 2)), np.array([[0, 1, 2]]), np.full((1, 3), 1 / 3)).shape == (1, 2, 2)
+
+
+def test_surface_points_at_corners_and_centroids(two_triangles):
+    v, f = two_triangles.vertices, two_triangles.faces
+    np.testing.assert_array_equal(surface_points(v, f, np.array([1, 0]), np.array([[0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])), v[[4, 2]])
+    np.testing.assert_allclose(surface_points(v, f, np.array([0, 1]), np.full((2, 3), 1 / 3)), [v[:3].mean(axis=0), v[3:].mean(axis=0)], atol=1e-12)
 
 
 def test_sampling_is_seeded(sphere):

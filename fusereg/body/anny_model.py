@@ -36,6 +36,7 @@ from fusereg.body.model import BodyParams, ParametricBody
 from fusereg.errors import ConfigError
 from fusereg.landmarks import HUMAN_LANDMARKS
 from fusereg.shapes import TriangleMesh
+from fusereg.topology import largest_component
 
 __all__ = ["AnnyBody", "random_body", "PHENOTYPE_RANGES"]
 
@@ -97,14 +98,6 @@ def _anny_model(device: str = "cpu"):
     return model
 
 
-def _largest_component(faces: np.ndarray, n: int) -> np.ndarray:
-    """Sorted vertex ids of the largest edge-connected piece of a triangle mesh."""
-    from fusereg.topology import components
-
-    label = components(faces, n)
-    return np.flatnonzero(label == np.bincount(label).argmax())
-
-
 class AnnyBody(ParametricBody):
     """Anny bodies of any phenotype and pose as :class:`TriangleMesh`, one shared topology.
 
@@ -147,7 +140,7 @@ class AnnyBody(ParametricBody):
         self.shape_bounds = (np.zeros(len(self.shape_labels)), np.ones(len(self.shape_labels)))
         faces = self._model.faces.detach().cpu().numpy().astype(np.int64)
         n_template = int(self._model.template_vertices.shape[0])
-        self.vertex_ids = _largest_component(faces, n_template)
+        self.vertex_ids = np.flatnonzero(largest_component(faces, n_template))
         remap = np.full(n_template, -1, dtype=np.int64)
         remap[self.vertex_ids] = np.arange(len(self.vertex_ids))
         keep = (remap[faces] >= 0).all(axis=1)

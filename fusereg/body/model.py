@@ -7,9 +7,10 @@ topology:
 
 ``rest_vertices`` is the shaped body in the model's rest pose (SMPL-X adds its pose correctives
 there), ``transforms[j]`` carries rest-pose points skinned to joint j to the posed body (the global
-similarity included), and ``weights`` (N, J) are the per-vertex skinning weights. The global
-similarity (rotation, translation, scale) is kept outside the model, so every model has the same
-one and a fit can start from a closed-form alignment (:mod:`fusereg.alignment`).
+similarity included), and ``weights`` (N, J) are the per-vertex skinning weights (LBS is
+:func:`fusereg.body.lbs.skin`). The global similarity (rotation, translation, scale) is kept
+outside the model, so every model has the same one and a fit can start from a closed-form
+alignment (:mod:`fusereg.alignment`).
 
 A subclass sets the attributes documented on :class:`ParametricBody` and implements
 :meth:`ParametricBody._forward_model`; the rest (numpy forward, template, named poses, pose
@@ -33,11 +34,12 @@ from pathlib import Path
 
 import numpy as np
 
+from fusereg.body.lbs import skin
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.landmarks import HUMAN_LANDMARKS, Landmarks
 from fusereg.shapes import TriangleMesh
 
-__all__ = ["BodyParams", "BodyOutput", "ParametricBody", "NAMED_POSES", "lbs_torch"]
+__all__ = ["BodyParams", "BodyOutput", "ParametricBody", "NAMED_POSES"]
 
 #: Poses every model names: its rest pose, a T-pose (arms out, horizontal) and an A-pose (arms
 #: 45 degrees below horizontal); legs stay as in the rest pose.
@@ -123,14 +125,6 @@ class BodyOutput:
 
     def mesh(self, name: str = "body") -> TriangleMesh:
         return TriangleMesh(self.vertices, self.faces, name=name)
-
-
-def lbs_torch(points, weights, transforms):
-    """Linear blend skinning: (N, 3) points, (N, J) weights, (J, 4, 4) transforms -> (N, 3)."""
-    import torch
-
-    blend = torch.einsum("nj,jab->nab", weights, transforms)
-    return torch.einsum("nab,nb->na", blend[:, :3, :3], points) + blend[:, :3, 3]
 
 
 def _similarity_torch(rotation, translation, scale):
@@ -228,7 +222,7 @@ class ParametricBody:
         g = _similarity_torch(rotation, translation, scale)
         transforms = g @ transforms
         weights = self.weights_torch(rest.dtype)
-        vertices = lbs_torch(rest, weights, transforms)
+        vertices = skin(rest, weights, transforms)
         joints = joints @ g[:3, :3].T + g[:3, 3]
         return vertices, transforms, rest, joints
 
