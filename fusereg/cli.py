@@ -430,7 +430,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results JSON")
     p.add_argument("--pairs", type=int, default=0, help="evaluate a seeded subset of N pairs (default: all)")
     p.add_argument("--seed", type=int, default=0, help="seed of the pair subset")
-    p.add_argument("--methods", default="fuse,fuse_anchor,knn,ot", help="comma-separated: fuse, fuse_anchor, knn, ot")
+    from fusereg.correspondence import MATCHERS  # light: numpy only
+
+    p.add_argument("--methods", default=",".join(MATCHERS), help=f"comma-separated: {', '.join(MATCHERS)}")
     p.add_argument("--no-geodesic", action="store_true", help="skip geodesic errors (saves one heat solve per target point)")
     _add_common(p)
     p.set_defaults(func=cmd_bench_match, outputs={"out": False})

@@ -10,7 +10,11 @@
 - ``ot``: entropic optimal transport (Sinkhorn) between the raw embeddings with the squared
   embedding distance as the cost; each source point goes to its heaviest target in the plan.
 
-All take :class:`Embedded` shapes and return a :class:`Correspondence`.
+Every matcher has one signature, ``(source, target, ode, index) -> Correspondence`` (a matcher
+ignores what it does not use), and :data:`MATCHERS` names them: the CLI, the pipeline stages and
+the benchmarks all pick a matcher there. ``fuse`` and ``knn`` are a nearest-neighbour search in
+the target's embedding space after carrying the source there (:data:`TRANSPORTS`), which is also
+what lands scan points on a template's surface (:mod:`fusereg.template`).
 """
 
 from __future__ import annotations
@@ -33,8 +37,18 @@ __all__ = [
     "match_anchor",
     "match_knn",
     "match_ot",
+    "fuse_transport",
+    "Matcher",
     "MATCHERS",
+    "FLOW_MATCHERS",
+    "TRANSPORTS",
+    "OT_MAX_POINTS",
+    "matcher",
+    "needs_flows",
 ]
+
+#: Largest shape the dense OT baseline accepts (its plan is N x M floats).
+OT_MAX_POINTS = 8000
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -100,20 +114,43 @@ def _check_dims(source: Embedded, target: Embedded) -> None:
         )
 
 
-def match(source: Embedded, target: Embedded, ode: ODEConfig = ODEConfig(), index: EmbeddingIndex | None = None) -> Correspondence:
-    """FUSE: target.flow.forward(source.flow.inverse(source.gfe)), then nearest target point."""
-    _check_dims(source, target)
-    t0 = time.perf_counter()
+def fuse_transport(source: Embedded, target: Embedded, ode: ODEConfig = ODEConfig()) -> np.ndarray:
+    """FUSE's composed map into the target's embedding space, (N_source, L):
+    ``target.flow.forward(source.flow.inverse(x))`` on the flows' coordinates; the coordinates
+    beyond them (the orientation channel) are carried over unchanged."""
     k = _need_flow(source, "fuse").dim
     if _need_flow(target, "fuse").dim != k:
         raise ConfigError(f"fuse: flows of {source.name!r} and {target.name!r} differ in dimension")
     y = target.flow.forward(source.flow.inverse(source.gfe[:, :k], ode), ode)
-    d, i = (index or EmbeddingIndex(target.gfe)).query(np.hstack([y, source.gfe[:, k:]]))
-    return Correspondence(i, d, "fuse", time.perf_counter() - t0)
+    return np.hstack([y, source.gfe[:, k:]])
 
 
-def match_anchor(source: Embedded, target: Embedded, ode: ODEConfig = ODEConfig()) -> Correspondence:
-    """FUSE in the anchor: both shapes inverted to the Gaussian, nearest neighbour there."""
+def _raw(source: Embedded, target: Embedded, ode: ODEConfig = ODEConfig()) -> np.ndarray:
+    """The source's embedding as it is (the KNN baseline compares raw embeddings)."""
+    return source.gfe
+
+
+#: name -> where each source point goes in the target's embedding space (N_source, L), for the
+#: matchers that are a nearest-neighbour search there; the template landing uses these too.
+TRANSPORTS: dict[str, Callable[[Embedded, Embedded, ODEConfig], np.ndarray]] = {"fuse": fuse_transport, "knn": _raw}
+
+
+def _nearest(method: str, source: Embedded, target: Embedded, ode: ODEConfig, index: EmbeddingIndex | None) -> Correspondence:
+    _check_dims(source, target)
+    t0 = time.perf_counter()
+    y = TRANSPORTS[method](source, target, ode)
+    d, i = (index or EmbeddingIndex(target.gfe)).query(y)
+    return Correspondence(i, d, method, time.perf_counter() - t0)
+
+
+def match(source: Embedded, target: Embedded, ode: ODEConfig = ODEConfig(), index: EmbeddingIndex | None = None) -> Correspondence:
+    """FUSE: :func:`fuse_transport`, then the nearest target point (``index``: target's, prebuilt)."""
+    return _nearest("fuse", source, target, ode, index)
+
+
+def match_anchor(source: Embedded, target: Embedded, ode: ODEConfig = ODEConfig(), index: EmbeddingIndex | None = None) -> Correspondence:
+    """FUSE in the anchor: both shapes inverted to the Gaussian, nearest neighbour there (the
+    target's embedding ``index`` cannot serve: the search is in the anchor)."""
     _check_dims(source, target)
     t0 = time.perf_counter()
     k = _need_flow(source, "fuse_anchor").dim
@@ -123,16 +160,23 @@ def match_anchor(source: Embedded, target: Embedded, ode: ODEConfig = ODEConfig(
     return Correspondence(i, d, "fuse_anchor", time.perf_counter() - t0)
 
 
-def match_knn(source: Embedded, target: Embedded, index: EmbeddingIndex | None = None) -> Correspondence:
-    """Baseline: nearest target point in the raw embedding."""
-    _check_dims(source, target)
-    t0 = time.perf_counter()
-    d, i = (index or EmbeddingIndex(target.gfe)).query(source.gfe)
-    return Correspondence(i, d, "knn", time.perf_counter() - t0)
+def match_knn(source: Embedded, target: Embedded, ode: ODEConfig = ODEConfig(), index: EmbeddingIndex | None = None) -> Correspondence:
+    """Baseline: nearest target point in the raw embedding (no flows, ``ode`` unused)."""
+    return _nearest("knn", source, target, ode, index)
 
 
-def match_ot(source: Embedded, target: Embedded, reg: float = 0.05, max_iter: int = 300, max_points: int = 8000) -> Correspondence:
-    """Baseline: entropic OT between the embeddings, uniform weights, squared-distance cost.
+def match_ot(
+    source: Embedded,
+    target: Embedded,
+    ode: ODEConfig = ODEConfig(),
+    index: EmbeddingIndex | None = None,
+    *,
+    reg: float = 0.05,
+    max_iter: int = 300,
+    max_points: int = OT_MAX_POINTS,
+) -> Correspondence:
+    """Baseline: entropic OT between the embeddings, uniform weights, squared-distance cost
+    (no flows and no nearest-neighbour search: ``ode`` and ``index`` unused).
 
     ``reg`` is the entropic regularization relative to the mean cost (the cost matrix is divided by
     its mean, so ``reg`` is dimensionless). Each source point maps to its heaviest target in the
@@ -162,10 +206,28 @@ def match_ot(source: Embedded, target: Embedded, reg: float = 0.05, max_iter: in
     return Correspondence(i, d, "ot", time.perf_counter() - t0)
 
 
-#: name -> matcher(source, target, **params)
-MATCHERS: dict[str, Callable[..., Correspondence]] = {
+#: A matcher: ``(source, target, ode, index) -> Correspondence``.
+Matcher = Callable[[Embedded, Embedded, ODEConfig, EmbeddingIndex | None], Correspondence]
+
+#: name -> matcher: every place that names a matcher (CLI, stages, benchmarks) takes it from here.
+MATCHERS: dict[str, Matcher] = {
     "fuse": match,
     "fuse_anchor": match_anchor,
     "knn": match_knn,
     "ot": match_ot,
 }
+
+#: The matchers that transport through the shapes' flows (the others need no training).
+FLOW_MATCHERS = frozenset({"fuse", "fuse_anchor"})
+
+
+def matcher(name: str, key: str = "method") -> Matcher:
+    """The matcher called ``name``; ConfigError naming ``key`` and the allowed names otherwise."""
+    if name not in MATCHERS:
+        raise ConfigError(f"{key} = {name!r}; allowed: {', '.join(MATCHERS)}")
+    return MATCHERS[name]
+
+
+def needs_flows(methods) -> bool:
+    """Whether any of these matcher names transports through flows (so the shapes need them)."""
+    return any(m in FLOW_MATCHERS for m in methods)

@@ -2,7 +2,9 @@
 
 :class:`FuseConfig` gathers every setting that changes a result; :func:`embed_shape` turns a
 shape and its landmarks into an :class:`~fusereg.correspondence.Embedded` ready for matching, and
-:class:`FlowCache` keeps trained flows on disk keyed by everything they depend on.
+:class:`FlowCache` keeps trained flows on disk under :func:`flow_key`, a hash of everything they
+depend on. This is FUSE's one path for a shape: ``fusereg match``, ``bench match`` and the
+pipeline stages (:func:`load_or_train_flow`) train or load the same flow for the same inputs.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from fusereg.flow.shape_flow import ShapeFlow, train_flow
 from fusereg.geodesics import HeatGeodesicSolver
 from fusereg.landmarks import Landmarks
 
-__all__ = ["FuseConfig", "FlowCache", "PreparedShape", "embed_shape", "flow_key", "train_shape_flow", "default_cache_dir"]
+__all__ = ["FuseConfig", "FlowCache", "PreparedShape", "embed_shape", "flow_key", "train_shape_flow", "load_or_train_flow", "default_cache_dir"]
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +77,7 @@ def default_cache_dir() -> Path:
 
 
 class FlowCache:
-    """Trained flows on disk, one safetensors file per (shape content, landmarks, settings).
+    """Trained flows on disk, one safetensors file per :func:`flow_key`.
 
     Each file records its key in its metadata (``cache_key``); a file whose recorded key is not
     the one it is stored under (copied or renamed by hand, or written before keys were recorded)
@@ -84,25 +86,6 @@ class FlowCache:
 
     def __init__(self, root: str | Path | None = None):
         self.root = Path(root) if root is not None else default_cache_dir() / "flows"
-
-    @staticmethod
-    def key(shape, landmarks: Landmarks, config: FuseConfig) -> str:
-        from fusereg import __version__
-
-        h = hashlib.sha256()
-        h.update(np.ascontiguousarray(shape.points, dtype=np.float64).tobytes())
-        faces = getattr(shape, "faces", None)
-        if faces is not None:
-            h.update(np.ascontiguousarray(faces, dtype=np.int64).tobytes())
-        h.update(json.dumps(landmarks.to_json(), sort_keys=True).encode())
-        settings = {k: v for k, v in config.to_dict().items() if k != "ode"}  # ODE does not change the flow
-        settings["train"].pop("device", None)
-        # Flows see the geodesic coordinates only, so the orientation channel's settings stay out.
-        for key in ("orientation_weight", "orientation_landmarks"):
-            settings["embedding"].pop(key, None)
-        flow_dims = len(config.embedding.landmarks)
-        h.update(json.dumps({"settings": settings, "flow_dims": flow_dims, "version": __version__}, sort_keys=True).encode())
-        return h.hexdigest()[:24]
 
     def path(self, key: str) -> Path:
         return self.root / f"{key}.safetensors"
@@ -160,8 +143,11 @@ class PreparedShape:
 
 
 def flow_key(shape, gfe: GeodesicEmbedding, arch: ArchConfig, train: TrainConfig, init: ShapeFlow | None = None) -> str:
-    """Cache key of the flow :func:`train_shape_flow` makes: the shape, its embedding, the
-    settings and the flow it starts from."""
+    """Cache key of the flow :func:`train_shape_flow` makes, from what it is trained on: the
+    shape's surface (its training points are sampled there), the GFE coordinates the flow carries,
+    the architecture, the training settings with their seed (not the device), the flow it
+    fine-tunes (``init``) and the package version. Not file names, landmarks or the orientation
+    channel: whatever of them matters is in the GFE values."""
     from fusereg import __version__
 
     h = hashlib.sha256()
@@ -195,6 +181,32 @@ def train_shape_flow(
     return train_flow(data, arch, train, meta, show_progress, desc=name, init=init)
 
 
+def load_or_train_flow(
+    shape,
+    gfe: GeodesicEmbedding,
+    arch: ArchConfig,
+    train: TrainConfig,
+    cache: FlowCache | None = None,
+    show_progress: bool = True,
+    init: ShapeFlow | None = None,
+) -> tuple[ShapeFlow, bool, float]:
+    """The shape's flow from ``cache`` under :func:`flow_key`, else trained by
+    :func:`train_shape_flow` (and stored there). ``cache`` None: always train, store nothing.
+
+    Returns (flow, whether it came from the cache, seconds spent training: 0 when cached).
+    """
+    key = flow_key(shape, gfe, arch, train, init) if cache is not None else None
+    flow = cache.load(key) if cache is not None else None
+    if flow is not None:
+        return flow, True, 0.0
+    t0 = time.perf_counter()
+    flow = train_shape_flow(shape, gfe, arch, train, show_progress, init=init)
+    train_s = time.perf_counter() - t0
+    if cache is not None:
+        cache.save(key, flow)
+    return flow, False, train_s
+
+
 def embed_shape(
     shape,
     landmarks: Landmarks,
@@ -215,14 +227,6 @@ def embed_shape(
 
     if not with_flow:
         return PreparedShape(shape, landmarks, solver, gfe, None, geodesics_s, 0.0, False)
-    key = FlowCache.key(shape, landmarks, config) if cache is not None else None
-    flow = cache.load(key) if cache is not None else None
-    cached, train_s = flow is not None, 0.0
-    if flow is None:
-        t1 = time.perf_counter()
-        flow = train_shape_flow(shape, gfe, config.arch, config.train, show_progress)
-        train_s = time.perf_counter() - t1
-        if cache is not None:
-            cache.save(key, flow)
+    flow, cached, train_s = load_or_train_flow(shape, gfe, config.arch, config.train, cache, show_progress)
     log.info("%s: geodesics %.2fs, flow %s", name, geodesics_s, "cached" if cached else f"trained in {train_s:.1f}s")
     return PreparedShape(shape, landmarks, solver, gfe, flow, geodesics_s, train_s, cached)

@@ -68,7 +68,10 @@ def match_shapes(
     cache: FlowCache | None = None,
     show_progress: bool = True,
 ) -> MatchResult:
-    """Embed both shapes (flows trained or taken from ``cache``) and map source -> target by FUSE."""
+    """Embed both shapes (flows trained or taken from ``cache``) and map source -> target by FUSE.
+
+    The flows are those of the ``match_meshes`` graph and ``bench match`` for the same shapes and
+    settings (one cache key, :func:`fusereg.engine.flow_key`)."""
     prepared = []
     for shape, lm in ((source, source_landmarks), (target, target_landmarks)):
         log.info("%s: %d points, embedding and flow", getattr(shape, "name", "shape"), len(shape.points))

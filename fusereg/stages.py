@@ -15,7 +15,7 @@ from typing import Literal
 import numpy as np
 
 from fusereg.cleanup import CleanupConfig
-from fusereg.correspondence import MATCHERS, Correspondence, Embedded
+from fusereg.correspondence import MATCHERS, TRANSPORTS, Correspondence, Embedded, matcher
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.fitting import BodyFit, FitConfig
@@ -50,7 +50,9 @@ Shape = TriangleMesh | PointCloud
 #: connectivity, as in registrations); "index" insists on the shared index; "none" skips it.
 TRUTH_MODES = ("auto", "index", "none")
 Truth = Literal["auto", "index", "none"]
-Method = Literal["fuse", "fuse_anchor", "knn", "ot"]  # the keys of MATCHERS (a test keeps them equal)
+# Parameter types spelled from the registries, so that the graph validates names against them.
+Method = Literal[tuple(MATCHERS)]  # fuse, fuse_anchor, knn, ot
+TemplateMethod = Literal[tuple(TRANSPORTS)]  # fuse, knn
 
 
 def load_shape(path: Path, *, kind: Literal["auto", "mesh", "cloud"] = "auto") -> Shape:
@@ -85,19 +87,13 @@ def train_flow(
 
     ``init``: fine-tune this flow (e.g. the template's, for a scan) instead of starting afresh.
     With ``cache``, flows are also kept in the user's flow cache (``$FUSEREG_CACHE_DIR/flows``),
-    keyed by the shape, its embedding, the settings and ``init``, so a template's flow is trained
-    once for every run and output folder.
+    keyed by the shape, its embedding, the settings and ``init`` (:func:`fusereg.engine.flow_key`,
+    the key ``fusereg match`` and ``bench match`` use too), so a template's flow is trained once
+    for every run and output folder.
     """
-    from fusereg.engine import FlowCache, flow_key, train_shape_flow
+    from fusereg.engine import FlowCache, load_or_train_flow
 
-    store = FlowCache() if cache else None
-    key = flow_key(shape, gfe, arch, train, init) if cache else ""
-    flow = store.load(key) if store is not None else None
-    if flow is None:
-        flow = train_shape_flow(shape, gfe, arch, train, init=init)
-        if store is not None:
-            store.save(key, flow)
-    return flow
+    return load_or_train_flow(shape, gfe, arch, train, FlowCache() if cache else None, init=init)[0]
 
 
 def match(
@@ -109,14 +105,10 @@ def match(
     method: Method = "fuse",
     ode: ODEConfig = ODEConfig(),
 ) -> Correspondence:
-    """Map every source point to a target point: ``fuse``, ``fuse_anchor``, ``knn`` or ``ot``."""
-    if method not in MATCHERS:
-        raise ConfigError(f"match.method = {method!r}; allowed: {', '.join(MATCHERS)}")
+    """Map every source point to a target point by a matcher of :data:`fusereg.correspondence.MATCHERS`."""
     source = Embedded(source_gfe.values, source_flow, "source")
     target = Embedded(target_gfe.values, target_flow, "target")
-    if method in ("fuse", "fuse_anchor"):
-        return MATCHERS[method](source, target, ode)
-    return MATCHERS[method](source, target)
+    return matcher(method, "match.method")(source, target, ode)
 
 
 def _truth(source: Shape, target: Shape, truth_file: Path | None, mode: str) -> np.ndarray | None:
@@ -307,7 +299,7 @@ def template_correspondence(
     scan_flow: ShapeFlow | None = None,
     template_flow: ShapeFlow | None = None,
     *,
-    method: Literal["fuse", "knn"] = "fuse",
+    method: TemplateMethod = "fuse",
     ode: ODEConfig = ODEConfig(),
 ) -> TemplateCorrespondence:
     """Every scan point's template surface point (triangle, barycentric), nearest vertex and confidence."""
@@ -581,6 +573,11 @@ def summarize_body_fit(
     }
 
 
+def fit_distances(fit: BodyFit) -> np.ndarray:
+    """(P,) each scan point's distance to the fitted body's surface, metres (``fit.surface_distance``)."""
+    return fit.surface_distance
+
+
 #: name -> (function, output names, version). Bump a version when a stage's results change meaning.
 STAGES = {
     "load_shape": (load_shape, ("shape",), 1),
@@ -608,4 +605,5 @@ STAGES = {
     "assess_registration": (assess_registration, ("verdict",), 2),  # 2: limbs passing through each other
     "fit_correspondence": (fit_correspondence, ("correspondence",), 1),
     "fitted_landmarks": (fitted_landmarks, ("landmarks",), 1),
+    "fit_distances": (fit_distances, ("distances",), 1),
 }

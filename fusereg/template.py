@@ -1,11 +1,12 @@
 """Scan -> template correspondence: every scan point lands on a point of the template's surface.
 
-The map itself is FUSE (or a baseline) into the template's embedding space; what this module
-adds is the landing. A transported embedding ``y`` lands on the template *surface*, not only on
-a vertex: its nearest template vertex in embedding space gives candidate triangles (those
-around that vertex), each triangle is a flat triangle in embedding space (its corners' GFE
-values), and ``y`` is projected onto the closest one. The barycentric coordinates of that
-projection place the point on the template mesh.
+The map itself is FUSE (or the KNN baseline) into the template's embedding space, by the
+transports of :data:`fusereg.correspondence.TRANSPORTS`; what this module adds is the landing.
+A transported embedding ``y`` lands on the template *surface*, not only on a vertex: its nearest
+template vertex in embedding space gives candidate triangles (those around that vertex), each
+triangle is a flat triangle in embedding space (its corners' GFE values), and ``y`` is projected
+onto the closest one. The barycentric coordinates of that projection place the point on the
+template mesh.
 
 Confidence per point: ``exp(-(d / s)^2 / 2)`` with ``d`` the embedding distance from ``y`` to its
 landing and ``s = 2 x median(d)``; typical points score about 0.9, points that land far from
@@ -19,14 +20,15 @@ import time
 
 import numpy as np
 
-from fusereg.correspondence import EmbeddingIndex
+from fusereg.correspondence import FLOW_MATCHERS, TRANSPORTS, Embedded, EmbeddingIndex
 from fusereg.errors import ConfigError
 from fusereg.flow.config import ODEConfig
 from fusereg.shapes import TriangleMesh
 
 __all__ = ["TemplateCorrespondence", "land_on_surface", "match_to_template", "METHODS"]
 
-METHODS = ("fuse", "knn")
+#: The methods that carry scan points into the template's embedding space point by point.
+METHODS = tuple(TRANSPORTS)
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -117,19 +119,17 @@ def match_to_template(
     method: str = "fuse",
     ode: ODEConfig = ODEConfig(),
 ) -> TemplateCorrespondence:
-    """Map scan points to the template's surface: FUSE (both flows needed) or KNN on the GFE."""
+    """Map scan points to the template's surface: FUSE (both flows needed) or KNN on the GFE
+    (``method``: one of :data:`METHODS`)."""
     if method not in METHODS:
         raise ConfigError(f"template correspondence method {method!r}; allowed: {', '.join(METHODS)}")
     t0 = time.perf_counter()
     if len(template_gfe) != len(template.vertices):
         raise ConfigError(f"template embedding has {len(template_gfe)} rows, the template {len(template.vertices)} vertices")
-    if method == "fuse":
-        if scan_flow is None or template_flow is None:
-            raise ConfigError("template correspondence 'fuse' needs the scan's and the template's flows")
-        k = scan_flow.dim
-        y = np.hstack([template_flow.forward(scan_flow.inverse(scan_gfe[:, :k], ode), ode), scan_gfe[:, k:]])
-    else:
-        y = np.asarray(scan_gfe, dtype=np.float64)
+    if method in FLOW_MATCHERS and (scan_flow is None or template_flow is None):
+        raise ConfigError(f"template correspondence {method!r} needs the scan's and the template's flows")
+    scan = Embedded(np.asarray(scan_gfe, dtype=np.float64), scan_flow, "scan")
+    y = TRANSPORTS[method](scan, Embedded(template_gfe, template_flow, "template"), ode)
     if y.shape[1] != template_gfe.shape[1]:
         raise ConfigError(f"scan and template embeddings differ in dimension ({y.shape[1]} vs {template_gfe.shape[1]})")
     triangle, bary, dist = land_on_surface(y, template, template_gfe)

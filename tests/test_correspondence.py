@@ -5,18 +5,23 @@ import pytest
 from scipy.spatial.distance import cdist
 
 from fusereg.correspondence import (
+    FLOW_MATCHERS,
     MATCHERS,
+    TRANSPORTS,
     Correspondence,
     Embedded,
     EmbeddingIndex,
+    fuse_transport,
     match,
     match_anchor,
     match_knn,
     match_ot,
+    matcher,
+    needs_flows,
 )
 from fusereg.engine import embed_shape
 from fusereg.errors import ConfigError
-from fusereg.flow import TrainConfig, train_flow
+from fusereg.flow import ODEConfig, TrainConfig, train_flow
 from fusereg.metrics import euclidean_errors
 
 
@@ -38,6 +43,23 @@ def prepared_capsules(make_capsule, capsule_landmarks, tiny_fuse_config):
 
 def test_registry():
     assert MATCHERS == {"fuse": match, "fuse_anchor": match_anchor, "knn": match_knn, "ot": match_ot}
+    assert FLOW_MATCHERS <= set(MATCHERS) and set(TRANSPORTS) <= set(MATCHERS)
+    assert needs_flows(["knn", "fuse_anchor"]) and not needs_flows(["knn", "ot"])
+
+
+def test_every_matcher_takes_one_signature(random_gfe):
+    # (source, target, ode, index), positionally, whatever the matcher uses of them
+    e = Embedded(random_gfe)
+    for name in ("knn", "ot"):
+        corr = MATCHERS[name](e, e, ODEConfig(), EmbeddingIndex(random_gfe))
+        assert corr.method == name and corr.target_index.shape == (300,)
+
+
+def test_matcher_by_name():
+    assert matcher("knn") is match_knn
+    with pytest.raises(ConfigError) as exc:
+        matcher("nearest", "map.method")
+    assert str(exc.value) == "map.method = 'nearest'; allowed: fuse, fuse_anchor, knn, ot"
 
 
 # --- KNN ---------------------------------------------------------------------------------------
@@ -64,7 +86,7 @@ def test_knn_finds_the_nearest_target_point(random_gfe):
 def test_knn_with_a_prebuilt_index(random_gfe):
     src = Embedded(np.random.default_rng(2).uniform(size=(50, 5)))
     tgt = Embedded(random_gfe)
-    a, b = match_knn(src, tgt), match_knn(src, tgt, EmbeddingIndex(random_gfe))
+    a, b = match_knn(src, tgt), match_knn(src, tgt, index=EmbeddingIndex(random_gfe))
     np.testing.assert_array_equal(a.target_index, b.target_index)
 
 
@@ -121,6 +143,18 @@ def test_fuse_on_a_shape_and_itself_is_mostly_the_identity(prepared_ellipsoid, m
     assert corr.distance.shape == (n,) and (corr.distance >= 0).all()
 
 
+def test_fuse_is_its_transport_then_the_nearest_target_point(prepared_capsules):
+    a, b = (p.embedded for p in prepared_capsules)
+    y = fuse_transport(a, b)
+    assert y.shape == a.gfe.shape
+    np.testing.assert_array_equal(y[:, 5:], a.gfe[:, 5:])  # the orientation channel rides along
+    d = cdist(y, b.gfe)
+    corr = match(a, b)
+    np.testing.assert_array_equal(corr.target_index, d.argmin(axis=1))
+    np.testing.assert_allclose(corr.distance, d.min(axis=1))
+    assert TRANSPORTS["knn"](a, b, ODEConfig()) is a.gfe
+
+
 def test_fuse_with_a_prebuilt_index(prepared_capsules):
     a, b = (p.embedded for p in prepared_capsules)
     np.testing.assert_array_equal(match(a, b).target_index, match(a, b, index=EmbeddingIndex(b.gfe)).target_index)
@@ -138,11 +172,11 @@ def test_every_method_maps_two_deformed_capsules_well(prepared_capsules, method)
 def test_fuse_needs_flows(prepared_ellipsoid):
     e = prepared_ellipsoid.embedded
     bare = Embedded(e.gfe, None, name="bare")
-    for matcher, name in ((match, "fuse"), (match_anchor, "fuse_anchor")):
+    for name in FLOW_MATCHERS:
         with pytest.raises(ConfigError, match=f"{name}: shape 'bare' has no trained flow"):
-            matcher(bare, e)
+            MATCHERS[name](bare, e)
         with pytest.raises(ConfigError, match="'bare' has no trained flow"):
-            matcher(e, bare)
+            MATCHERS[name](e, bare)
 
 
 def test_fuse_flow_wider_than_the_embedding(prepared_ellipsoid):

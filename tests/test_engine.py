@@ -6,8 +6,8 @@ import logging
 import numpy as np
 import pytest
 
-from fusereg.embedding import EmbeddingSpec
-from fusereg.engine import FlowCache, FuseConfig, PreparedShape, default_cache_dir, embed_shape
+from fusereg.embedding import EmbeddingSpec, compute_gfe
+from fusereg.engine import FlowCache, FuseConfig, PreparedShape, default_cache_dir, embed_shape, flow_key, load_or_train_flow
 from fusereg.flow import ODEConfig, ShapeFlow
 from fusereg.landmarks import Landmarks
 from fusereg.shapes import PointCloud, TriangleMesh
@@ -16,6 +16,11 @@ from fusereg.shapes import PointCloud, TriangleMesh
 @pytest.fixture
 def small_config(tiny_fuse_config):
     return dataclasses.replace(tiny_fuse_config, train=dataclasses.replace(tiny_fuse_config.train, steps=30))
+
+
+def _key(shape, landmarks: Landmarks, config: FuseConfig) -> str:
+    """The cache key of the flow embed_shape makes for ``shape``."""
+    return flow_key(shape, compute_gfe(shape, landmarks, config.embedding), config.arch, config.train)
 
 
 def test_default_cache_dir_follows_the_environment(tmp_path, monkeypatch):
@@ -28,17 +33,17 @@ def test_default_cache_dir_follows_the_environment(tmp_path, monkeypatch):
 
 def test_cache_key_depends_on_what_changes_the_flow(ellipsoid, small_config):
     mesh, lm = ellipsoid
-    key = FlowCache.key(mesh, lm, small_config)
-    assert key == FlowCache.key(TriangleMesh(mesh.vertices.copy(), mesh.faces.copy()), lm, small_config)
+    key = _key(mesh, lm, small_config)
+    assert key == _key(TriangleMesh(mesh.vertices.copy(), mesh.faces.copy()), lm, small_config)
     assert len(key) == 24
     changed = {
-        "points": FlowCache.key(TriangleMesh(mesh.vertices * 1.001, mesh.faces), lm, small_config),
-        "faces": FlowCache.key(TriangleMesh(mesh.vertices, mesh.faces[:, [1, 2, 0]]), lm, small_config),
-        "cloud": FlowCache.key(PointCloud(mesh.vertices), lm, small_config),
-        "landmarks": FlowCache.key(mesh, Landmarks(lm.names, np.roll(lm.indices, 1)), small_config),
-        "train": FlowCache.key(mesh, lm, dataclasses.replace(small_config, train=dataclasses.replace(small_config.train, seed=1))),
-        "arch": FlowCache.key(mesh, lm, dataclasses.replace(small_config, arch=dataclasses.replace(small_config.arch, width=33))),
-        "embedding": FlowCache.key(mesh, lm, dataclasses.replace(small_config, embedding=EmbeddingSpec(normalization="max"))),
+        "points": _key(TriangleMesh(mesh.vertices * 1.001, mesh.faces), lm, small_config),
+        "faces": _key(TriangleMesh(mesh.vertices, mesh.faces[:, [1, 2, 0]]), lm, small_config),
+        "cloud": _key(PointCloud(mesh.vertices), lm, small_config),
+        "landmarks": _key(mesh, Landmarks(lm.names, np.roll(lm.indices, 1)), small_config),
+        "train": _key(mesh, lm, dataclasses.replace(small_config, train=dataclasses.replace(small_config.train, seed=1))),
+        "arch": _key(mesh, lm, dataclasses.replace(small_config, arch=dataclasses.replace(small_config.arch, width=33))),
+        "embedding": _key(mesh, lm, dataclasses.replace(small_config, embedding=EmbeddingSpec(normalization="max"))),
     }
     for what, other in changed.items():
         assert other != key, what
@@ -48,7 +53,35 @@ def test_cache_key_depends_on_what_changes_the_flow(ellipsoid, small_config):
         dataclasses.replace(small_config, train=dataclasses.replace(small_config.train, device="auto")),
     ]
     for config in same:
-        assert FlowCache.key(mesh, lm, config) == key
+        assert _key(mesh, lm, config) == key
+    # the flow sees the geodesic coordinates only: the orientation channel's weight is not in it
+    pure = dataclasses.replace(small_config, embedding=EmbeddingSpec(orientation_weight=0.0))
+    assert _key(mesh, lm, pure) == key
+
+
+def test_cache_key_follows_the_flow_it_fine_tunes(ellipsoid, small_config):
+    mesh, lm = ellipsoid
+    gfe = compute_gfe(mesh, lm, small_config.embedding)
+    init = embed_shape(mesh, lm, small_config, show_progress=False).flow
+    plain = flow_key(mesh, gfe, small_config.arch, small_config.train)
+    tuned = flow_key(mesh, gfe, small_config.arch, small_config.train, init)
+    assert tuned != plain and tuned == flow_key(mesh, gfe, small_config.arch, small_config.train, init)
+
+
+def test_load_or_train_flow(ellipsoid, small_config, tmp_path):
+    mesh, lm = ellipsoid
+    gfe = compute_gfe(mesh, lm, small_config.embedding)
+    arch, train = small_config.arch, small_config.train
+    flow, cached, train_s = load_or_train_flow(mesh, gfe, arch, train, show_progress=False)
+    assert not cached and train_s > 0
+    cache = FlowCache(tmp_path / "flows")
+    first = load_or_train_flow(mesh, gfe, arch, train, cache, show_progress=False)
+    again, cached, train_s = load_or_train_flow(mesh, gfe, arch, train, cache, show_progress=False)
+    assert not first[1] and cached and train_s == 0.0
+    assert [p.stem for p in cache.root.iterdir()] == [flow_key(mesh, gfe, arch, train)]
+    z = np.random.default_rng(0).normal(size=(50, 5))
+    np.testing.assert_array_equal(again.forward(z), first[0].forward(z))
+    np.testing.assert_array_equal(flow.forward(z), first[0].forward(z))  # seeded: the same flow either way
 
 
 def test_embed_shape_trains_then_reuses_the_cache(ellipsoid, small_config, tmp_path):
@@ -57,7 +90,7 @@ def test_embed_shape_trains_then_reuses_the_cache(ellipsoid, small_config, tmp_p
     first = embed_shape(mesh, lm, small_config, cache, show_progress=False)
     assert isinstance(first, PreparedShape)
     assert not first.cached and first.train_s > 0 and first.geodesics_s > 0
-    key = FlowCache.key(mesh, lm, small_config)
+    key = _key(mesh, lm, small_config)
     assert [p.name for p in cache.root.iterdir()] == [f"{key}.safetensors"]
 
     second = embed_shape(mesh, lm, small_config, cache, show_progress=False)
@@ -82,7 +115,7 @@ def test_prepared_shape(ellipsoid, small_config):
 def test_an_unreadable_cached_flow_is_retrained(ellipsoid, small_config, tmp_path, caplog):
     mesh, lm = ellipsoid
     cache = FlowCache(tmp_path / "flows")
-    path = cache.path(FlowCache.key(mesh, lm, small_config))
+    path = cache.path(_key(mesh, lm, small_config))
     path.parent.mkdir(parents=True)
     path.write_bytes(b"\x00garbage" * 10)
     with caplog.at_level(logging.WARNING, logger="fusereg.engine"):
@@ -113,7 +146,7 @@ def test_a_cached_flow_of_another_key_is_retrained(ellipsoid, small_config, tmp_
     cache = FlowCache(tmp_path / "flows")
     embed_shape(mesh, lm, small_config, cache, show_progress=False)
     other = PointCloud(mesh.vertices, name="dots")  # another shape: another key
-    a_path, b_path = cache.path(FlowCache.key(mesh, lm, small_config)), cache.path(FlowCache.key(other, lm, small_config))
+    a_path, b_path = cache.path(_key(mesh, lm, small_config)), cache.path(_key(other, lm, small_config))
     b_path.write_bytes(a_path.read_bytes())  # a valid flow, of the wrong shape
     with caplog.at_level(logging.WARNING, logger="fusereg.engine"):
         p = embed_shape(other, lm, small_config, cache, show_progress=False)
@@ -129,7 +162,7 @@ def test_a_cached_flow_without_a_recorded_key_is_retrained(ellipsoid, small_conf
     mesh, lm = ellipsoid
     cache = FlowCache(tmp_path / "flows")
     flow = embed_shape(mesh, lm, small_config, cache, show_progress=False).flow
-    key = FlowCache.key(mesh, lm, small_config)
+    key = _key(mesh, lm, small_config)
     del flow.meta["cache_key"]
     flow.save(cache.path(key))  # as written before keys were recorded
     with caplog.at_level(logging.WARNING, logger="fusereg.engine"):

@@ -124,6 +124,18 @@ def test_train_flow(flows, gfes, tiny_arch, tiny_train):
     assert np.all(np.isfinite(flow.inverse(gfes[0].values[:50, : flow.dim])))
 
 
+def test_train_flow_shares_the_flow_cache_with_fusereg_match(files, shapes, flows, tiny_fuse_config):
+    # One key from what the flow is trained on: embed_shape (fusereg match, bench match) finds
+    # the flow the graph's train_flow stage stored, and the other way round.
+    from fusereg.engine import FlowCache, embed_shape
+
+    lm = stages.load_landmarks(files["landmarks"], shapes[0])
+    prepared = embed_shape(shapes[0], lm, tiny_fuse_config, FlowCache(), show_progress=False)
+    assert prepared.cached
+    z = np.random.default_rng(0).normal(size=(64, flows[0].dim))
+    np.testing.assert_array_equal(prepared.flow.forward(z), flows[0].forward(z))
+
+
 # --- match -------------------------------------------------------------------------------------------------
 
 
@@ -259,9 +271,11 @@ def test_match_methods_are_exactly_the_matchers():
     import typing
 
     from fusereg.correspondence import MATCHERS
-    from fusereg.stages import Method
+    from fusereg.stages import Method, TemplateMethod
+    from fusereg.template import METHODS
 
-    assert set(typing.get_args(Method)) == set(MATCHERS)
+    assert typing.get_args(Method) == tuple(MATCHERS)
+    assert typing.get_args(TemplateMethod) == METHODS == ("fuse", "knn")
 
 
 def test_unknown_method_is_refused_when_the_graph_loads():

@@ -1,20 +1,22 @@
 """``fusereg bench match``: FUSE and its baselines on every pair of a correspondence dataset.
 
-For each shape: heat geodesics, GFE and a flow (trained, or reused from the flow cache). For each
-pair (source before target in name order): the maps of every method, scored by the metrics of
-:mod:`fusereg.metrics` against the dataset's ground truth. Prints a table of means and saves a
-JSON with per-pair values, the resolved config, versions and a ``summary``.
+For each shape: heat geodesics, GFE and a flow (trained, or reused from the flow cache), by
+:func:`fusereg.engine.embed_shape` as ``fusereg match`` does. For each pair (source before target
+in name order): the maps of every method (:data:`fusereg.correspondence.MATCHERS`), scored by
+the metrics of :mod:`fusereg.metrics` against the dataset's ground truth. Prints a table of
+means and saves a JSON with per-pair values, the resolved config, versions and a ``summary``.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
 
 import numpy as np
 
-from fusereg.correspondence import EmbeddingIndex, match, match_anchor, match_knn, match_ot
+from fusereg.correspondence import MATCHERS, OT_MAX_POINTS, EmbeddingIndex, match_ot, needs_flows
 from fusereg.dataset import Dataset
 from fusereg.engine import FlowCache, FuseConfig, PreparedShape, embed_shape
 from fusereg.errors import ConfigError
@@ -35,8 +37,7 @@ __all__ = ["BenchOptions", "run_match_benchmark", "format_table", "METHODS"]
 
 log = logging.getLogger(__name__)
 
-METHODS = ("fuse", "fuse_anchor", "knn", "ot")
-OT_MAX_POINTS = 8000
+METHODS = tuple(MATCHERS)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -89,7 +90,10 @@ def run_match_benchmark(
         biggest = max(len(shape.points) for shape, _ in loaded.values())
         if biggest > OT_MAX_POINTS:
             raise ConfigError(f"ot: shapes of up to {biggest} points exceed the dense OT limit of {OT_MAX_POINTS}; drop 'ot' from --methods")
-    with_flow = any(m.startswith("fuse") for m in opts.methods)
+    with_flow = needs_flows(opts.methods)
+    matchers = {m: MATCHERS[m] for m in opts.methods}
+    if "ot" in matchers:  # the one matcher setting the benchmark exposes
+        matchers["ot"] = functools.partial(match_ot, reg=opts.ot_reg)
     prepared: dict[str, PreparedShape] = {}
     for name in progress(needed, desc="shapes", disable=not show_progress):
         shape, lm = loaded.pop(name)
@@ -113,15 +117,8 @@ def run_match_benchmark(
             known = gt >= 0
             edges = shape_edges(src.shape)
             row = {"source": a, "target": b}
-            for method in opts.methods:
-                if method == "fuse":
-                    corr = match(src.embedded, tgt.embedded, config.ode, index)
-                elif method == "fuse_anchor":
-                    corr = match_anchor(src.embedded, tgt.embedded, config.ode)
-                elif method == "knn":
-                    corr = match_knn(src.embedded, tgt.embedded, index)
-                else:
-                    corr = match_ot(src.embedded, tgt.embedded, reg=opts.ot_reg, max_points=OT_MAX_POINTS)
+            for method, matcher in matchers.items():
+                corr = matcher(src.embedded, tgt.embedded, config.ode, index)
                 pred = corr.target_index
                 row[f"{method}_eucl"] = float(euclidean_errors(pred[known], gt[known], y, eucl_norm).mean())
                 if table is not None:

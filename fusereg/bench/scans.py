@@ -27,6 +27,7 @@ import time
 import numpy as np
 
 from fusereg.cleanup import CleanupConfig, clean_point_cloud
+from fusereg.correspondence import needs_flows
 from fusereg.dataset import Dataset
 from fusereg.embedding import compute_gfe
 from fusereg.engine import FuseConfig
@@ -35,7 +36,7 @@ from fusereg.landmark_detection import DetectorConfig, detect_landmarks, templat
 from fusereg.landmarks import load_landmarks
 from fusereg.metrics import max_pairwise_distance
 from fusereg.progress import progress
-from fusereg.template import match_to_template
+from fusereg.template import METHODS, match_to_template
 
 __all__ = ["ScanBenchOptions", "run_scan_benchmark", "format_scan_table"]
 
@@ -51,7 +52,7 @@ class ScanBenchOptions:
     Attributes:
         profiles: scanner profiles (see fusereg.scanner.PROFILES).
         seed: scan seed (shape i is scanned with seed + i).
-        methods: "fuse" and/or "knn".
+        methods: some of :data:`fusereg.template.METHODS` ("fuse", "knn").
         max_shapes: use the first N shapes only (0: all).
         large_scan: also time one raw scan of about 100k points (floor and outliers on) from
             cleanup to correspondence.
@@ -63,7 +64,7 @@ class ScanBenchOptions:
 
     profiles: tuple[str, ...] = ("body_scanner", "depth_camera")
     seed: int = 0
-    methods: tuple[str, ...] = ("fuse", "knn")
+    methods: tuple[str, ...] = METHODS
     max_shapes: int = 0
     large_scan: bool = True
     finetune_steps: int = 500
@@ -75,8 +76,8 @@ class ScanBenchOptions:
         bad = [p for p in self.profiles if p not in PROFILES]
         if bad or not self.profiles:
             raise ConfigError(f"profiles {bad or '()'}; allowed: {', '.join(PROFILES)}")
-        if not set(self.methods) <= {"fuse", "knn"} or not self.methods:
-            raise ConfigError(f"methods {list(self.methods)}; allowed: fuse, knn")
+        if not set(self.methods) <= set(METHODS) or not self.methods:
+            raise ConfigError(f"methods {list(self.methods)}; allowed: {', '.join(METHODS)}")
         if self.finetune_steps < 0 or not self.finetune_lr > 0:
             raise ConfigError("finetune_steps must be >= 0 and finetune_lr > 0")
 
@@ -119,7 +120,7 @@ def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_in
     gfe = compute_gfe(cloud, found.extremities, config.embedding, solver)
     timings["embedding"] = time.perf_counter() - t0
     flow = None
-    if "fuse" in methods:
+    if needs_flows(methods):
         t0 = time.perf_counter()
         if opts.finetune_steps:
             tune = dataclasses.replace(config.train, steps=opts.finetune_steps, lr=opts.finetune_lr)
@@ -171,7 +172,7 @@ def run_scan_benchmark(
     tpl_solver = config.embedding.solver(template)
     tpl_info = template_landmarks(template, tpl_lm, tpl_solver, detector)
     tpl_gfe = compute_gfe(template, tpl_info.extremities, config.embedding, tpl_solver)
-    tpl_flow = train_shape_flow(template, tpl_gfe, config.arch, config.train, show_progress=False) if "fuse" in opts.methods else None
+    tpl_flow = train_shape_flow(template, tpl_gfe, config.arch, config.train, show_progress=False) if needs_flows(opts.methods) else None
     template_s = time.perf_counter() - t0
     diameter = max_pairwise_distance(template.points)
 
