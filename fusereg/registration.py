@@ -37,15 +37,18 @@ from __future__ import annotations
 
 import dataclasses
 import logging
-import shutil
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from fusereg.body.model import NAMED_POSES
 from fusereg.errors import ConfigError, LandmarkError
-from fusereg.io import atomic_path, read_json, write_json, write_npz
+from fusereg.io import atomic_path, write_json, write_npz
 from fusereg.pipeline.graph import shipped_graph
+
+if TYPE_CHECKING:
+    from fusereg.pipeline.runner import RunResult
 
 __all__ = ["Registration", "register_scan", "write_report", "GRAPH", "FAILED_EXIT_CODE", "ANCHOR_WEIGHT"]
 
@@ -57,6 +60,15 @@ GRAPH = shipped_graph("scan_to_body")
 FAILED_EXIT_CODE = 3
 
 _PICTURES = {"correspondence_picture": "correspondence.png", "fit_picture": "fit.png", "residual_picture": "residuals.png", "reposed_picture": "reposed.png"}
+# Node outputs the results are, under readable names: node -> file (as the node wrote it).
+_COPIED = {
+    "reposed_lbs": "reposed_lbs.ply",
+    "reposed_offsets": "reposed_offsets.ply",
+    "colored_scan": "scan_cleaned.ply",
+    "final_correspondence": "correspondence.npz",
+    "correspondence": "correspondence_fuse.npz",
+    "residuals": "residuals.npy",
+}
 # What an attempt needs to be judged: everything up to the verdict, no pictures, no re-posing.
 _JUDGED = (
     "raw_scan",
@@ -83,14 +95,14 @@ class Registration:
         files: short name -> path of each result (see module doc).
         summary: ``summary.json``: the fit's figures, ``status`` ("ok" or "failed"), ``reasons``
             and the ``attempts`` made.
-        run: the pipeline run of the chosen attempt (:class:`fusereg.pipeline.runner.RunResult`),
-            None when no fit was made.
+        run: the pipeline run of the chosen attempt, None when no fit was made; its nodes'
+            results through ``run.value(node)`` (e.g. ``run.value("body_fit")``, a BodyFit).
     """
 
     out_dir: Path
     files: dict
     summary: dict
-    run: object
+    run: RunResult | None
 
     @property
     def ok(self) -> bool:
@@ -100,11 +112,11 @@ class Registration:
     def reasons(self) -> list[str]:
         return list(self.summary.get("reasons", []))
 
-
-def _copy(src: Path, dst: Path) -> Path:
-    with atomic_path(dst) as tmp:
-        shutil.copyfile(src, tmp)
-    return dst
+    def write_report(self, extra: str = "") -> Path:
+        """Write ``report.md`` (:func:`write_report`), with ``extra`` (Markdown) before the fit's
+        section, e.g. a job's own figures; adds it to ``files``."""
+        self.files["report.md"] = write_report(self.out_dir / "report.md", self.summary, self.run, extra)
+        return self.files["report.md"]
 
 
 def register_scan(
@@ -121,6 +133,7 @@ def register_scan(
     threads: int | None = None,
     max_attempts: int = 3,
     arbitration_margin: float = 0.1,
+    report: bool = True,
 ) -> Registration:
     """Register ``scan`` to a body model and re-pose it (module doc).
 
@@ -137,6 +150,8 @@ def register_scan(
         max_attempts: landmark labellings fitted at most (module doc).
         arbitration_margin: two plausible fits of different bodies whose scores differ by less
             than this share leave the labelling undecided.
+        report: write ``report.md``; a job that adds its own section leaves it to
+            :meth:`Registration.write_report`.
 
     Returns the :class:`Registration`; ``registration.ok`` is False when it failed (module doc).
     """
@@ -168,7 +183,7 @@ def register_scan(
         extra = [f"scan_landmarks.hypothesis={k}"] + ([f"body_fit.fit.landmark_weight={ANCHOR_WEIGHT}"] if anchored else [])
         return load_graph(GRAPH, config, base + extra)
 
-    return _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin).register()
+    return _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin, report).register()
 
 
 #: Weight of the landmark term in the anchored attempts (module doc).
@@ -185,6 +200,7 @@ class _Attempts:
     threads: int | None
     max_attempts: int
     margin: float
+    report: bool
 
     def folder(self, k: int, anchored: bool = False) -> Path:
         if k == 0 and not anchored:
@@ -197,7 +213,7 @@ class _Attempts:
 
         reuse = tuple(f for f in (self.out_dir / "run", self.folder(k)) if f != self.folder(k, anchored))
         run = run_graph(self.graph(k, anchored).subgraph(_JUDGED), self.inputs, self.folder(k, anchored), reuse=reuse, report=False, threads=self.threads)
-        return run, read_json(run.output("summary"))
+        return run, run.value("summary")
 
     def register(self) -> Registration:
         from fusereg.pipeline import run_graph
@@ -247,18 +263,16 @@ class _Attempts:
         (chosen, anchored) = best[0]
         reuse = (self.folder(chosen, anchored),) if (chosen, anchored) != (0, False) else ()
         run = run_graph(self.graph(chosen, anchored), self.inputs, self.out_dir / "run", reuse=reuse, threads=self.threads)
-        summary = read_json(run.output("summary")) | {"attempts": attempts, "chosen_hypothesis": chosen, "anchored": anchored}
-        summary["input"] = input_summary(read_json(run.output("cleaned", "report")))
+        summary = run.value("summary") | {"attempts": attempts, "chosen_hypothesis": chosen, "anchored": anchored}
+        summary["input"] = input_summary(run.value("cleaned", "report"))
         if reasons:
             return self.failed(reasons, attempts, run, summary)
-        return _export(run, self.out_dir, summary)
+        return _export(run, self.out_dir, summary, self.report)
 
     @staticmethod
     def _differ(run_a, run_b, limit: float = 0.03) -> bool:
         """Whether two attempts fitted bodies more than ``limit`` m apart (mean vertex distance)."""
-        from fusereg.pipeline.kinds import KINDS
-
-        a, b = (KINDS["body_fit"].load(r.output("body_fit")).vertices for r in (run_a, run_b))
+        a, b = (r.value("body_fit").vertices for r in (run_a, run_b))
         return float(np.linalg.norm(a - b, axis=1).mean()) > limit
 
     def failed(self, reasons: list[str], attempts: list, run, summary: dict | None = None) -> Registration:
@@ -268,19 +282,23 @@ class _Attempts:
         files = {}
         if run is not None:
             for node, name in _PICTURES.items():
-                files[name] = _copy(run.output(node), self.out_dir / name)
+                files[name] = run.export(node, self.out_dir / name)
         files["summary.json"] = write_json(self.out_dir / "summary.json", summary)
-        files["report.md"] = write_report(self.out_dir / "report.md", summary, run)
-        return Registration(self.out_dir, files, summary, run)
+        return _done(Registration(self.out_dir, files, summary, run), self.report)
 
 
-def _export(run, out_dir: Path, summary: dict) -> Registration:
+def _done(registration: Registration, report: bool) -> Registration:
+    """The registration, with its ``report.md`` written unless the caller writes its own."""
+    if report:
+        registration.write_report()
+    return registration
+
+
+def _export(run: RunResult, out_dir: Path, summary: dict, report: bool) -> Registration:
     """Gather the run's results under readable names (module doc)."""
-    from fusereg.pipeline.kinds import KINDS
     from fusereg.shapes import save_shape
-    from fusereg.stages import color_by_template
 
-    fit = KINDS["body_fit"].load(run.output("body_fit"))
+    fit = run.value("body_fit")
     files = {}
     params = fit.params
     # The summary's copy also names shape values and joints (the summary stage built the model).
@@ -295,26 +313,11 @@ def _export(run, out_dir: Path, summary: dict) -> Registration:
         model=np.array(params.model),
     )
     files["fitted_body.ply"] = save_shape(fit.mesh(), out_dir / "fitted_body.ply")
-    for node, name in (("reposed_lbs", "reposed_lbs.ply"), ("reposed_offsets", "reposed_offsets.ply")):
-        files[name] = _copy(run.output(node), out_dir / name)
-    cleaned = KINDS["shape"].load(run.output("cleaned", "scan"))
-    corr = KINDS["template_map"].load(run.output("final_correspondence"))
-    template = KINDS["shape"].load(run.output("template", "template"))
-    colored = color_by_template(cleaned, template, corr)
-    files["scan_cleaned.ply"] = save_shape(colored.shape, out_dir / "scan_cleaned.ply", colors=colored.colors)
-    files["correspondence.npz"] = _copy(run.output("final_correspondence"), out_dir / "correspondence.npz")
-    files["correspondence_fuse.npz"] = _copy(run.output("correspondence"), out_dir / "correspondence_fuse.npz")
-    files["landmarks.json"] = write_json(
-        out_dir / "landmarks.json", _landmarks_file(read_json(run.output("fit_landmarks")), read_json(run.output("cleaned", "report")))
-    )
-    with atomic_path(out_dir / "residuals.npy") as tmp, open(tmp, "wb") as fh:
-        np.save(fh, fit.surface_distance, allow_pickle=False)
-    files["residuals.npy"] = out_dir / "residuals.npy"
-    for node, name in _PICTURES.items():
-        files[name] = _copy(run.output(node), out_dir / name)
+    files["landmarks.json"] = write_json(out_dir / "landmarks.json", _landmarks_file(run.value("fit_landmarks"), run.value("cleaned", "report")))
+    for node, name in (_COPIED | _PICTURES).items():
+        files[name] = run.export(node, out_dir / name)
     files["summary.json"] = write_json(out_dir / "summary.json", summary)
-    files["report.md"] = write_report(out_dir / "report.md", summary, run)
-    return Registration(out_dir, files, summary, run)
+    return _done(Registration(out_dir, files, summary, run), report)
 
 
 def input_summary(cleanup: dict) -> dict:
@@ -356,7 +359,7 @@ def _landmarks_file(fitted: dict, cleanup: dict) -> dict:
     }
 
 
-def write_report(path: Path, summary: dict, run, extra: str = "") -> Path:
+def write_report(path: Path, summary: dict, run: RunResult | None, extra: str = "") -> Path:
     """``report.md``: the status first, then the fit's figures and pictures (when there is a fit)."""
     status = summary.get("status", "ok")
     lines = [f"# Scan registration: {summary.get('model', 'body')} body", "", f"**Status: {status}**", ""]

@@ -10,7 +10,7 @@ Since the body is known, the report scores every step against it:
 - the detected landmarks against the true ones.
 
 Writes ``OUT/truth/`` (the true body, its parameters, the raw scan and its truth) beside the
-files of :mod:`fusereg.registration`, and a ``report.md`` with both.
+files of :mod:`fusereg.registration`, and its ``report.md`` with a section on the truth.
 """
 
 from __future__ import annotations
@@ -59,8 +59,7 @@ def run_scan_demo(
     """
     from fusereg.body import create_body, random_body
     from fusereg.io import write_json
-    from fusereg.pipeline.kinds import KINDS
-    from fusereg.registration import write_report, register_scan
+    from fusereg.registration import register_scan
     from fusereg.scanner import PROFILES, save_scan, scan_mesh
     from fusereg.shapes import save_shape
 
@@ -78,7 +77,7 @@ def run_scan_demo(
     scan_path = save_scan(scan, truth_dir / "scan.ply")
     log.info("demo: Anny body %d scanned: %d points (floor and outliers included)", seed, len(scan.points))
 
-    reg = register_scan(scan_path, out_dir, pose=pose, threads=threads, config=config, overrides=tuple(overrides))
+    reg = register_scan(scan_path, out_dir, pose=pose, threads=threads, config=config, overrides=tuple(overrides), report=False)
     run = reg.run
     seconds = time.perf_counter() - t0
     summary = {
@@ -94,18 +93,18 @@ def run_scan_demo(
     }
     extra = ""
     if run is not None:  # a fit was made (also when it failed its tests: the truth shows how far off)
-        fit = KINDS["body_fit"].load(run.output("body_fit"))
-        reposed = {m: KINDS["colored"].load(run.output(f"reposed_{m}")).shape.points for m in ("lbs", "offsets")}
+        fit = run.value("body_fit")
+        reposed = {m: run.value(f"reposed_{m}").shape.points for m in ("lbs", "offsets")}
         errors = truth_errors(body, true_params, fit.vertices, reposed, body.pose(pose))
-        cleaned = KINDS["shape"].load(run.output("cleaned", "scan"))
-        found = KINDS["landmarks"].load(run.output("scan_landmarks", "landmarks"))
+        cleaned = run.value("cleaned", "scan")
+        found = run.value("scan_landmarks", "landmarks")
         true_lm = truth_mesh.vertices[body.landmarks().indices]
         lm_err = np.linalg.norm(cleaned.points[found.reorder(body.landmarks().names).indices] - true_lm, axis=1)
         errors["landmark_error_mm"] = {n: round(float(1000 * e), 1) for n, e in zip(body.landmarks().names, lm_err)}
         summary["truth_errors"] = errors
         extra = _truth_section(errors, phenotype, fit.params, body, seconds)
     write_json(out_dir / "demo_summary.json", summary)
-    write_report(out_dir / "report.md", reg.summary, run, extra=extra)
+    reg.write_report(extra)
     return summary
 
 

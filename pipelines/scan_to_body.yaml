@@ -10,7 +10,8 @@
 # correspondences by MSE, and the scan is re-posed both ways: inverse-then-forward skinning
 # (reposed_lbs) and the paper's offsets (reposed_offsets). ``--set pose=A`` or the pose_file
 # input picks another target pose. ``verdict`` judges the fit (fusereg.plausibility) and
-# ``final_correspondence`` is the map the fit gives; ``--set scan_landmarks.hypothesis=1``
+# ``final_correspondence`` is the map the fit gives (``colored_scan``: the scan in its colours;
+# ``residuals``: each scan point's distance to the fit); ``--set scan_landmarks.hypothesis=1``
 # follows the runner-up landmark labelling (``fusereg register`` does so itself when in doubt).
 name: scan_to_body
 description: Raw scan to a fitted body model and the re-posed scan (cleanup, landmarks, FUSE onto the template, MSE fit, re-posing).
@@ -86,3 +87,11 @@ nodes:
   summary:
     stage: summarize_body_fit
     inputs: {fit: body_fit, correspondence: correspondence, verdict: verdict, landmarks_report: scan_landmarks.report, model_file: inputs.body_model}
+  colored_scan:
+    # The cleaned scan in the colours of its template points, by the fit's correspondence.
+    stage: color_by_template
+    inputs: {scan: cleaned.scan, template: template.template, correspondence: final_correspondence}
+  residuals:
+    # Each cleaned scan point's distance to the fitted surface (m).
+    stage: fit_distances
+    inputs: {fit: body_fit}

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from fusereg.errors import ConfigError, FuseregError
+from fusereg.flow.shape_flow import ShapeFlow
 from fusereg.pipeline import (
     NodeError,
     load_graph,
@@ -23,8 +24,7 @@ from fusereg.pipeline import (
     register_stage,
     run_graph,
 )
-from fusereg.pipeline.kinds import KINDS
-from fusereg.shapes import PointCloud, TriangleMesh
+from fusereg.shapes import PointCloud, TriangleMesh, load_shape
 
 REPO = Path(__file__).resolve().parents[1]
 MATCH = REPO / "pipelines" / "match_meshes.yaml"
@@ -114,7 +114,7 @@ def test_corrupted_output_is_detected_and_recomputed(tmp_path, inputs):
     flow_file.write_bytes(flow_file.read_bytes()[:100])  # truncated behind our back
     again = run_graph(_graph(), inputs, tmp_path)
     assert "target_flow" in again.executed
-    KINDS["flow"].load(again.output("target_flow"))  # readable again
+    assert isinstance(again.value("target_flow"), ShapeFlow)  # readable again
 
 
 def test_leftover_partial_folders_are_removed(tmp_path, inputs):
@@ -186,6 +186,35 @@ def test_outputs_are_only_what_a_stage_declares(tmp_path, inputs):
     with pytest.raises(NodeError, match="output 'shape' is a str"):
         run_graph(parse_graph(data, "t.yaml"), {"source": inputs["source"]}, tmp_path)
     assert not (tmp_path / "nodes" / "bad").exists()
+
+
+def test_a_run_hands_back_typed_values_and_exports_files(tmp_path, inputs):
+    def test_split(shape: TriangleMesh | PointCloud) -> tuple[TriangleMesh | PointCloud, dict]:
+        return shape, {"points": len(shape.points)}
+
+    register_stage("test_split", test_split, ("shape", "info"))
+    data = {
+        "inputs": {"source": {}},
+        "nodes": {"load": {"stage": "load_shape", "inputs": {"path": "inputs.source"}}, "split": {"stage": "test_split", "inputs": {"shape": "load"}}},
+    }
+    graph = parse_graph(data, "t.yaml")
+    result = run_graph(graph, {"source": inputs["source"]}, tmp_path / "run")
+    mesh = result.value("load")  # one output: no name needed
+    assert isinstance(mesh, TriangleMesh) and result.value("load") is mesh  # read once per result
+    np.testing.assert_array_equal(mesh.vertices, load_shape(inputs["source"]).vertices)
+    assert result.value("split", "info") == {"points": len(mesh.points)}
+    for node, output, message in (("split", None, r"outputs \['shape', 'info'\]; name one"), ("nope", None, "no node 'nope'"), ("split", "x", "no output 'x'")):
+        with pytest.raises(ValueError, match=message):
+            result.value(node, output)
+    # A cached rerun gives the very same values, read from the same files.
+    again = run_graph(graph, {"source": inputs["source"]}, tmp_path / "run")
+    assert again.executed == [] and again.value("split", "info") == result.value("split", "info")
+    np.testing.assert_array_equal(again.value("split", "shape").vertices, mesh.vertices)
+    # export copies a node's file under a name of the caller's choosing.
+    path = result.export("split", tmp_path / "out" / "info.json", "info")
+    assert path == tmp_path / "out" / "info.json" and path.read_bytes() == result.output("split", "info").read_bytes()
+    with pytest.raises(ValueError, match="name one"):
+        result.export("split", tmp_path / "out" / "x")
 
 
 def test_input_types_are_checked_when_the_node_runs(tmp_path, inputs):

@@ -22,7 +22,6 @@ from fusereg.cli import main
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.fitting import closest_surface
 from fusereg.landmarks import load_landmarks
-from fusereg.pipeline.kinds import KINDS
 from fusereg.registration import FAILED_EXIT_CODE, input_summary, register_scan, write_report
 from fusereg.reposing import target_params
 from fusereg.scanner import PROFILES, load_scan_truth, save_scan, scan_mesh
@@ -78,7 +77,7 @@ def test_register_writes_every_documented_file(anny_body, registered):
         assert (out / name).is_file() and (out / name).stat().st_size > 0, name
         assert registered.files[name] == out / name
 
-    fit = KINDS["body_fit"].load(registered.run.output("body_fit"))
+    fit = registered.run.value("body_fit")
     params = BodyParams.from_dict(json.loads((out / "params.json").read_text()), what="params.json")
     anny_body.check_params(params)
     for field in ("shape", "pose", "rotation", "translation"):
@@ -93,7 +92,7 @@ def test_register_writes_every_documented_file(anny_body, registered):
     np.testing.assert_array_equal(body.faces, anny_body.faces)
     np.testing.assert_allclose(body.vertices, anny_body.forward(params).vertices, atol=1e-5)
 
-    cleaned = KINDS["shape"].load(registered.run.output("cleaned", "scan"))
+    cleaned = registered.run.value("cleaned", "scan")
     n = len(cleaned.points)
     assert 1000 < n < 5000
     for name in ("scan_cleaned.ply", "reposed_lbs.ply", "reposed_offsets.ply"):
@@ -104,6 +103,9 @@ def test_register_writes_every_documented_file(anny_body, registered):
     residuals = np.load(out / "residuals.npy")
     np.testing.assert_array_equal(residuals, fit.surface_distance)
     assert residuals.shape == (n,)
+    # The results are the graph's outputs under readable names: nothing is computed outside it.
+    for node, name in (("colored_scan", "scan_cleaned.ply"), ("residuals", "residuals.npy"), ("final_correspondence", "correspondence.npz")):
+        assert (out / name).read_bytes() == registered.run.output(node).read_bytes(), name
 
     for name in ("correspondence.png", "fit.png", "residuals.png", "reposed.png"):
         with Image.open(out / name) as image:
@@ -129,7 +131,7 @@ def test_the_report_says_when_the_scan_was_not_in_metres(tmp_path):
 
 
 def test_registered_body_is_near_the_truth(anny_body, truth, registered):
-    fit = KINDS["body_fit"].load(registered.run.output("body_fit"))
+    fit = registered.run.value("body_fit")
     v2v = 1000 * np.linalg.norm(fit.vertices - truth["vertices"], axis=1).mean()
     to_true_surface = 1000 * closest_surface(truth["vertices"], anny_body.faces, fit.vertices)[2].mean()
     # Measured with these settings on seeds 0, 1, 2, 5: 38-44 mm mean vertex error, 7.7-8.3 mm to the true surface.
@@ -139,7 +141,7 @@ def test_registered_body_is_near_the_truth(anny_body, truth, registered):
     # The re-posed scan lies on the true body in the T-pose (measured 9 mm skinning, 10 mm offsets).
     t_body = anny_body.forward(target_params(truth["params"], anny_body.named_pose("T")))
     for method in ("lbs", "offsets"):
-        points = KINDS["colored"].load(registered.run.output(f"reposed_{method}")).shape.points
+        points = registered.run.value(f"reposed_{method}").shape.points
         assert 1000 * closest_surface(t_body.vertices, anny_body.faces, points)[2].mean() < 20.0, method
 
 
@@ -167,9 +169,9 @@ def _true_template_points(anny_body, truth, cleaned_points) -> np.ndarray:
 
 def test_the_correspondence_comes_from_the_fit_and_beats_fuse(anny_body, truth, registered):
     out = registered.out_dir
-    cleaned = KINDS["shape"].load(registered.run.output("cleaned", "scan"))
+    cleaned = registered.run.value("cleaned", "scan")
     expected = _true_template_points(anny_body, truth, cleaned.points)
-    fit = KINDS["body_fit"].load(registered.run.output("body_fit"))
+    fit = registered.run.value("body_fit")
     with np.load(out / "correspondence.npz") as final, np.load(out / "correspondence_fuse.npz") as fuse:
         assert str(final["method"]) == "fit" and str(fuse["method"]) == "fuse"
         err = {k: 1000 * np.linalg.norm(m["points"] - expected, axis=1) for k, m in (("fit", final), ("fuse", fuse))}
@@ -182,12 +184,12 @@ def test_landmarks_json_holds_the_fitted_landmarks_and_reads_back(anny_body, tru
     out = registered.out_dir
     data = json.loads((out / "landmarks.json").read_text())
     assert data["order"] == list(anny_body.landmarks().names) and data["units"] == "m"
-    fit = KINDS["body_fit"].load(registered.run.output("body_fit"))
+    fit = registered.run.value("body_fit")
     at = np.array([data["landmarks"][n] for n in data["order"]])
     np.testing.assert_allclose(at, fit.vertices[anny_body.landmarks().indices], atol=1e-5)
     # Near the true landmarks (fast settings: measured 12-40 mm), and usable as --landmarks.
     assert np.linalg.norm(at - truth["vertices"][anny_body.landmarks().indices], axis=1).max() < 0.08
-    cleaned = KINDS["shape"].load(registered.run.output("cleaned", "scan"))
+    cleaned = registered.run.value("cleaned", "scan")
     lm = load_landmarks(out / "landmarks.json", cleaned.points)
     assert lm.names == anny_body.landmarks().names and list(lm.indices) == [data["scan_cleaned_indices"][n] for n in lm.names]
 
@@ -244,10 +246,14 @@ def test_a_broken_scan_file_is_refused_naming_it(tmp_path, name, content):
     assert name in str(info.value)
 
 
-def test_a_scan_with_nan_is_refused_before_any_result(tmp_path):
+def test_a_scan_mostly_nan_is_refused_before_any_result(tmp_path):
+    # NaN points are dropped (scanners write them for missed pixels); too few left is refused.
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(40, 3))
+    points[:30] = np.nan
     path = tmp_path / "scan.xyz"
-    path.write_text("0 0 0\n1 0 0\nnan 1 0\n0 0 1\n")
-    with pytest.raises(FuseregError, match="NaN or Inf"):
+    path.write_text("".join(f"{x} {y} {z}\n" for x, y, z in points))
+    with pytest.raises(FuseregError, match=r"scan\.xyz: only 10 points, fewer than the 31"):
         register_scan(path, tmp_path / "out", overrides=FAST)
     assert not list((tmp_path / "out").glob("*.json")) and not list((tmp_path / "out").glob("*.ply"))
 

@@ -319,7 +319,6 @@ def faust_scan_inputs(tmp_path_factory, faust_dir) -> dict:
 
 def test_scan_to_template_pipeline_end_to_end(tmp_path, faust_scan_inputs):
     from fusereg.pipeline import load_graph, run_graph
-    from fusereg.pipeline.kinds import KINDS
 
     config = {**TINY, "cleanup": {"target_points": 8000}}
     graph = load_graph(GRAPH, config)
@@ -330,20 +329,20 @@ def test_scan_to_template_pipeline_end_to_end(tmp_path, faust_scan_inputs):
     assert sorted(result.executed) == sorted(graph.nodes)
     assert (tmp_path / "report.md").is_file() and (tmp_path / "run.json").is_file()
 
-    summary = json.loads(result.output("summary").read_text())
+    summary = result.value("summary")
     assert 0 < summary["mean_confidence"] <= 1
-    cleaned = KINDS["shape"].load(result.output("cleaned", "scan"))
+    cleaned = result.value("cleaned", "scan")
     assert isinstance(cleaned, PointCloud) and 1000 < len(cleaned.points) <= 8000 * 1.2
-    with np.load(result.output("correspondence")) as npz:
-        for field in ("triangle", "barycentric", "points", "vertex", "distance", "confidence"):
-            assert len(npz[field]) == len(cleaned.points), field
+    corr = result.value("correspondence")
+    for field in ("triangle", "barycentric", "points", "vertex", "distance", "confidence"):
+        assert len(getattr(corr, field)) == len(cleaned.points), field
     assert summary["points"] == len(cleaned.points)
-    report = json.loads(result.output("scan_landmarks", "report").read_text())
+    report = result.value("scan_landmarks", "report")
     assert report["source"] == "detected" and 0 <= report["confidence"] <= 1
     assert result.output("colored_scan").suffix == ".ply" and result.output("picture").suffix == ".png"
     # The template's flow went to the flow cache, for the next scan's run.
-    template = KINDS["shape"].load(result.output("template"))
-    template_gfe = KINDS["gfe"].load(result.output("template_gfe"))
+    template = result.value("template")
+    template_gfe = result.value("template_gfe")
     assert FlowCache().path(flow_key(template, template_gfe, ARCH, TRAIN)).is_file()
 
     again = run_graph(graph, faust_scan_inputs, tmp_path)

@@ -129,7 +129,6 @@ def _scan(mesh, profile: str, seed: int, distance: float):
 
 def _register(path: Path, work: Path, name: str, pose: str, overrides: tuple[str, ...]):
     """(record, fit or None, re-posed points or None) of one registration."""
-    from fusereg.pipeline.kinds import KINDS
     from fusereg.registration import register_scan
 
     reg = register_scan(path, work / name / "out", pose=pose, overrides=overrides)
@@ -137,8 +136,8 @@ def _register(path: Path, work: Path, name: str, pose: str, overrides: tuple[str
     rec["landmark_confidence"] = reg.summary.get("landmarks", {}).get("confidence")
     if reg.run is None:
         return rec, None, None
-    fit = KINDS["body_fit"].load(reg.run.output("body_fit"))
-    reposed = {m: KINDS["colored"].load(reg.run.output(f"reposed_{m}")).shape.points for m in ("lbs", "offsets")}
+    fit = reg.run.value("body_fit")
+    reposed = {m: reg.run.value(f"reposed_{m}").shape.points for m in ("lbs", "offsets")}
     rec.update(fit_s=fit.seconds, scan_to_fit_mm_cleaned=float(1000 * fit.surface_distance.mean()))
     return rec, fit, reposed
 

@@ -90,7 +90,6 @@ def _register(mesh, lm_true, k: int, opts: PairsBenchOptions, path: Path, work: 
 
     from fusereg.bench.body import landmarks_agree
     from fusereg.body import create_body
-    from fusereg.pipeline.kinds import KINDS
     from fusereg.registration import register_scan
     from fusereg.scan_demo import SCAN_DISTANCE
     from fusereg.scanner import PROFILES, save_scan, scan_mesh
@@ -106,9 +105,8 @@ def _register(mesh, lm_true, k: int, opts: PairsBenchOptions, path: Path, work: 
     rec["attempts"] = len(reg.summary.get("attempts", [])) or 1
     if reg.run is None:
         return _unregistered(rec, mesh)
-    fit = KINDS["body_fit"].load(reg.run.output("body_fit"))
-    cleaned = KINDS["shape"].load(reg.run.output("cleaned", "scan"))
-    points = cleaned.points
+    fit = reg.run.value("body_fit")
+    points = reg.run.value("cleaned", "scan").points
     if scan is None:
         # A clean mesh stays itself (same vertices, metres); otherwise take the nearest vertex.
         same = len(points) == len(mesh.vertices) and np.allclose(points, mesh.vertices)
@@ -122,9 +120,7 @@ def _register(mesh, lm_true, k: int, opts: PairsBenchOptions, path: Path, work: 
     rec["scan_to_fit_mm"] = float(1000 * fit.surface_distance.mean())
     rec["landmarks_agree"] = landmarks_agree(fit.vertices[body.landmarks().indices], lm_true)
     rec["silent_failure"] = bool(rec["status"] == "ok" and not rec["landmarks_agree"])
-    gfe = KINDS["gfe"].load(reg.run.output("scan_gfe"))
-    flow = KINDS["flow"].load(reg.run.output("scan_flow"))
-    return _Registered(rec, mesh, points, truth_ids, truth_w, fit, gfe, flow)
+    return _Registered(rec, mesh, points, truth_ids, truth_w, fit, reg.run.value("scan_gfe"), reg.run.value("scan_flow"))
 
 
 def _unregistered(rec: dict, mesh) -> _Registered:

@@ -2,7 +2,9 @@
 
 A kind ties Python types to one file format. Every node output is written in its kind's format
 (exact: float64 stays float64, so a node reloaded from disk gives its consumers the very values a
-fresh run would) and read back only when a consumer has to run.
+fresh run would) and read back only when a consumer has to run, or when a job asks a run for it
+(:meth:`fusereg.pipeline.runner.RunResult.value`: jobs read node outputs through it, never from
+the files themselves).
 
     kind            Python type(s)                       file
     file            pathlib.Path (graph inputs only)     the user's file, hashed by content

@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 from fusereg.errors import ConfigError, FuseregError
-from fusereg.io import read_json, write_json
+from fusereg.io import atomic_path, read_json, write_json
 from fusereg.pipeline.graph import Graph, Node, Ref
 from fusereg.pipeline.kinds import KINDS, file_hash
 
@@ -66,6 +66,8 @@ class NodeResult:
         outputs: output name -> file.
         hashes: output name -> SHA-256 of the file.
         key: the node's cache key.
+        kinds: output name -> the kind its file was written as (a name in
+            :data:`fusereg.pipeline.kinds.KINDS`), which says how to read it.
     """
 
     name: str
@@ -76,16 +78,22 @@ class NodeResult:
     outputs: dict[str, Path]
     hashes: dict[str, str]
     key: str
+    kinds: dict[str, str] = dataclasses.field(default_factory=dict)
 
 
 @dataclasses.dataclass(frozen=True)
 class RunResult:
-    """One run of a graph: every node's result, in dependency order."""
+    """One run of a graph: every node's result, in dependency order.
+
+    A job reads a node's results with :meth:`value` (the Python value) and :meth:`export` (its
+    file under a name of the job's choosing); how outputs are kept on disk stays in this package.
+    """
 
     graph: str
     out_dir: Path
     nodes: dict[str, NodeResult]
     seconds: float
+    _values: dict = dataclasses.field(default_factory=dict, init=False, repr=False, compare=False)
 
     @property
     def executed(self) -> list[str]:
@@ -93,9 +101,46 @@ class RunResult:
         return [n for n, r in self.nodes.items() if r.status == "ran"]
 
     def output(self, node: str, name: str | None = None) -> Path:
-        """The file of a node's output (its only output when ``name`` is None)."""
+        """The file of a node's output (its first output when ``name`` is None)."""
         outs = self.nodes[node].outputs
         return outs[name] if name is not None else next(iter(outs.values()))
+
+    def _port(self, node: str, output: str | None) -> tuple[NodeResult, str]:
+        """(the node's result, the output's name); ValueError naming what there is."""
+        if node not in self.nodes:
+            raise ValueError(f"run of {self.graph}: no node {node!r}; nodes: {list(self.nodes)}")
+        res = self.nodes[node]
+        if output is None:
+            if len(res.outputs) != 1:
+                raise ValueError(f"run of {self.graph}: node {node!r} has outputs {list(res.outputs)}; name one")
+            return res, next(iter(res.outputs))
+        if output not in res.outputs:
+            raise ValueError(f"run of {self.graph}: node {node!r} has no output {output!r}; outputs: {list(res.outputs)}")
+        return res, output
+
+    def value(self, node: str, output: str | None = None):
+        """A node's output as its Python value (a BodyFit, a shape, a dict, ...), read from its file
+        with the output's kind; ``output`` may be left out for a node with one output.
+
+        The value is the stored one, whether the node ran now or was cached (a ``colored`` PLY,
+        for one, keeps 8-bit colours), so a folder gives the same values on every rerun. It is read
+        once per result and the same object is returned to every call: do not modify it.
+
+        Raises ValueError for an unknown node or output, or an output left out of a node with several.
+        """
+        res, name = self._port(node, output)
+        if (node, name) not in self._values:
+            self._values[(node, name)] = KINDS[res.kinds[name]].load(res.outputs[name])
+        return self._values[(node, name)]
+
+    def export(self, node: str, path: str | Path, output: str | None = None) -> Path:
+        """Copy a node's output file (in its kind's format, see :mod:`fusereg.pipeline.kinds`) to
+        ``path``, atomically; ``output`` as for :meth:`value`. Returns ``path``."""
+        res, name = self._port(node, output)
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            shutil.copyfile(res.outputs[name], tmp)
+        return path
 
 
 def _jsonable(value):
@@ -152,6 +197,7 @@ def _from_manifest(node: Node, directory: Path, manifest: dict, status: str) -> 
         {k: directory / v["file"] for k, v in outs.items()},
         {k: v["hash"] for k, v in outs.items()},
         manifest["key"],
+        {k: v["kind"] for k, v in outs.items()},
     )
 
 
