@@ -34,13 +34,18 @@ def _setup(args) -> None:
     set_quiet(args.quiet)
 
 
-def _fuse_config(args):
+def _settings(args) -> dict:
+    """The --config file's mapping with the --set items on top (for commands without a graph;
+    a graph takes both as they are, to tell per-node settings from broadcast ones)."""
     from fusereg.config import apply_overrides, load_config_file
+
+    return apply_overrides(load_config_file(args.config) if args.config else {}, args.set or ())
+
+
+def _fuse_config(args):
     from fusereg.engine import FuseConfig
 
-    data = load_config_file(args.config) if getattr(args, "config", None) else {}
-    data = apply_overrides(data, getattr(args, "set", None) or [])
-    return FuseConfig.from_dict(data)
+    return FuseConfig.from_dict(_settings(args))
 
 
 def _cache(args):
@@ -77,12 +82,12 @@ def cmd_bench_match(args) -> int:
 def cmd_bench_scans(args) -> int:
     from fusereg.bench.scans import ScanBenchOptions, format_scan_table, run_scan_benchmark
     from fusereg.cleanup import CleanupConfig
-    from fusereg.config import apply_overrides, build_dataclass, load_config_file
+    from fusereg.config import build_dataclass
     from fusereg.dataset import load_dataset
     from fusereg.engine import FuseConfig
     from fusereg.landmark_detection import DetectorConfig
 
-    data = apply_overrides(load_config_file(args.config) if args.config else {}, args.set or [])
+    data = _settings(args)
     detector = build_dataclass(DetectorConfig, data.pop("detector", None) or {}, "detector")
     cleanup = build_dataclass(CleanupConfig, data.pop("cleanup", None) or {}, "cleanup")
     config = FuseConfig.from_dict(data)
@@ -253,7 +258,7 @@ def _inputs(items) -> dict[str, str]:
 def _graph(args):
     from fusereg.pipeline import load_graph
 
-    return load_graph(_pipeline_path(args.pipeline), args.config, args.set or [])
+    return load_graph(_pipeline_path(args.pipeline), args.config, args.set or ())
 
 
 def _pipeline_path(name: str) -> Path:
@@ -335,18 +340,30 @@ def cmd_graph(args) -> int:
     return 0
 
 
+def _add_settings(p: argparse.ArgumentParser, config: bool = True, overrides: bool = True) -> None:
+    # One declaration, one meaning everywhere: a settings file, and single settings over it. A
+    # graph's nodes take a setting by its parameter name, as the engine's sections do.
+    if config:
+        p.add_argument("--config", metavar="FILE", help="settings file (YAML/JSON), a section or parameter per key, e.g. train: {steps: 800}; nodes: {NODE: {...}} sets one node of a graph; see sample_configs/")
+    if overrides:
+        p.add_argument(
+            "--set",
+            action="append",
+            metavar="KEY=VALUE",
+            help="one setting over the command's settings (and --config), value as YAML, e.g. train.steps=500; NODE.PARAM=VALUE sets one node of a graph (repeatable)",
+        )
+
+
 def _add_graph_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("pipeline", help="graph file (or the name of one in pipelines/, e.g. match_meshes)")
-    p.add_argument("--config", help="settings file: PARAM: value for every node, nodes: {NODE: {PARAM: value}}")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="NODE.PARAM=VALUE or PARAM=VALUE (repeatable)")
+    _add_settings(p)
 
 
 def _add_common(p: argparse.ArgumentParser, engine: bool = True) -> None:
     p.add_argument("-q", "--quiet", action="store_true", help="only warnings and results")
     p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
     if engine:
-        p.add_argument("--config", help="YAML/JSON with sections embedding, arch, train, ode")
-        p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override one setting, e.g. train.steps=500 (repeatable)")
+        _add_settings(p)
         p.add_argument("--cache", help="flow cache folder (default: $FUSEREG_CACHE_DIR/flows or ~/.cache/fusereg/flows)")
         p.add_argument("--no-cache", action="store_true", help="always train flows, store nothing")
 
@@ -389,8 +406,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gender", default="neutral", choices=("neutral", "male", "female"), help="SMPL-X model gender")
     p.add_argument("--pose", default="T", help="target pose: T, A, rest, or a pose JSON file (default T)")
     p.add_argument("--landmarks", help="the scan's landmarks JSON instead of detecting them")
-    p.add_argument("--config", help="settings file for the graph's nodes (as for fusereg run)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="NODE.PARAM=VALUE or PARAM=VALUE (repeatable), e.g. fit.refine_rounds=2")
+    _add_settings(p)
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_register, outputs={"out": True})
@@ -445,8 +461,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-large-scan", action="store_true", help="skip timing one ~100k-point raw scan")
     p.add_argument("--finetune-steps", type=int, default=500, help="scan flows fine-tune the template's for N steps (0: train afresh)")
-    p.add_argument("--config", help="YAML/JSON with sections embedding, arch, train, ode, detector, cleanup")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="override one setting, e.g. cleanup.target_points=30000")
+    _add_settings(p)  # sections embedding, arch, train, ode, detector, cleanup
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_bench_scans, outputs={"out": False})
@@ -462,7 +477,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hard-as", default="scan,mesh", help="hard-pose bodies as: scan (body scanner), mesh, or both (default)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--work", help="keep every case's registration here (default: a temporary folder)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="graph settings, as for fusereg register (repeatable)")
+    _add_settings(p, config=False)  # over the scan_to_body graph's settings, as for fusereg register
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_bench_body, outputs={"out": False, "work": True})
@@ -473,7 +488,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--shapes", type=int, default=0, help="use the first N shapes (default all)")
     p.add_argument("--seed", type=int, default=0, help="scan seed")
     p.add_argument("--work", help="keep every registration here (default: a temporary folder)")
-    p.add_argument("--set", action="append", metavar="KEY=VALUE", help="graph settings, as for fusereg register (repeatable)")
+    _add_settings(p, config=False)  # over the scan_to_body graph's settings, as for fusereg register
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_bench_pairs, outputs={"out": False, "work": True})
@@ -500,7 +515,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--dataset", required=True, help="folder of meshes with landmarks.json; its first two shapes are used")
     p.add_argument("--run-dir", required=True, help="folder for the pipeline run (empty for a fresh first run)")
     p.add_argument("--repeats", type=int, default=5, help="unchanged reruns to time (default 5)")
-    p.add_argument("--config", help="settings file for the graph (e.g. sample_configs/preview.yaml)")
+    _add_settings(p, overrides=False)  # the match_meshes graph's, e.g. sample_configs/preview.yaml
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_bench_pipeline, outputs={"out": False, "run_dir": True})

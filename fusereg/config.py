@@ -7,14 +7,17 @@ from __future__ import annotations
 
 import dataclasses
 import typing
+from collections.abc import Collection, Iterable
 from pathlib import Path
 
 from fusereg.errors import ConfigError
 
-__all__ = ["build_dataclass", "load_config_file", "apply_overrides"]
+__all__ = ["apply_overrides", "build_dataclass", "coerce_value", "load_config_file"]
 
 
-def _coerce(value, typ, where: str):
+def coerce_value(value, typ, where: str):
+    """``value`` checked against the type hint ``typ`` (ints are numbers for a float, and a YAML
+    string like "1e-3" too; True is not 1); ConfigError naming ``where`` otherwise."""
     origin = typing.get_origin(typ)
     if typ is float:
         if isinstance(value, str):
@@ -39,7 +42,7 @@ def _coerce(value, typ, where: str):
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {type(value).__name__} {value!r}")
         (inner, *_) = typing.get_args(typ) or (object,)
-        return tuple(_coerce(v, inner, f"{where}[{i}]") if inner is not Ellipsis else v for i, v in enumerate(value))
+        return tuple(coerce_value(v, inner, f"{where}[{i}]") if inner is not Ellipsis else v for i, v in enumerate(value))
     return value
 
 
@@ -54,7 +57,7 @@ def build_dataclass(cls, data: dict, where: str):
     unknown = sorted(set(data) - fields)
     if unknown:
         raise ConfigError(f"{where}: unknown key(s) {unknown}; allowed: {sorted(fields)}")
-    kwargs = {k: _coerce(v, hints[k], f"{where}.{k}") for k, v in data.items()}
+    kwargs = {k: coerce_value(v, hints[k], f"{where}.{k}") for k, v in data.items()}
     try:
         return cls(**kwargs)
     except ConfigError as exc:
@@ -85,22 +88,57 @@ def load_config_file(path: str | Path) -> dict:
     return data
 
 
-def apply_overrides(data: dict, overrides: list[str]) -> dict:
-    """Apply ``a.b.c=value`` strings (value parsed as YAML: numbers, booleans, lists)."""
+def apply_overrides(data: dict, overrides: Iterable[str | dict], nodes: Collection[str] = ()) -> dict:
+    """``data`` (not modified) with ``KEY.PATH=VALUE`` items set on top, in order.
+
+    The one reader of ``--set``, for FuseConfig sections (``train.steps=500``) and graph settings
+    alike. A value is parsed as YAML (numbers, booleans, lists); an item may also be a mapping of
+    typed values, set leaf by leaf as if each were a string item. With ``nodes`` (a graph's node
+    names), a key starting with a node sets that node only: ``NODE.PARAM=V`` is ``nodes.NODE.PARAM``.
+    Types are checked where the result is built (:func:`build_dataclass`, the graph's params).
+    """
     import copy
 
+    data = copy.deepcopy(data)
+    usage = "NODE.PARAM=VALUE or PARAM=VALUE" if nodes else "key.path=value"
+    for item in overrides:
+        for keys, value in _override_items(item, usage):
+            if keys[0] in nodes:
+                if len(keys) < 2:
+                    raise ConfigError(f"--set {item!r}: {keys[0]!r} is a node; name its parameter (NODE.PARAM=VALUE)")
+                keys = ["nodes", *keys]
+            _set_path(data, keys, value, item)
+    return data
+
+
+def _override_items(item, usage: str):
+    """(keys, value) pairs of one override: a ``KEY.PATH=VALUE`` string or a mapping's leaves."""
+    if isinstance(item, dict):
+        return list(_leaves(item, []))
     import yaml
 
-    data = copy.deepcopy(data)
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        if not sep or not key:
-            raise ConfigError(f"--set {item!r}: expected key.path=value")
-        node = data
-        *parents, leaf = key.split(".")
-        for p in parents:
-            node = node.setdefault(p, {})
-            if not isinstance(node, dict):
-                raise ConfigError(f"--set {item!r}: {p!r} is not a section")
-        node[leaf] = yaml.safe_load(raw)
-    return data
+    key, sep, raw = item.partition("=")
+    keys = key.split(".")
+    if not sep or not all(keys):
+        raise ConfigError(f"--set {item!r}: expected {usage}")
+    try:
+        return [(keys, yaml.safe_load(raw))]
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"--set {item!r}: cannot parse the value ({exc})") from None
+
+
+def _leaves(mapping: dict, keys: list):
+    for key, value in mapping.items():
+        if isinstance(value, dict) and value:
+            yield from _leaves(value, [*keys, key])
+        else:
+            yield [*keys, key], value
+
+
+def _set_path(data: dict, keys: list, value, item) -> None:
+    node = data
+    for key in keys[:-1]:
+        node = node.setdefault(key, {})
+        if not isinstance(node, dict):
+            raise ConfigError(f"--set {item!r}: {key!r} is not a section")
+    node[keys[-1]] = value

@@ -161,7 +161,8 @@ def register_scan(
         raise ConfigError(f"max_attempts must be >= 1 and arbitration_margin in [0, 1), got {max_attempts}, {arbitration_margin}")
     out_dir = Path(out_dir)
     inputs: dict[str, str | Path] = {"scan": scan}
-    sets = [f"body={body}", f"gender={gender}"]
+    # Typed settings in the --set layer, before the user's items (which may override them).
+    sets = {"body": body, "gender": gender}
     if body == "smplx":
         from fusereg.body.smplx_model import model_file
 
@@ -169,19 +170,21 @@ def register_scan(
     elif model_path is not None:
         raise ConfigError(f"--model-path is for --body smplx; the {body} model needs no files")
     if str(pose) in NAMED_POSES:
-        sets.append(f"pose={pose}")
+        sets["pose"] = str(pose)
     elif Path(pose).is_file():
         inputs["pose_file"] = pose
     else:
         raise ConfigError(f"pose {str(pose)!r}: neither a named pose {list(NAMED_POSES)} nor a pose file")
     if landmarks is not None:
         inputs["scan_landmarks"] = landmarks
-    base = sets + list(overrides)
+    base = [sets, *overrides]
     load_graph(GRAPH, config, base)  # bad settings are refused before any work
 
     def graph(k: int, anchored: bool):
-        extra = [f"scan_landmarks.hypothesis={k}"] + ([f"body_fit.fit.landmark_weight={ANCHOR_WEIGHT}"] if anchored else [])
-        return load_graph(GRAPH, config, base + extra)
+        attempt = {"scan_landmarks": {"hypothesis": k}}
+        if anchored:
+            attempt["body_fit"] = {"fit": {"landmark_weight": ANCHOR_WEIGHT}}
+        return load_graph(GRAPH, config, [*base, attempt])
 
     return _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin, report).register()
 

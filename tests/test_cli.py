@@ -186,6 +186,29 @@ def test_parser():
     assert args.methods == "fuse,fuse_anchor,knn,ot" and args.pairs == 0 and not args.no_cache
 
 
+def _commands(parser, path=()):
+    """(command words, its parser) for every command, nested ones (bench match) included."""
+    import argparse
+
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                yield from _commands(sub, (*path, name))
+    if path:
+        yield path, parser
+
+
+def test_config_and_set_mean_the_same_everywhere():
+    helps = {"--config": set(), "--set": set()}
+    for words, p in _commands(build_parser()):
+        for action in p._actions:
+            for flag in helps.keys() & set(action.option_strings):
+                helps[flag].add((action.help, action.metavar, action.nargs, type(action).__name__))
+    assert all(len(h) == 1 for h in helps.values()), helps
+    args = build_parser().parse_args(["run", "match_meshes", "--out", "o", "--set", "a=1", "--set", "b.c=2"])
+    assert args.set == ["a=1", "b.c=2"] and args.config is None
+
+
 def test_version(capsys):
     with pytest.raises(SystemExit) as exc:
         main(["--version"])

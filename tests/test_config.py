@@ -6,7 +6,7 @@ from pathlib import Path
 
 import pytest
 
-from fusereg.config import apply_overrides, build_dataclass, load_config_file
+from fusereg.config import apply_overrides, build_dataclass, coerce_value, load_config_file
 from fusereg.embedding import EmbeddingSpec
 from fusereg.engine import FuseConfig
 from fusereg.errors import ConfigError
@@ -95,7 +95,7 @@ def test_override_value_may_contain_equals_signs():
     assert apply_overrides({}, ["a.b=c=d"]) == {"a": {"b": "c=d"}}
 
 
-@pytest.mark.parametrize("item", ["train.steps", "=5", ""])
+@pytest.mark.parametrize("item", ["train.steps", "=5", "", "train..steps=5", "train.=5"])
 def test_malformed_overrides(item):
     with pytest.raises(ConfigError, match="expected key.path=value"):
         apply_overrides({}, [item])
@@ -104,6 +104,28 @@ def test_malformed_overrides(item):
 def test_override_through_a_value_is_refused():
     with pytest.raises(ConfigError, match="'train' is not a section"):
         apply_overrides({"train": 5}, ["train.steps=3"])
+
+
+def test_override_that_is_not_yaml_names_the_item():
+    with pytest.raises(ConfigError, match=r"^--set 'train.steps=\[1': cannot parse the value"):
+        apply_overrides({}, ["train.steps=[1"])
+
+
+def test_typed_mapping_overrides_equal_string_ones():
+    # A mapping is set leaf by leaf, in order with the strings: sections merge, later items win.
+    strings = apply_overrides({"train": {"lr": 0.1}}, ["train.steps=5", "ode.method=rk4", "train.steps=6"])
+    mixed = apply_overrides({"train": {"lr": 0.1}}, [{"train": {"steps": 5}, "ode": {"method": "rk4"}}, "train.steps=6"])
+    assert strings == mixed == {"train": {"lr": 0.1, "steps": 6}, "ode": {"method": "rk4"}}
+
+
+def test_overrides_with_nodes_route_a_node_to_its_section():
+    nodes = ("map", "flow")
+    out = apply_overrides({}, ["map.method=knn", "train.steps=3", {"flow": {"train": {"lr": 0.5}}}], nodes=nodes)
+    assert out == {"nodes": {"map": {"method": "knn"}, "flow": {"train": {"lr": 0.5}}}, "train": {"steps": 3}}
+    with pytest.raises(ConfigError, match=r"^--set 'map=knn': 'map' is a node; name its parameter"):
+        apply_overrides({}, ["map=knn"], nodes=nodes)
+    with pytest.raises(ConfigError, match=r"^--set 'map': expected NODE.PARAM=VALUE or PARAM=VALUE"):
+        apply_overrides({}, ["map"], nodes=nodes)
 
 
 def test_override_with_an_exponent_is_a_float():
@@ -210,12 +232,10 @@ def test_sample_configs_build(path):
 def test_literal_values_are_checked_against_the_allowed_ones():
     from typing import Literal
 
-    from fusereg.config import _coerce
-
     typ = Literal["fuse", "knn", 1]
-    assert _coerce("knn", typ, "m") == "knn"
-    assert _coerce(1, typ, "m") == 1
+    assert coerce_value("knn", typ, "m") == "knn"
+    assert coerce_value(1, typ, "m") == 1
     with pytest.raises(ConfigError, match=r"m: 'bogus' is not allowed; allowed: 'fuse', 'knn', 1"):
-        _coerce("bogus", typ, "m")
+        coerce_value("bogus", typ, "m")
     with pytest.raises(ConfigError, match="not allowed"):
-        _coerce(True, typ, "m")  # True == 1, but it is not the number 1
+        coerce_value(True, typ, "m")  # True == 1, but it is not the number 1

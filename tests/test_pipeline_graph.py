@@ -389,6 +389,15 @@ def test_set_values():
     assert match_graph(overrides=["nodes.map.method=ot"]).nodes["map"].params["method"] == "ot"
 
 
+def test_typed_set_mappings_equal_set_strings():
+    # What fusereg register passes for its arguments: mappings in the --set layer, in order.
+    strings = match_graph(overrides=["train.steps=3", "map.method=knn", "target_flow.train.steps=9", "embedding.t_coef=2"])
+    typed = match_graph(overrides=[{"train": {"steps": 3}, "map": {"method": "knn"}}, "target_flow.train.steps=9", {"embedding": {"t_coef": 2}}])
+    assert {n: node.params for n, node in typed.nodes.items()} == {n: node.params for n, node in strings.nodes.items()}
+    with pytest.raises(ConfigError, match=r"^--set: map.method: 'bogus' is not allowed"):
+        match_graph(overrides=[{"map": {"method": "bogus"}}])
+
+
 @pytest.mark.parametrize(
     "item, expected",
     [

@@ -24,10 +24,12 @@ output. Settings on top of the graph's own ``params`` come from a config file an
       target_flow: {train: {steps: 200}}
 
 ``--set NODE.PARAM[.FIELD]=VALUE`` sets one node's value, ``--set PARAM[.FIELD]=VALUE`` every
-node's. Node and input names are letters, digits, ``_`` and ``-``, starting with a letter or
-``_`` (a node's name is its folder under ``nodes/``). Unknown stages, nodes, inputs, parameters,
-bad names, ill-typed values, cycles and dangling inputs are errors that name the file and the key,
-raised by :func:`load_graph` before any work.
+node's (read by :func:`fusereg.config.apply_overrides`, as the engine's settings are; a caller
+with typed values passes mappings of the same keys instead). Node and input names are letters,
+digits, ``_`` and ``-``, starting with a letter or ``_`` (a node's name is its folder under
+``nodes/``). Unknown stages, nodes, inputs, parameters, bad names, ill-typed values, cycles and
+dangling inputs are errors that name the file and the key, raised by :func:`load_graph` before
+any work.
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ import dataclasses
 import re
 from pathlib import Path
 
-from fusereg.config import _coerce, build_dataclass, load_config_file
+from fusereg.config import apply_overrides, build_dataclass, coerce_value, load_config_file
 from fusereg.errors import ConfigError
 from fusereg.pipeline.registry import StageSpec, get_stage
 
@@ -185,7 +187,7 @@ def _check_value(stage: StageSpec, param: str, value, where: str):
     if _is_config(spec.type):
         build_dataclass(spec.type, value, where)
         return value
-    return _coerce(value, spec.type, where)
+    return coerce_value(value, spec.type, where)
 
 
 def _resolve_params(stage: StageSpec, layers: list[tuple[str, dict]], node: str) -> dict:
@@ -236,34 +238,13 @@ def config_layers(config: dict, origin: str, node_names, params_by_node: dict[st
     return out
 
 
-def _set_layer(overrides: list[str], node_names) -> dict:
-    import yaml
+def parse_graph(data: dict, source: str = "<graph>", config: dict | None = None, config_origin: str = "config", overrides=()) -> Graph:
+    """Validate graph data (see module doc) with optional settings; raises ConfigError.
 
-    layer: dict = {}
-    for item in overrides:
-        key, sep, raw = item.partition("=")
-        parts = key.split(".")
-        if not sep or not all(parts):
-            raise ConfigError(f"--set {item!r}: expected NODE.PARAM=VALUE or PARAM=VALUE")
-        target = layer.setdefault("nodes", {}) if parts[0] in node_names else layer
-        if parts[0] in node_names:
-            if len(parts) < 2:
-                raise ConfigError(f"--set {item!r}: {parts[0]!r} is a node; name its parameter (NODE.PARAM=VALUE)")
-            target = target.setdefault(parts[0], {})
-            parts = parts[1:]
-        for p in parts[:-1]:
-            target = target.setdefault(p, {})
-            if not isinstance(target, dict):
-                raise ConfigError(f"--set {item!r}: {p!r} is not a section")
-        try:
-            target[parts[-1]] = yaml.safe_load(raw)
-        except yaml.YAMLError as exc:
-            raise ConfigError(f"--set {item!r}: cannot parse the value ({exc})") from None
-    return layer
-
-
-def parse_graph(data: dict, source: str = "<graph>", config: dict | None = None, config_origin: str = "config", overrides: list[str] = ()) -> Graph:
-    """Validate graph data (see module doc) with optional settings; raises ConfigError."""
+    ``overrides`` are ``--set`` items in order, each a ``KEY=VALUE`` string or a mapping of typed
+    values in the same form (``{"NODE": {"PARAM": v}}``, ``{"PARAM": v}``): see
+    :func:`fusereg.config.apply_overrides`.
+    """
     data = _mapping(data, source)
     _check_keys(data, _GRAPH_KEYS, source)
     name = data.get("name") or Path(source).stem
@@ -338,7 +319,7 @@ def parse_graph(data: dict, source: str = "<graph>", config: dict | None = None,
     if config:
         extra.append((config_origin, config))
     if overrides:
-        extra.append(("--set", _set_layer(list(overrides), node_names)))
+        extra.append(("--set", apply_overrides({}, overrides, nodes=node_names)))
     for origin, settings in extra:
         for n, values in config_layers(settings, origin, node_names, params_by_node).items():
             layers[n].append((origin, values))
@@ -364,8 +345,9 @@ def _topological(wiring: dict[str, dict[str, Ref]], source: str) -> list[str]:
     return order
 
 
-def load_graph(path: str | Path, config: str | Path | dict | None = None, overrides: list[str] = ()) -> Graph:
-    """Read and validate a graph file, with an optional settings file (or mapping) and ``--set`` items."""
+def load_graph(path: str | Path, config: str | Path | dict | None = None, overrides=()) -> Graph:
+    """Read and validate a graph file, with an optional settings file (or mapping) and ``--set``
+    items (strings or typed mappings, as for :func:`parse_graph`)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such graph file")
