@@ -155,7 +155,11 @@ class BodyFit:
         vertices: (N, 3) the fitted body's vertices (faces: the model's).
         faces: (M, 3) its triangles.
         residual: (P,) per scan point, distance to its corresponding point on the fitted body.
-        surface_distance: (P,) per scan point, distance to the fitted surface.
+        surface_distance: (P,) per scan point, distance (metres) to its closest point on the
+            fitted surface (lower: closer).
+        surface_triangle: (P,) int64, the triangle (into ``faces``) of that closest point.
+        surface_barycentric: (P, 3) its barycentric weights in that triangle (rows sum to 1);
+            the three are :func:`closest_surface` of ``vertices`` and the scan points.
         weight: (P,) the final robust weight of each point in [0, 1] (confidence times the
             Geman-McClure weight; low: treated as a bad correspondence).
         losses: stage name -> final loss (with both starts of step 1b, "rest_global" and
@@ -168,6 +172,8 @@ class BodyFit:
     faces: np.ndarray
     residual: np.ndarray
     surface_distance: np.ndarray
+    surface_triangle: np.ndarray
+    surface_barycentric: np.ndarray
     weight: np.ndarray
     losses: dict
     seconds: float
@@ -504,6 +510,6 @@ def fit_body(
     out = body.forward(params)
     m = surface_points(out.vertices, body.faces, tri, bary)
     residual = np.linalg.norm(x - m, axis=1)
-    _, _, surface = closest_surface(out.vertices, body.faces, x)
+    surface_tri, surface_bary, surface = closest_surface(out.vertices, body.faces, x)
     weight = conf / (1.0 + (residual / config.sigma) ** 2) ** 2  # Geman-McClure weight: rho'(r2)
-    return BodyFit(params, out.vertices, body.faces, residual, surface, weight, losses, time.perf_counter() - t0)
+    return BodyFit(params, out.vertices, body.faces, residual, surface, surface_tri, surface_bary, weight, losses, time.perf_counter() - t0)

@@ -57,16 +57,16 @@ TemplateMethod = Literal[tuple(TRANSPORTS)]  # fuse, knn
 
 def load_shape(path: Path, *, kind: Literal["auto", "mesh", "cloud"] = "auto") -> Shape:
     """Read a mesh or point cloud file (see :func:`fusereg.shapes.load_shape`)."""
-    from fusereg.shapes import load_shape as _load
+    from fusereg import shapes
 
-    return _load(path, kind)
+    return shapes.load_shape(path, kind)
 
 
 def load_landmarks(path: Path, shape: Shape) -> Landmarks:
     """Read a landmarks JSON for ``shape`` (a per-shape table is looked up by the shape's name)."""
-    from fusereg.landmarks import load_landmarks as _load
+    from fusereg import landmarks
 
-    return _load(path, shape.points, shape_name=shape.name)
+    return landmarks.load_landmarks(path, shape.points, shape_name=shape.name)
 
 
 def geodesic_embedding(shape: Shape, landmarks: Landmarks, *, embedding: EmbeddingSpec = EmbeddingSpec()) -> GeodesicEmbedding:
@@ -282,10 +282,10 @@ def detect_landmarks(
     registration tries the others when the best is in doubt).
     """
     from fusereg import landmark_detection as ld
-    from fusereg.landmarks import load_landmarks as _load
+    from fusereg import landmarks
 
     if landmarks_file is not None:
-        lm = _load(landmarks_file, scan.points, shape_name=scan.name)
+        lm = landmarks.load_landmarks(landmarks_file, scan.points, shape_name=scan.name)
         return lm, lm, template_landmarks, {"source": str(landmarks_file), "confidence": 1.0, "alternatives": 0}
     template_info = ld.template_landmarks(template, template_landmarks, embedding.solver(template), detector)
     found = ld.detect_landmarks(scan, embedding.solver(scan), template_info, detector, hypothesis=hypothesis)
@@ -402,8 +402,8 @@ def fit_body(
     scan's landmarks (indices into its points) pull the template's (model vertices) of the same
     names: the graph gives the extremities both embeddings are built on, whose definitions agree.
     """
+    from fusereg import fitting
     from fusereg.differential import outward_normals
-    from fusereg.fitting import fit_body as fit_to_scan
 
     model = _body(body, model_file, gender)
     c = correspondence
@@ -413,7 +413,7 @@ def fit_body(
     if fit.landmark_weight > 0 and scan_landmarks is not None and template_landmarks is not None:
         names = [n for n in template_landmarks.names if n in scan_landmarks.names]
         pairs = (template_landmarks.reorder(names).indices, scan.points[scan_landmarks.reorder(names).indices])
-    return fit_to_scan(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary, landmarks=pairs)
+    return fitting.fit_body(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary, landmarks=pairs)
 
 
 def _rims(scan: Shape, normals: np.ndarray | None = None) -> np.ndarray:
@@ -448,17 +448,16 @@ def repose_scan(
     the dense map, whose points can be centimetres off) or at its template correspondence.
     Coloured by the body point each scan point follows; a mesh scan stays a mesh.
     """
-    from fusereg.fitting import closest_surface
-    from fusereg.reposing import repose_scan as repose
+    from fusereg import reposing
     from fusereg.viz import correspondence_colors
 
     model = _body(body, model_file, gender)
     target = model.load_pose(pose_file) if pose_file is not None else model.named_pose(pose)
     if attach == "fitted_surface":
-        tri, bary, _ = closest_surface(fit.vertices, fit.faces, scan.points)
+        tri, bary = fit.surface_triangle, fit.surface_barycentric
     else:
         tri, bary = correspondence.triangle, correspondence.barycentric
-    moved = repose(model, fit.params, scan.points, tri, bary, target, method)
+    moved = reposing.repose_scan(model, fit.params, scan.points, tri, bary, target, method)
     colors = correspondence_colors(np.vstack([moved.body.vertices, moved.points]))[len(moved.body.vertices) :]
     name = f"{scan.name}_{method}"
     shape = TriangleMesh(moved.points, scan.faces, name=name) if isinstance(scan, TriangleMesh) else PointCloud(moved.points, name=name)
@@ -477,15 +476,18 @@ def assess_registration(scan: Shape, fit: BodyFit, template: TriangleMesh, templ
 def fit_correspondence(scan: Shape, fit: BodyFit, template: TriangleMesh, *, scale: float = 0.02) -> TemplateCorrespondence:
     """The correspondence the fit gives: each scan point's closest point on the fitted body, whose
     triangles are the template's, so the same triangle and barycentric weights place it on the
-    template. ``distance`` is that closest-point distance (metres) and ``confidence``
+    template (the fit found them: ``fit.surface_triangle``, ``fit.surface_barycentric``).
+    ``distance`` is that closest-point distance (metres) and ``confidence``
     ``exp(-(distance / scale)^2 / 2)``."""
     import time
 
-    from fusereg.fitting import closest_surface
+    from fusereg.shapes import surface_points
 
     t0 = time.perf_counter()
-    tri, bary, dist = closest_surface(fit.vertices, fit.faces, scan.points)
-    points = np.einsum("nk,nkd->nd", bary, template.vertices[template.faces[tri]])
+    if len(fit.surface_triangle) != len(scan.points):
+        raise FuseregError(f"fit_correspondence: a fit of {len(fit.surface_triangle)} scan points, but the scan {scan.name!r} has {len(scan.points)}")
+    tri, bary, dist = fit.surface_triangle, fit.surface_barycentric, fit.surface_distance
+    points = surface_points(template.vertices, template.faces, tri, bary)
     corners = template.faces[tri]
     vertex = corners[np.arange(len(tri)), np.argmax(bary, axis=1)]
     confidence = np.exp(-0.5 * (dist / scale) ** 2)
@@ -596,7 +598,8 @@ STAGES = {
     "render_template_correspondence": (render_template_correspondence, ("picture",), 1),
     "summarize_template_correspondence": (summarize_template_correspondence, ("summary",), 1),
     "body_template": (body_template, ("template", "landmarks"), 1),
-    "fit_body": (fit_body, ("fit",), 4),  # 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads; 4: landmark term
+    # fit_body: 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads; 4: landmark term; 5: keeps the closest surface points
+    "fit_body": (fit_body, ("fit",), 5),
     "repose_scan": (repose_scan, ("reposed",), 2),
     "render_body_fit": (render_body_fit, ("picture",), 1),
     "render_fit_residuals": (render_fit_residuals, ("picture",), 1),

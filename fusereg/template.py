@@ -23,7 +23,7 @@ import numpy as np
 from fusereg.correspondence import FLOW_MATCHERS, TRANSPORTS, Embedded, EmbeddingIndex
 from fusereg.errors import ConfigError
 from fusereg.flow.config import ODEConfig
-from fusereg.shapes import TriangleMesh
+from fusereg.shapes import TriangleMesh, surface_points
 
 __all__ = ["TemplateCorrespondence", "land_on_surface", "match_to_template", "METHODS"]
 
@@ -133,7 +133,7 @@ def match_to_template(
     if y.shape[1] != template_gfe.shape[1]:
         raise ConfigError(f"scan and template embeddings differ in dimension ({y.shape[1]} vs {template_gfe.shape[1]})")
     triangle, bary, dist = land_on_surface(y, template, template_gfe)
-    points = np.einsum("nk,nkd->nd", bary, template.vertices[template.faces[triangle]])
+    points = surface_points(template.vertices, template.faces, triangle, bary)
     corners = template.faces[triangle]
     gaps = np.linalg.norm(template.vertices[corners] - points[:, None, :], axis=2)
     vertex = corners[np.arange(len(corners)), np.argmin(gaps, axis=1)]

@@ -29,10 +29,10 @@ from fusereg.body import create_body
 from fusereg.cli import main
 from fusereg.fitting import closest_surface
 from fusereg.landmarks import HUMAN_LANDMARKS
-from fusereg.pipeline.kinds import KINDS
 from fusereg.registration import register_scan
 from fusereg.reposing import target_params
 from fusereg.scanner import PROFILES, save_scan, scan_mesh
+from fusereg.topology import components
 
 FAST = ("train.steps=300", "cleaned.cleanup.target_points=3000", "fit.refine_rounds=1")
 SCANNER = dataclasses.replace(PROFILES["body_scanner"], name="small_body_scanner", width=64, height=96, distance=3.2)
@@ -50,14 +50,6 @@ def body(model_dir):
     return create_body("smplx", model_path=model_dir)
 
 
-def _components(faces: np.ndarray, n: int) -> int:
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import connected_components
-
-    e = np.concatenate([faces[:, [0, 1]], faces[:, [1, 2]], faces[:, [2, 0]]])
-    return connected_components(sp.coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n)), directed=False)[0]
-
-
 def _axis(joints: np.ndarray, parent: str, child: str, towards) -> np.ndarray:
     """Unit axis: a positive angle about it turns the bone parent -> child towards ``towards``."""
     d = joints[JOINT_NAMES.index(child)] - joints[JOINT_NAMES.index(parent)]
@@ -72,7 +64,7 @@ def test_fixture_from_anny_is_a_connected_smplx_body(anny_body, model_dir, body)
     assert JOINT_NAMES == tuple(smplx.joint_names.JOINT_NAMES[:55]) == body.joint_names
     assert body.name == "smplx" and body.n_vertices == anny_body.n_vertices and body.n_joints == 55
     template = body.template()
-    assert _components(body.faces, body.n_vertices) == 1
+    assert len(np.unique(components(body.faces, body.n_vertices))) == 1
     np.testing.assert_allclose(body.weights.sum(axis=1), 1.0, atol=1e-12)
     # Anny's rest body turned into SMPL-X's frame: (x, y, z) = (x, z, -y) of Anny; the pelvis at 0.
     a = anny_body.template().vertices
@@ -144,7 +136,7 @@ def test_register_smplx_scan(body, truth, registered):
     out = registered.out_dir
     params = json.loads((out / "params.json").read_text())
     assert params["model"] == "smplx"
-    fitted = body.check_params(KINDS["body_fit"].load(registered.run.output("body_fit")).params)
+    fitted = body.check_params(registered.run.value("body_fit").params)
     np.testing.assert_array_equal(np.array(params["pose"]), fitted.pose)
     mesh = trimesh.load(out / "fitted_body.ply", process=False)
     assert mesh.vertices.shape == (body.n_vertices, 3)
@@ -163,7 +155,7 @@ def test_register_smplx_scan(body, truth, registered):
     # The re-posed scan lies on the true body in SMPL-X's T-pose (measured 7.2 mm both ways; 6.3-8.1).
     t_body = body.forward(target_params(truth["params"], body.named_pose("T")))
     for method in ("lbs", "offsets"):
-        points = KINDS["colored"].load(registered.run.output(f"reposed_{method}")).shape.points
+        points = registered.run.value(f"reposed_{method}").shape.points
         assert 1000 * closest_surface(t_body.vertices, body.faces, points)[2].mean() < 20.0, method
 
 

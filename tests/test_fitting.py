@@ -15,7 +15,7 @@ from scipy.spatial.transform import Rotation
 
 from fusereg.body import random_body
 from fusereg.errors import ConfigError, FuseregError
-from fusereg.fitting import BodyFit, FitConfig, fit_body
+from fusereg.fitting import BodyFit, FitConfig, closest_surface, fit_body
 from fusereg.pipeline.kinds import KINDS, file_hash
 from fusereg.scanner import scan_mesh
 from fusereg.shapes import surface_points
@@ -69,6 +69,12 @@ def test_fit_recovers_the_scanned_body(anny_body, known, fitted):
     np.testing.assert_allclose(fitted.residual, np.linalg.norm(known["points"] - m, axis=1), atol=1e-12)
     assert fitted.residual.shape == fitted.surface_distance.shape == fitted.weight.shape == (N_POINTS,)
     assert (fitted.surface_distance <= fitted.residual + 1e-6).all()  # the nearest surface point is nearer
+    # ... and is kept: exactly what closest_surface gives for the fitted body and the scan points.
+    tri, bary, dist = closest_surface(fitted.vertices, fitted.faces, known["points"])
+    np.testing.assert_array_equal(fitted.surface_triangle, tri)
+    np.testing.assert_array_equal(fitted.surface_barycentric, bary)
+    np.testing.assert_array_equal(fitted.surface_distance, dist)
+    assert fitted.surface_triangle.dtype == np.int64 and fitted.surface_barycentric.shape == (N_POINTS, 3)
     assert ((fitted.weight >= 0) & (fitted.weight <= 1)).all()
     # Only the large joints move; each stage lowers the loss.
     assert not fitted.params.pose[~np.isin(np.arange(anny_body.n_joints), anny_body.joint_index(anny_body.fit_joints))].any()
@@ -173,7 +179,7 @@ def test_body_fit_kind_round_trips_exactly(tmp_path, fitted):
     kind.save(fitted, path)
     back = kind.load(path)
     assert isinstance(back, BodyFit)
-    for field in ("vertices", "faces", "residual", "surface_distance", "weight"):
+    for field in ("vertices", "faces", "residual", "surface_distance", "surface_triangle", "surface_barycentric", "weight"):
         a, b = getattr(fitted, field), getattr(back, field)
         assert a.dtype == b.dtype, field
         np.testing.assert_array_equal(a, b, err_msg=field)

@@ -44,9 +44,9 @@ def _template_map(rng, template: TriangleMesh, n: int = 300) -> TemplateCorrespo
 def _body_fit(rng, n: int = 50) -> BodyFit:
     """A BodyFit of consistent shapes (values random; the kind stores, it does not check fits)."""
     params = BodyParams("anny", rng.random(6), rng.normal(size=(104, 3)), rng.normal(size=3), rng.normal(size=3), 1.0 + 1e-12)
-    return BodyFit(
-        params, rng.normal(size=(30, 3)), rng.integers(0, 30, (40, 3)), rng.random(n), rng.random(n), rng.random(n), {"global": 0.1 + 0.2, "pose": 1e-300}, 7.25
-    )
+    vertices, faces, residual, distance = rng.normal(size=(30, 3)), rng.integers(0, 30, (40, 3)), rng.random(n), rng.random(n)
+    triangle, barycentric = rng.integers(0, 40, n), rng.dirichlet(np.ones(3), n)
+    return BodyFit(params, vertices, faces, residual, distance, triangle, barycentric, rng.random(n), {"global": 0.1 + 0.2, "pose": 1e-300}, 7.25)
 
 
 @pytest.fixture(scope="module")
@@ -135,7 +135,7 @@ def _same(kind: str, a, b) -> None:
             arrays(getattr(a, field), getattr(b, field))
         assert a.method == b.method and a.seconds == b.seconds
     elif kind == "body_fit":
-        for field in ("vertices", "faces", "residual", "surface_distance", "weight"):
+        for field in ("vertices", "faces", "residual", "surface_distance", "surface_triangle", "surface_barycentric", "weight"):
             arrays(getattr(a, field), getattr(b, field))
         assert a.params.to_dict() == b.params.to_dict() and a.losses == b.losses and a.seconds == b.seconds
     elif kind == "colored":
@@ -214,6 +214,18 @@ def test_colored_shape_checks_its_colours(capsule):
         ColoredShape(capsule, np.zeros((len(capsule.vertices) - 1, 3)))
     with pytest.raises(ShapeError, match="do not match"):
         ColoredShape(capsule, np.zeros((len(capsule.vertices), 4)))
+
+
+def test_a_body_fit_stored_without_its_closest_surface_points_is_refused(tmp_path):
+    # Fits stored before fit_body's version 5 lack them; the graph reruns such nodes (the version
+    # is in the cache key), and loading one by hand says what is missing.
+    k = KINDS["body_fit"]
+    k.save(_body_fit(np.random.default_rng(3)), tmp_path / "fit.npz")
+    with np.load(tmp_path / "fit.npz") as data:
+        old = {name: data[name] for name in data.files if name not in ("surface_triangle", "surface_barycentric")}
+    np.savez(tmp_path / "old.npz", **old)
+    with pytest.raises(FuseregError, match="without surface_triangle, surface_barycentric"):
+        k.load(tmp_path / "old.npz")
 
 
 def test_file_hash_is_sha256_of_the_bytes(tmp_path):

@@ -16,7 +16,6 @@ import pytest
 
 from fusereg.body.poses import HARD_POSES, hard_body
 from fusereg.cli import main
-from fusereg.pipeline.kinds import KINDS
 from fusereg.registration import FAILED_EXIT_CODE, register_scan
 from fusereg.scanner import PROFILES, save_scan, scan_mesh
 from fusereg.shapes import save_shape
@@ -29,7 +28,7 @@ def _loud_or_right(reg, truth_vertices: np.ndarray, limit_mm: float = 25.0) -> N
     summary = json.loads((out / "summary.json").read_text())
     assert summary["status"] in ("ok", "failed")
     if summary["status"] == "ok":
-        fit = KINDS["body_fit"].load(reg.run.output("body_fit"))
+        fit = reg.run.value("body_fit")
         v2v = 1000 * np.linalg.norm(fit.vertices - truth_vertices, axis=1).mean()
         assert v2v < limit_mm, f"status ok but {v2v:.0f} mm from the true body: a silent failure"
         assert (out / "params.json").is_file()

@@ -243,6 +243,29 @@ def test_summarize_template_correspondence(scan, template, fuse_map):
     assert strict["share_low_confidence"] >= summary["share_low_confidence"]
 
 
+def test_fit_correspondence_carries_the_fits_closest_points_to_the_template(scan, template, target):
+    """The fitted body shares the template's triangles: the fit's closest surface points (found
+    once, in the fit) are placed on the template at the same triangle and weights."""
+    from fusereg.body.model import BodyParams
+    from fusereg.errors import FuseregError
+    from fusereg.fitting import BodyFit, closest_surface
+    from fusereg.shapes import surface_points
+
+    tri, bary, dist = closest_surface(target.vertices, target.faces, scan.points)
+    n = len(scan.points)
+    params = BodyParams("anny", np.zeros(6), np.zeros((104, 3)), np.zeros(3), np.zeros(3), 1.0)
+    fit = BodyFit(params, target.vertices, target.faces, dist, dist, tri, bary, np.ones(n), {}, 0.0)
+    c = stages.fit_correspondence(scan, fit, template, scale=0.02)
+    np.testing.assert_array_equal(c.triangle, tri)
+    np.testing.assert_array_equal(c.barycentric, bary)
+    np.testing.assert_array_equal(c.distance, dist)
+    np.testing.assert_array_equal(c.points, surface_points(template.vertices, template.faces, tri, bary))
+    assert (c.vertex == template.faces[tri, np.argmax(bary, axis=1)]).all() and c.method == "fit"
+    np.testing.assert_allclose(c.confidence, np.exp(-0.5 * (dist / 0.02) ** 2))
+    with pytest.raises(FuseregError, match=f"a fit of {n} scan points"):
+        stages.fit_correspondence(PointCloud(scan.points[:-1], name="fewer"), fit, template)
+
+
 # --- train_flow and the flow cache -------------------------------------------------------------
 
 

@@ -82,7 +82,9 @@ class _Registered:
 
     def truth_on(self, vertices: np.ndarray) -> np.ndarray:
         """(P, 3) each cleaned point's true position on a mesh of the dataset's connectivity."""
-        return np.einsum("pk,pkd->pd", self.truth_w, vertices[self.truth_ids])
+        from fusereg.shapes import blend
+
+        return blend(vertices, self.truth_ids, self.truth_w)
 
 
 def _register(mesh, lm_true, k: int, opts: PairsBenchOptions, path: Path, work: Path, overrides) -> _Registered:
@@ -128,11 +130,12 @@ def _unregistered(rec: dict, mesh) -> _Registered:
 
 
 def _via_fit(a: _Registered, b: _Registered, b_tree) -> np.ndarray:
-    """(P_a,) index of B's point for each of A's cleaned points, through the two fits."""
-    from fusereg.fitting import closest_surface, surface_points
+    """(P_a,) index of B's point for each of A's cleaned points, through the two fits: each
+    point's closest point on A's fitted body (the fit found it), at the same triangle and
+    barycentric weights on B's."""
+    from fusereg.shapes import surface_points
 
-    tri, bary, _ = closest_surface(a.fit.vertices, a.fit.faces, a.points)
-    return b_tree.query(surface_points(b.fit.vertices, b.fit.faces, tri, bary))[1]
+    return b_tree.query(surface_points(b.fit.vertices, b.fit.faces, a.fit.surface_triangle, a.fit.surface_barycentric))[1]
 
 
 def run_pairs_benchmark(

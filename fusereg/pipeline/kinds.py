@@ -126,7 +126,7 @@ def _load_template_map(path: Path) -> TemplateCorrespondence:
     return TemplateCorrespondence(*(d[k] for k in _TEMPLATE_ARRAYS), str(d["method"]), float(d["seconds"]))
 
 
-_FIT_ARRAYS = ("vertices", "faces", "residual", "surface_distance", "weight")
+_FIT_ARRAYS = ("vertices", "faces", "residual", "surface_distance", "surface_triangle", "surface_barycentric", "weight")
 
 
 def _save_body_fit(f: BodyFit, path: Path) -> None:
@@ -136,6 +136,9 @@ def _save_body_fit(f: BodyFit, path: Path) -> None:
 
 def _load_body_fit(path: Path) -> BodyFit:
     d = _npz(path)
+    missing = [k for k in _FIT_ARRAYS if k not in d]
+    if missing:  # a fit stored before fit_body's version 5; the graph reruns the node itself
+        raise FuseregError(f"{path}: a body fit without {', '.join(missing)} (stored by an older fusereg): run its fit_body node again")
     meta = json.loads(str(d["meta"]))
     arrays = {k: d[k] for k in _FIT_ARRAYS}
     return BodyFit(BodyParams.from_dict(meta["params"], what=str(path)), losses=meta["losses"], seconds=meta["seconds"], **arrays)
