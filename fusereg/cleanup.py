@@ -492,29 +492,14 @@ def clean_scan(
         record("floor", before, len(pts), t0, "floor_distance (smaller), floor_min_share or floor_min_area_ratio (larger), or set remove_floor false")
 
     # Largest cluster and outliers.
-    if config.keep_largest_cluster:
-        t0, before = time.perf_counter(), len(pts)
-        keep = _largest_cluster(o3d, pts, config, name)
-        pts, nrm = _take(pts, nrm, keep)
-        record("largest_cluster", before, len(pts), t0, "cluster_eps (larger) or cluster_min_points (smaller)")
-    if config.statistical_outliers:
-        t0, before = time.perf_counter(), len(pts)
-        _, idx = _cloud(o3d, pts).remove_statistical_outlier(config.nb_neighbors, config.std_ratio)
-        pts, nrm = _take(pts, nrm, np.sort(np.asarray(idx, dtype=np.int64)))
-        record("statistical_outliers", before, len(pts), t0, "std_ratio (larger), or set statistical_outliers false")
-    if config.radius_outliers:
-        t0, before = time.perf_counter(), len(pts)
-        _, idx = _cloud(o3d, pts).remove_radius_outlier(config.min_neighbors, config.radius)
-        pts, nrm = _take(pts, nrm, np.sort(np.asarray(idx, dtype=np.int64)))
-        record("radius_outliers", before, len(pts), t0, "radius (larger) or min_neighbors (smaller)")
+    for step, on, kept, relax in _clutter_steps(o3d, config, name):
+        if on:
+            t0, before = time.perf_counter(), len(pts)
+            pts, nrm = _take(pts, nrm, kept(pts))
+            record(step, before, len(pts), t0, relax)
 
     # Up axis (needs the cleaned points when it comes from the principal axis).
-    if config.up_axis != "auto":
-        up, up_how = _AXIS_VECTORS[config.up_axis], "given"
-    elif floor_plane is not None:
-        up, up_how = np.asarray(floor_plane[:3]), "floor normal"
-    else:
-        up, up_how = _principal_axis(pts), "principal axis"
+    up, up_how = _up_axis(pts, floor_plane, config)
     logger.info("%s: up %s (%s)", name, _nearest_axis(up), up_how)
 
     # Downsample.
@@ -534,6 +519,44 @@ def clean_scan(
 
 
 # --- steps -------------------------------------------------------------------------------------
+
+
+def _clutter_steps(o3d, config: CleanupConfig, name: str):
+    """The steps that remove clutter, in order: (name, switched on, points (n, 3) -> kept mask or
+    sorted indices, what to relax when too few points are left)."""
+
+    def survivors(result) -> np.ndarray:  # Open3D's (cloud, kept indices)
+        return np.sort(np.asarray(result[1], dtype=np.int64))
+
+    return (
+        (
+            "largest_cluster",
+            config.keep_largest_cluster,
+            lambda pts: _largest_cluster(o3d, pts, config, name),
+            "cluster_eps (larger) or cluster_min_points (smaller)",
+        ),
+        (
+            "statistical_outliers",
+            config.statistical_outliers,
+            lambda pts: survivors(_cloud(o3d, pts).remove_statistical_outlier(config.nb_neighbors, config.std_ratio)),
+            "std_ratio (larger), or set statistical_outliers false",
+        ),
+        (
+            "radius_outliers",
+            config.radius_outliers,
+            lambda pts: survivors(_cloud(o3d, pts).remove_radius_outlier(config.min_neighbors, config.radius)),
+            "radius (larger) or min_neighbors (smaller)",
+        ),
+    )
+
+
+def _up_axis(pts: np.ndarray, floor_plane, config: CleanupConfig) -> tuple[np.ndarray, str]:
+    """(3,) up vector and how it was found: given, else the floor normal, else the principal axis."""
+    if config.up_axis != "auto":
+        return _AXIS_VECTORS[config.up_axis], "given"
+    if floor_plane is not None:
+        return np.asarray(floor_plane[:3]), "floor normal"
+    return _principal_axis(pts), "principal axis"
 
 
 def _validate(points, normals, name: str) -> tuple[np.ndarray, np.ndarray | None]:

@@ -368,16 +368,12 @@ def _add_common(p: argparse.ArgumentParser, engine: bool = True) -> None:
         p.add_argument("--no-cache", action="store_true", help="always train flows, store nothing")
 
 
-def build_parser() -> argparse.ArgumentParser:
-    # Each command's output paths are set_defaults(outputs={DEST: True for a folder, False for a
-    # file}), checked by _check_outputs before the command runs.
-    parser = argparse.ArgumentParser(prog="fusereg", description="FUSE shape correspondence and scan registration")
-    from fusereg import __version__
+# One function per command declares its arguments (``commands``: the subparsers it joins);
+# build_parser calls them in the order of --help.
 
-    parser.add_argument("--version", action="version", version=f"fusereg {__version__}")
-    sub = parser.add_subparsers(dest="command", required=True)
 
-    p = sub.add_parser("match", help="match two shapes (meshes or point clouds) with FUSE")
+def _declare_match(commands) -> None:
+    p = commands.add_parser("match", help="match two shapes (meshes or point clouds) with FUSE")
     p.add_argument("source")
     p.add_argument("target")
     p.add_argument("--landmarks", required=True, help="landmarks JSON of the source (and target, unless --target-landmarks)")
@@ -387,7 +383,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_match, outputs={"out": True})
 
-    p = sub.add_parser("demo", help="the main job on a known body: Anny body -> virtual scan -> fitted body and re-posed scan")
+
+def _declare_demo(commands) -> None:
+    p = commands.add_parser("demo", help="the main job on a known body: Anny body -> virtual scan -> fitted body and re-posed scan")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pose", default="T", help="target pose of the re-posed scan: T, A, rest (default T)")
@@ -395,7 +393,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_demo, outputs={"out": True})
 
-    p = sub.add_parser(
+
+def _declare_register(commands) -> None:
+    p = commands.add_parser(
         "register",
         help="fit a body model to a scan and re-pose the scan (the scan_to_body pipeline); exit code 3 when the result is implausible",
     )
@@ -411,7 +411,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_register, outputs={"out": True})
 
-    p = sub.add_parser("run", help="run a pipeline graph (cached, resumable)")
+
+def _declare_run(commands) -> None:
+    p = commands.add_parser("run", help="run a pipeline graph (cached, resumable)")
     _add_graph_args(p)
     p.add_argument("--input", action="append", metavar="NAME=PATH", help="a graph input file (repeatable)")
     p.add_argument("--out", required=True, help="output folder (nodes/, run.json, report.md)")
@@ -419,7 +421,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_run, outputs={"out": True})
 
-    p = sub.add_parser("batch", help="run a pipeline once per input file, in parallel or on a Dask cluster")
+
+def _declare_batch(commands) -> None:
+    p = commands.add_parser("batch", help="run a pipeline once per input file, in parallel or on a Dask cluster")
     _add_graph_args(p)
     p.add_argument("--inputs", required=True, help="glob of the files that vary, e.g. 'scans/*.ply' (quote it)")
     p.add_argument("--vary", help="the graph input they feed (default: the graph's first input)")
@@ -431,17 +435,22 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_batch, outputs={"out": True})
 
-    p = sub.add_parser("stages", help="list the registered pipeline stages and their parameters")
+
+def _declare_stages(commands) -> None:
+    p = commands.add_parser("stages", help="list the registered pipeline stages and their parameters")
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_stages)
 
-    p = sub.add_parser("graph", help="print a pipeline graph after validation")
+
+def _declare_graph(commands) -> None:
+    p = commands.add_parser("graph", help="print a pipeline graph after validation")
     _add_graph_args(p)
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_graph)
 
-    bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench", required=True)
-    p = bench.add_parser("match", help="FUSE vs baselines on every pair of a dataset")
+
+def _declare_bench_match(commands) -> None:
+    p = commands.add_parser("match", help="FUSE vs baselines on every pair of a dataset")
     p.add_argument("--dataset", required=True, help="folder of meshes with landmarks.json (see fusereg.dataset)")
     p.add_argument("--out", help="results JSON")
     p.add_argument("--pairs", type=int, default=0, help="evaluate a seeded subset of N pairs (default: all)")
@@ -453,7 +462,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_bench_match, outputs={"out": False})
 
-    p = bench.add_parser("scans", help="virtual scans of a dataset registered to a template (FUSE vs KNN, landmarks)")
+
+def _declare_bench_scans(commands) -> None:
+    p = commands.add_parser("scans", help="virtual scans of a dataset registered to a template (FUSE vs KNN, landmarks)")
     p.add_argument("--dataset", required=True, help="meshes with the template's connectivity and landmarks.json (e.g. ../shared/data/faust)")
     p.add_argument("--template", required=True, help="the template mesh (its landmarks come from the dataset's landmarks.json)")
     p.add_argument("--profiles", default="body_scanner,depth_camera", help="comma-separated scanner profiles")
@@ -466,7 +477,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_bench_scans, outputs={"out": False})
 
-    p = bench.add_parser("body", help="fusereg register on virtual scans of known bodies (Anny, FAUST): fit and re-posing errors")
+
+def _declare_bench_body(commands) -> None:
+    p = commands.add_parser("body", help="fusereg register on virtual scans of known bodies (Anny, FAUST): fit and re-posing errors")
     p.add_argument("--dataset", help="folder of FAUST-like meshes to scan too (body-scanner profile)")
     p.add_argument("--anny", type=int, default=5, help="number of seeded Anny bodies (default 5)")
     p.add_argument("--profiles", default="body_scanner,depth_camera", help="profiles of the Anny scans")
@@ -482,7 +495,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_bench_body, outputs={"out": False, "work": True})
 
-    p = bench.add_parser("register-pairs", help="register every shape of a dataset, then map every pair through the two fits (vs direct FUSE)")
+
+def _declare_bench_register_pairs(commands) -> None:
+    p = commands.add_parser("register-pairs", help="register every shape of a dataset, then map every pair through the two fits (vs direct FUSE)")
     p.add_argument("--dataset", required=True, help="folder of meshes with known correspondence and landmarks.json (e.g. ../shared/data/faust)")
     p.add_argument("--profile", default="mesh", help="mesh (register the meshes themselves) or a scanner profile: body_scanner, depth_camera")
     p.add_argument("--shapes", type=int, default=0, help="use the first N shapes (default all)")
@@ -493,7 +508,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_bench_pairs, outputs={"out": False, "work": True})
 
-    p = bench.add_parser("landmarks", help="which scorer picks the right landmark labelling (detection only; dataset shapes and Anny bodies)")
+
+def _declare_bench_landmarks(commands) -> None:
+    p = commands.add_parser("landmarks", help="which scorer picks the right landmark labelling (detection only; dataset shapes and Anny bodies)")
     p.add_argument("--dataset", help="folder of meshes with landmarks.json (e.g. ../shared/data/faust)")
     p.add_argument("--anny", type=int, default=5, help="seeded random-pose Anny bodies (default 5)")
     p.add_argument("--hard", type=int, default=20, help="seeded hard-pose Anny bodies (default 20)")
@@ -504,14 +521,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_bench_landmarks, outputs={"out": False})
 
-    lm = sub.add_parser("landmarks", help="landmark tools").add_subparsers(dest="landmarks", required=True)
-    p = lm.add_parser("pick", help="pick a scan's landmarks by clicking (needs a screen)")
-    p.add_argument("scan", help="the scan or mesh")
-    p.add_argument("--out", required=True, help="landmarks JSON to write (positions, in the format of fusereg.landmarks)")
-    _add_common(p, engine=False)
-    p.set_defaults(func=cmd_landmarks_pick, outputs={"out": False})
 
-    p = bench.add_parser("pipeline", help="overhead of fusereg run: fresh run, unchanged reruns, one changed parameter")
+def _declare_bench_pipeline(commands) -> None:
+    p = commands.add_parser("pipeline", help="overhead of fusereg run: fresh run, unchanged reruns, one changed parameter")
     p.add_argument("--dataset", required=True, help="folder of meshes with landmarks.json; its first two shapes are used")
     p.add_argument("--run-dir", required=True, help="folder for the pipeline run (empty for a fresh first run)")
     p.add_argument("--repeats", type=int, default=5, help="unchanged reruns to time (default 5)")
@@ -519,6 +531,46 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_bench_pipeline, outputs={"out": False, "run_dir": True})
+
+
+def _declare_landmarks_pick(commands) -> None:
+    p = commands.add_parser("pick", help="pick a scan's landmarks by clicking (needs a screen)")
+    p.add_argument("scan", help="the scan or mesh")
+    p.add_argument("--out", required=True, help="landmarks JSON to write (positions, in the format of fusereg.landmarks)")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_landmarks_pick, outputs={"out": False})
+
+
+def build_parser() -> argparse.ArgumentParser:
+    # Each command's output paths are set_defaults(outputs={DEST: True for a folder, False for a
+    # file}), checked by _check_outputs before the command runs.
+    parser = argparse.ArgumentParser(prog="fusereg", description="FUSE shape correspondence and scan registration")
+    from fusereg import __version__
+
+    parser.add_argument("--version", action="version", version=f"fusereg {__version__}")
+    sub = parser.add_subparsers(dest="command", required=True)
+    for declare in (
+        _declare_match,
+        _declare_demo,
+        _declare_register,
+        _declare_run,
+        _declare_batch,
+        _declare_stages,
+        _declare_graph,
+    ):
+        declare(sub)
+    bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench", required=True)
+    for declare in (
+        _declare_bench_match,
+        _declare_bench_scans,
+        _declare_bench_body,
+        _declare_bench_register_pairs,
+        _declare_bench_landmarks,
+        _declare_bench_pipeline,
+    ):
+        declare(bench)
+    lm = sub.add_parser("landmarks", help="landmark tools").add_subparsers(dest="landmarks", required=True)
+    _declare_landmarks_pick(lm)
     return parser
 
 

@@ -94,6 +94,72 @@ Rerun the match alone: `fusereg match source.ply target.ply --landmarks landmark
 """
 
 
+def _write_bodies(out_dir: Path, body, seed: int):
+    """Generate the seeded source and target bodies and write them, with the landmarks they
+    share, into ``out_dir``: (source, target, landmarks, ((phenotype, pose) of each))."""
+    from fusereg.io import write_json
+    from fusereg.shapes import TriangleMesh, save_shape
+
+    params = (src_ph, src_pose), (tgt_ph, tgt_pose) = _bodies(seed, body)
+    # Round to float32, as the PLY files store them, so that `fusereg match` on the written files
+    # finds the same shapes and reuses the flows cached here.
+    source, target = (
+        TriangleMesh(m.vertices.astype(np.float32), m.faces, name=m.name)
+        for m in (body.generate(src_ph, src_pose, name="source"), body.generate(tgt_ph, tgt_pose, name="target"))
+    )
+    landmarks = body.landmarks(source)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    save_shape(source, out_dir / "source.ply")
+    save_shape(target, out_dir / "target.ply")
+    write_json(out_dir / "landmarks.json", landmarks.to_json())
+    return source, target, landmarks, params
+
+
+def _score(correspondences, n_source: int, target_points: np.ndarray, extent: float) -> tuple[dict, dict]:
+    """Metrics of each map against the shared-index truth (source vertex i is target vertex i),
+    and its Euclidean errors (n_source,) as a fraction of the target's ``extent``, by method."""
+    from fusereg.metrics import coverage, euclidean_errors
+
+    gt = np.arange(n_source)
+    metrics, errors = {}, {}
+    for corr in correspondences:
+        e = errors[corr.method] = euclidean_errors(corr.target_index, gt, target_points, normalizer=extent)
+        metrics[corr.method] = {
+            "mean_euclidean_error": float(e.mean()),
+            "median_euclidean_error": float(np.median(e)),
+            "coverage": coverage(corr.target_index, len(target_points)),
+            "map_s": corr.seconds,
+        }
+        log.info("%s: mean Euclidean error %.4f, coverage %.3f", corr.method, e.mean(), metrics[corr.method]["coverage"])
+    return metrics, errors
+
+
+def _render(out_dir: Path, source, target, fuse, landmarks, seed: int, fuse_errors: np.ndarray) -> float:
+    """Draw correspondence.png (the FUSE map) and error.png (its errors, (N_source,), per source
+    vertex); returns the seconds it took."""
+    from fusereg.viz import render_correspondence, render_error
+
+    t0 = time.perf_counter()
+    log.info("demo: rendering pictures")
+    view = {"up": ANNY_UP, "front": ANNY_FRONT}
+    render_correspondence(
+        source.points,
+        source.faces,
+        target.points,
+        target.faces,
+        fuse.target_index,
+        out_dir / "correspondence.png",
+        landmarks,
+        landmarks,
+        title=f"FUSE on two Anny bodies (seed {seed})",
+        **view,
+    )
+    mean_fuse = float(fuse_errors.mean())  # as in the metrics
+    title = f"FUSE error per source vertex (mean {mean_fuse:.4f} of the target's extent)"
+    render_error(source.points, source.faces, fuse_errors, out_dir / "error.png", title=title, **view)
+    return time.perf_counter() - t0
+
+
 def run_demo(out_dir: Path, config: FuseConfig = FuseConfig(), seed: int = 0, cache: FlowCache | None = None, show_progress: bool = True) -> dict:
     """Generate two Anny bodies, match them with FUSE and KNN, score, draw and report.
 
@@ -111,44 +177,20 @@ def run_demo(out_dir: Path, config: FuseConfig = FuseConfig(), seed: int = 0, ca
     from fusereg.correspondence import match_knn
     from fusereg.io import atomic_path, write_json, write_npz
     from fusereg.matching import match_shapes, software_versions
-    from fusereg.metrics import coverage, euclidean_errors, max_pairwise_distance
-    from fusereg.shapes import TriangleMesh, save_shape
-    from fusereg.viz import render_correspondence, render_error
+    from fusereg.metrics import max_pairwise_distance
 
     out_dir = Path(out_dir)
     t_start = time.perf_counter()
     log.info("demo: generating two Anny bodies (seed %d)", seed)
     body = AnnyBody()
-    (src_ph, src_pose), (tgt_ph, tgt_pose) = _bodies(seed, body)
-    # Round to float32, as the PLY files store them, so that `fusereg match` on the written files
-    # finds the same shapes and reuses the flows cached here.
-    source, target = (
-        TriangleMesh(m.vertices.astype(np.float32), m.faces, name=m.name)
-        for m in (body.generate(src_ph, src_pose, name="source"), body.generate(tgt_ph, tgt_pose, name="target"))
-    )
-    landmarks = body.landmarks(source)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    save_shape(source, out_dir / "source.ply")
-    save_shape(target, out_dir / "target.ply")
-    write_json(out_dir / "landmarks.json", landmarks.to_json())
+    source, target, landmarks, ((src_ph, src_pose), (tgt_ph, tgt_pose)) = _write_bodies(out_dir, body, seed)
     bodies_s = time.perf_counter() - t_start
 
     result = match_shapes(source, landmarks, target, landmarks, config, cache, show_progress)
     fuse = result.correspondence
     knn = match_knn(result.source.embedded, result.target.embedded)
-
-    gt = np.arange(len(source.points))
     extent = max_pairwise_distance(target.points)
-    metrics, errors = {}, {}
-    for corr in (fuse, knn):
-        e = errors[corr.method] = euclidean_errors(corr.target_index, gt, target.points, normalizer=extent)
-        metrics[corr.method] = {
-            "mean_euclidean_error": float(e.mean()),
-            "median_euclidean_error": float(np.median(e)),
-            "coverage": coverage(corr.target_index, len(target.points)),
-            "map_s": corr.seconds,
-        }
-        log.info("%s: mean Euclidean error %.4f, coverage %.3f", corr.method, e.mean(), metrics[corr.method]["coverage"])
+    metrics, errors = _score((fuse, knn), len(source.points), target.points, extent)
 
     write_npz(
         out_dir / "correspondence.npz",
@@ -156,25 +198,7 @@ def run_demo(out_dir: Path, config: FuseConfig = FuseConfig(), seed: int = 0, ca
         distance=fuse.distance,
         knn_target_index=knn.target_index,
     )
-    t0 = time.perf_counter()
-    log.info("demo: rendering pictures")
-    view = {"up": ANNY_UP, "front": ANNY_FRONT}
-    render_correspondence(
-        source.points,
-        source.faces,
-        target.points,
-        target.faces,
-        fuse.target_index,
-        out_dir / "correspondence.png",
-        landmarks,
-        landmarks,
-        title=f"FUSE on two Anny bodies (seed {seed})",
-        **view,
-    )
-    mean_fuse = metrics["fuse"]["mean_euclidean_error"]
-    title = f"FUSE error per source vertex (mean {mean_fuse:.4f} of the target's extent)"
-    render_error(source.points, source.faces, errors["fuse"], out_dir / "error.png", title=title, **view)
-    render_s = time.perf_counter() - t0
+    render_s = _render(out_dir, source, target, fuse, landmarks, seed, errors["fuse"])
 
     summary = {
         "fuse_mean_error": metrics["fuse"]["mean_euclidean_error"],

@@ -88,6 +88,37 @@ def _landmarks(spec, shape, stem: str) -> Landmarks:
     return load_landmarks(spec, shape.points, shape_name=stem)
 
 
+def _write_map(out_dir: Path, source, target, corr: Correspondence) -> dict[str, Path]:
+    """Write correspondence.npz and source_colored.ply into ``out_dir`` (created if missing);
+    their paths by output name."""
+    from fusereg.io import write_npz
+    from fusereg.shapes import save_shape
+    from fusereg.viz import pulled_back_colors
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    outputs = {"correspondence": write_npz(out_dir / "correspondence.npz", target_index=corr.target_index, distance=corr.distance)}
+    colors = pulled_back_colors(target.points, corr.target_index)
+    outputs["source_colored"] = save_shape(source, out_dir / "source_colored.ply", colors=colors)
+    return outputs
+
+
+def _picture(path: Path, source, target, corr: Correspondence, source_landmarks: Landmarks, target_landmarks: Landmarks, title: str) -> Path:
+    """Draw the map source -> target, with both shapes' landmarks, into ``path``."""
+    from fusereg.viz import render_correspondence
+
+    return render_correspondence(
+        source.points,
+        getattr(source, "faces", None),
+        target.points,
+        getattr(target, "faces", None),
+        corr.target_index,
+        path,
+        source_landmarks,
+        target_landmarks,
+        title=title,
+    )
+
+
 def match_files(
     source_path: str | Path,
     target_path: str | Path,
@@ -116,17 +147,14 @@ def match_files(
     Returns:
         The summary also written to ``summary.json``.
     """
-    from fusereg.io import write_json, write_npz
+    from fusereg.io import check_output_path, write_json
     from fusereg.metrics import coverage
-    from fusereg.shapes import load_shape, save_shape
-    from fusereg.viz import pulled_back_colors
+    from fusereg.shapes import load_shape
 
     if source_landmarks is None:
         raise ValueError("source_landmarks is required: a landmarks JSON file or Landmarks")
     target_landmarks = source_landmarks if target_landmarks is None else target_landmarks
     source_path, target_path = Path(source_path), Path(target_path)
-    from fusereg.io import check_output_path
-
     out_dir = check_output_path(out_dir)
     t_start = time.perf_counter()
 
@@ -139,28 +167,15 @@ def match_files(
     corr = result.correspondence
 
     t0 = time.perf_counter()
-    out_dir.mkdir(parents=True, exist_ok=True)
-    outputs = {"correspondence": write_npz(out_dir / "correspondence.npz", target_index=corr.target_index, distance=corr.distance)}
-    colors = pulled_back_colors(target.points, corr.target_index)
-    outputs["source_colored"] = save_shape(source, out_dir / "source_colored.ply", colors=colors)
+    outputs = _write_map(out_dir, source, target, corr)
     write_s = time.perf_counter() - t0
 
     render_s = 0.0
     if render:
-        from fusereg.viz import render_correspondence
-
         t0 = time.perf_counter()
-        outputs["picture"] = render_correspondence(
-            source.points,
-            getattr(source, "faces", None),
-            target.points,
-            getattr(target, "faces", None),
-            corr.target_index,
-            out_dir / "correspondence.png",
-            src_lm.reorder(config.embedding.landmarks),
-            tgt_lm.reorder(config.embedding.landmarks),
-            title=f"FUSE: {source_path.name} -> {target_path.name}",
-        )
+        order = config.embedding.landmarks
+        title = f"FUSE: {source_path.name} -> {target_path.name}"
+        outputs["picture"] = _picture(out_dir / "correspondence.png", source, target, corr, src_lm.reorder(order), tgt_lm.reorder(order), title)
         render_s = time.perf_counter() - t0
 
     summary = {

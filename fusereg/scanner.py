@@ -393,6 +393,184 @@ def _refine_hits(origins, dirs, corners, uv_fallback):
     return bary / bary.sum(axis=1, keepdims=True)
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Hits:
+    """The n rays of a scan that met the body or the floor, with their exact (float64) truth.
+
+    Attributes:
+        view: (n,) camera of each ray; pixel: (n,) its pixel, row-major in the image.
+        direction: (n, 3) unit ray direction.
+        body: (n,) bool, True for body hits (False: floor).
+        triangle: (n,) body triangle hit, -1 on the floor; barycentric: (n, 3), NaN on the floor.
+        truth: (n, 3) true surface point.
+        normals: (n, 3) unit normal of the triangle or floor, turned towards the camera.
+        cos: (n,) |cosine| between the ray and the normal.
+    """
+
+    view: np.ndarray
+    pixel: np.ndarray
+    direction: np.ndarray
+    body: np.ndarray
+    triangle: np.ndarray
+    barycentric: np.ndarray
+    truth: np.ndarray
+    normals: np.ndarray
+    cos: np.ndarray
+
+
+def _with_overrides(profile: ScannerProfile, floor: bool | None, outliers: float | None) -> ScannerProfile:
+    """``profile`` with the ``floor`` and ``outliers`` arguments of :func:`scan_mesh` applied."""
+    changes = {}
+    if floor is not None:
+        changes["floor"] = floor
+    if outliers is not None:
+        changes["outlier_fraction"] = outliers
+    if changes:
+        profile = dataclasses.replace(profile, **changes)  # validated again
+    return profile
+
+
+def _body_axes(verts: np.ndarray, up, front) -> tuple[np.ndarray, np.ndarray]:
+    """Unit up and front vectors (given or default), front made perpendicular to up."""
+    up = default_up(verts) if up is None else _unit(up, "up")
+    front = default_front(verts, up) if front is None else _unit(front, "front")
+    front = front - (front @ up) * up
+    if np.linalg.norm(front) < 1e-6:
+        raise ConfigError("front: must not be parallel to up")
+    front /= np.linalg.norm(front)
+    return up, front
+
+
+def _scene(o3d, verts, faces, profile: ScannerProfile, centre, up, front, floor_height: float):
+    """One scene: the body (geometry 0) and, optionally, the floor (geometry 1). Coordinates are
+    taken relative to the centre so that Open3D's float32 loses as little as possible."""
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor((verts - centre).astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
+    if profile.floor:
+        side = np.cross(up, front)
+        half = profile.floor_extent / 2
+        base = centre + (floor_height - centre @ up) * up
+        quad = np.array([base + half * (i * front + j * side) for i, j in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
+        scene.add_triangles(
+            o3d.core.Tensor((quad - centre).astype(np.float32)),
+            o3d.core.Tensor(np.array([[0, 1, 2], [0, 2, 3]], dtype=np.uint32)),
+        )
+    return scene
+
+
+def _body_truth(verts, faces, triangle, uv, origins, dirs):
+    """Barycentric weights (n, 3), true points (n, 3) and unit triangle normals (n, 3) of rays
+    known to hit the body triangles ``triangle`` (n,), Open3D's ``uv`` (n, 2) as a fallback."""
+    corners = verts[faces[triangle]]
+    bary = _refine_hits(origins, dirs, corners, uv)
+    truth = surface_points(verts, faces, triangle, bary)
+    face_n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    normals = face_n / np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-300)
+    return bary, truth, normals
+
+
+def _cast_rays(o3d, mesh: TriangleMesh, profile: ScannerProfile, centre, up, front, cameras, dirs) -> _Hits:
+    """Cast every pixel's ray (``dirs`` (V, H, W, 3) from ``cameras`` (V, 3)) at the body and
+    the floor; the hits with their exact truth."""
+    verts, faces = mesh.vertices, mesh.faces
+    H, W = dirs.shape[1:3]
+    floor_height = float((verts @ up).min()) - profile.floor_gap
+    scene = _scene(o3d, verts, faces, profile, centre, up, front, floor_height)
+    flat_dirs = dirs.reshape(-1, 3)
+    rays = np.empty((len(flat_dirs), 6), dtype=np.float32)
+    rays[:, :3] = np.repeat(cameras - centre, H * W, axis=0)
+    rays[:, 3:] = flat_dirs
+    ans = scene.cast_rays(o3d.core.Tensor(rays))
+    geometry = ans["geometry_ids"].numpy().astype(np.int64)
+    hit = np.flatnonzero(geometry != scene.INVALID_ID)
+    geometry = geometry[hit]
+    ray_view = hit // (H * W)
+    origins, d = cameras[ray_view], flat_dirs[hit]
+    body = geometry == 0
+
+    # Exact (float64) truth: triangle + barycentric for body hits, the plane for floor hits.
+    n = len(hit)
+    triangle = np.full(n, -1, dtype=np.int64)
+    triangle[body] = ans["primitive_ids"].numpy()[hit[body]].astype(np.int64)
+    bary = np.full((n, 3), np.nan)
+    truth = np.empty((n, 3))
+    normals = np.empty((n, 3))
+    uv = ans["primitive_uvs"].numpy()[hit[body]].astype(np.float64)
+    bary[body], truth[body], normals[body] = _body_truth(verts, faces, triangle[body], uv, origins[body], d[body])
+    fl = ~body
+    t_floor = (floor_height - origins[fl] @ up) / (d[fl] @ up)
+    truth[fl] = origins[fl] + t_floor[:, None] * d[fl]
+    normals[fl] = up
+    cos = np.einsum("nd,nd->n", normals, d)
+    normals[cos > 0] *= -1  # towards the camera
+    return _Hits(ray_view, hit % (H * W), d, body, triangle, bary, truth, normals, np.abs(cos))
+
+
+def _warn_if_cut_off(name: str, profile: ScannerProfile, hits: _Hits, H: int, W: int) -> None:
+    """Warn when body hits lie on an image border: the body is then cut off in that view."""
+    row, col = hits.pixel // W, hits.pixel % W
+    edge = hits.body & ((row == 0) | (row == H - 1) | (col == 0) | (col == W - 1))
+    if edge.any():
+        log.warning(
+            "%s: the body reaches the image border in view(s) %s of profile %r and is cut off; is the mesh in metres? (or increase distance / fov_deg)",
+            name,
+            sorted(set(hits.view[edge].tolist())),
+            profile.name,
+        )
+
+
+def _surviving_hits(hits: _Hits, profile: ScannerProfile, rng_drop, rng_hole) -> np.ndarray:
+    """(n,) bool: the hits kept by degradations 1-3 (grazing dropout, random dropout, holes)."""
+    keep = hits.cos >= math.cos(math.radians(profile.max_grazing_deg)) - 1e-12
+    keep &= np.linalg.norm(hits.normals, axis=1) > 0.5  # degenerate triangles have no normal
+    keep &= rng_drop.random(len(keep)) >= profile.dropout
+    if profile.n_holes:
+        body, truth = hits.body, hits.truth
+        candidates = np.flatnonzero(keep & body)
+        if len(candidates):
+            centres = truth[rng_hole.choice(candidates, size=profile.n_holes)]
+            radii = rng_hole.uniform(*profile.hole_radius, size=profile.n_holes)
+            for c, r in zip(centres, radii):
+                keep &= ~(body & (np.linalg.norm(truth - c, axis=1) <= r))
+    return keep
+
+
+def _measured(hits: _Hits, idx: np.ndarray, noise_sigma: float, rng_noise) -> dict[str, np.ndarray]:
+    """The kept hits ``idx`` as per-point arrays (named as :class:`VirtualScan`'s fields),
+    moved along their rays by the depth noise (degradation 4)."""
+    depth_noise = noise_sigma * rng_noise.standard_normal(len(idx))
+    return {
+        "points": hits.truth[idx] + depth_noise[:, None] * hits.direction[idx],
+        "normals": hits.normals[idx],
+        "triangle": hits.triangle[idx],
+        "barycentric": hits.barycentric[idx],
+        "view": hits.view[idx].astype(np.int64),
+        "is_body": hits.body[idx],
+    }
+
+
+def _with_outliers(cloud: dict[str, np.ndarray], profile: ScannerProfile, lo, hi, rng_out) -> dict[str, np.ndarray]:
+    """``cloud`` with ``profile.outlier_fraction`` of the result made of random points in the
+    bounding box ``lo``-``hi`` enlarged by the margin (degradation 5), appended last."""
+    f = profile.outlier_fraction
+    n_out = round(f * len(cloud["points"]) / (1.0 - f))
+    if not n_out:
+        return cloud
+    margin = profile.outlier_margin * (hi - lo)
+    out_pts = rng_out.uniform(lo - margin, hi + margin, size=(n_out, 3))
+    out_n = rng_out.standard_normal((n_out, 3))
+    out_n /= np.maximum(np.linalg.norm(out_n, axis=1, keepdims=True), 1e-12)
+    outliers = {
+        "points": out_pts,
+        "normals": out_n,
+        "triangle": np.full(n_out, -1, dtype=np.int64),
+        "barycentric": np.full((n_out, 3), np.nan),
+        "view": np.full(n_out, -1, dtype=np.int64),
+        "is_body": np.zeros(n_out, dtype=bool),
+    }
+    return {k: np.concatenate([a, outliers[k]]) for k, a in cloud.items()}
+
+
 def scan_mesh(
     mesh: TriangleMesh,
     profile: ScannerProfile | str = "body_scanner",
@@ -427,22 +605,9 @@ def scan_mesh(
 
     if not isinstance(mesh, TriangleMesh):
         raise ShapeError(f"scan_mesh: expected a TriangleMesh, got {type(mesh).__name__}")
-    profile = _resolve_profile(profile)
-    changes = {}
-    if floor is not None:
-        changes["floor"] = floor
-    if outliers is not None:
-        changes["outlier_fraction"] = outliers
-    if changes:
-        profile = dataclasses.replace(profile, **changes)  # validated again
-
+    profile = _with_overrides(_resolve_profile(profile), floor, outliers)
     verts, faces = mesh.vertices, mesh.faces
-    up = default_up(verts) if up is None else _unit(up, "up")
-    front = default_front(verts, up) if front is None else _unit(front, "front")
-    front = front - (front @ up) * up
-    if np.linalg.norm(front) < 1e-6:
-        raise ConfigError("front: must not be parallel to up")
-    front /= np.linalg.norm(front)
+    up, front = _body_axes(verts, up, front)
 
     streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)]
     rng_drop, rng_hole, rng_noise, rng_out, rng_sub = streams
@@ -450,117 +615,31 @@ def scan_mesh(
     lo, hi = verts.min(axis=0), verts.max(axis=0)
     centre = (lo + hi) / 2
     cameras, dirs = _camera_rays(profile, centre, up, front)
-    H, W = dirs.shape[1:3]
-
-    # One scene: the body (geometry 0) and, optionally, the floor (geometry 1). Coordinates are
-    # taken relative to the centre so that Open3D's float32 loses as little as possible.
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor((verts - centre).astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
-    floor_height = float((verts @ up).min()) - profile.floor_gap
-    if profile.floor:
-        side = np.cross(up, front)
-        half = profile.floor_extent / 2
-        base = centre + (floor_height - centre @ up) * up
-        quad = np.array([base + half * (i * front + j * side) for i, j in ((-1, -1), (1, -1), (1, 1), (-1, 1))])
-        scene.add_triangles(
-            o3d.core.Tensor((quad - centre).astype(np.float32)),
-            o3d.core.Tensor(np.array([[0, 1, 2], [0, 2, 3]], dtype=np.uint32)),
-        )
-    flat_dirs = dirs.reshape(-1, 3)
-    rays = np.empty((len(flat_dirs), 6), dtype=np.float32)
-    rays[:, :3] = np.repeat(cameras - centre, H * W, axis=0)
-    rays[:, 3:] = flat_dirs
-    ans = scene.cast_rays(o3d.core.Tensor(rays))
-    geometry = ans["geometry_ids"].numpy().astype(np.int64)
-    hit = np.flatnonzero(geometry != scene.INVALID_ID)
-    geometry = geometry[hit]
-    ray_view = hit // (H * W)
-    origins, d = cameras[ray_view], flat_dirs[hit]
-    body = geometry == 0
-
-    # Exact (float64) truth: triangle + barycentric for body hits, the plane for floor hits.
-    n = len(hit)
-    triangle = np.full(n, -1, dtype=np.int64)
-    triangle[body] = ans["primitive_ids"].numpy()[hit[body]].astype(np.int64)
-    bary = np.full((n, 3), np.nan)
-    truth = np.empty((n, 3))
-    normals = np.empty((n, 3))
-    corners = verts[faces[triangle[body]]]
-    uv = ans["primitive_uvs"].numpy()[hit[body]].astype(np.float64)
-    bary[body] = _refine_hits(origins[body], d[body], corners, uv)
-    truth[body] = surface_points(verts, faces, triangle[body], bary[body])
-    face_n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
-    normals[body] = face_n / np.maximum(np.linalg.norm(face_n, axis=1, keepdims=True), 1e-300)
-    fl = ~body
-    t_floor = (floor_height - origins[fl] @ up) / (d[fl] @ up)
-    truth[fl] = origins[fl] + t_floor[:, None] * d[fl]
-    normals[fl] = up
-    cos = np.einsum("nd,nd->n", normals, d)
-    normals[cos > 0] *= -1  # towards the camera
-    cos = np.abs(cos)
-
-    pixel = hit % (H * W)
-    row, col = pixel // W, pixel % W
-    edge = body & ((row == 0) | (row == H - 1) | (col == 0) | (col == W - 1))
-    if edge.any():
-        log.warning(
-            "%s: the body reaches the image border in view(s) %s of profile %r and is cut off; is the mesh in metres? (or increase distance / fov_deg)",
-            mesh.name,
-            sorted(set(ray_view[edge].tolist())),
-            profile.name,
-        )
+    hits = _cast_rays(o3d, mesh, profile, centre, up, front, cameras, dirs)
+    _warn_if_cut_off(mesh.name, profile, hits, *dirs.shape[1:3])
 
     # 1-3: grazing dropout, random dropout, missing regions.
-    keep = cos >= math.cos(math.radians(profile.max_grazing_deg)) - 1e-12
-    keep &= np.linalg.norm(normals, axis=1) > 0.5  # degenerate triangles have no normal
-    keep &= rng_drop.random(n) >= profile.dropout
-    if profile.n_holes:
-        candidates = np.flatnonzero(keep & body)
-        if len(candidates):
-            centres = truth[rng_hole.choice(candidates, size=profile.n_holes)]
-            radii = rng_hole.uniform(*profile.hole_radius, size=profile.n_holes)
-            for c, r in zip(centres, radii):
-                keep &= ~(body & (np.linalg.norm(truth - c, axis=1) <= r))
-    idx = np.flatnonzero(keep)
-    if not body[idx].any():
+    idx = np.flatnonzero(_surviving_hits(hits, profile, rng_drop, rng_hole))
+    if not hits.body[idx].any():
         raise ShapeError(
             f"{mesh.name}: no ray of profile {profile.name!r} hit the body; is the mesh in metres "
             f"and about the size of a person? (bounding box {np.round(hi - lo, 3).tolist()})"
         )
-
-    # 4: depth noise along each ray.
-    depth_noise = profile.noise_sigma * rng_noise.standard_normal(len(idx))
-    points = truth[idx] + depth_noise[:, None] * d[idx]
-    normals, triangle, bary = normals[idx], triangle[idx], bary[idx]
-    view, is_body = ray_view[idx].astype(np.int64), body[idx]
-
-    # 5: outliers, a fraction of the final cloud.
-    f = profile.outlier_fraction
-    n_out = round(f * len(points) / (1.0 - f))
-    if n_out:
-        margin = profile.outlier_margin * (hi - lo)
-        out_pts = rng_out.uniform(lo - margin, hi + margin, size=(n_out, 3))
-        out_n = rng_out.standard_normal((n_out, 3))
-        out_n /= np.maximum(np.linalg.norm(out_n, axis=1, keepdims=True), 1e-12)
-        points = np.concatenate([points, out_pts])
-        normals = np.concatenate([normals, out_n])
-        triangle = np.concatenate([triangle, np.full(n_out, -1, dtype=np.int64)])
-        bary = np.concatenate([bary, np.full((n_out, 3), np.nan)])
-        view = np.concatenate([view, np.full(n_out, -1, dtype=np.int64)])
-        is_body = np.concatenate([is_body, np.zeros(n_out, dtype=bool)])
+    # 4: depth noise along each ray; 5: outliers, a fraction of the final cloud.
+    cloud = _with_outliers(_measured(hits, idx, profile.noise_sigma, rng_noise), profile, lo, hi, rng_out)
 
     # 6: at most max_points, a uniform subset in the original order.
-    if profile.max_points is not None and len(points) > profile.max_points:
-        sub = np.sort(rng_sub.choice(len(points), size=profile.max_points, replace=False))
-        points, normals, triangle, bary, view, is_body = (a[sub] for a in (points, normals, triangle, bary, view, is_body))
+    if profile.max_points is not None and len(cloud["points"]) > profile.max_points:
+        sub = np.sort(rng_sub.choice(len(cloud["points"]), size=profile.max_points, replace=False))
+        cloud = {k: a[sub] for k, a in cloud.items()}
 
     return VirtualScan(
-        points=np.ascontiguousarray(points),
-        normals=np.ascontiguousarray(normals),
-        triangle=triangle,
-        barycentric=np.ascontiguousarray(bary),
-        view=view,
-        is_body=is_body,
+        points=np.ascontiguousarray(cloud["points"]),
+        normals=np.ascontiguousarray(cloud["normals"]),
+        triangle=cloud["triangle"],
+        barycentric=np.ascontiguousarray(cloud["barycentric"]),
+        view=cloud["view"],
+        is_body=cloud["is_body"],
         profile=profile.name,
         cameras=cameras,
         up=up,

@@ -67,38 +67,38 @@ def _select_pairs(dataset: Dataset, opts: BenchOptions) -> list[tuple[str, str]]
     return pairs
 
 
-def run_match_benchmark(
-    dataset: Dataset,
-    config: FuseConfig = FuseConfig(),
-    opts: BenchOptions = BenchOptions(),
-    cache: FlowCache | None = None,
-    show_progress: bool = True,
-) -> dict:
-    """Run the benchmark; returns the result dict that ``fusereg bench match`` writes as JSON."""
-    import torch
+def _prepare_shapes(
+    dataset: Dataset, names: list[str], config: FuseConfig, opts: BenchOptions, cache: FlowCache | None, show_progress: bool
+) -> dict[str, PreparedShape]:
+    """Geodesics, GFE and (when a method needs one) a flow for each shape of ``names``.
 
-    unknown = set(opts.methods) - set(METHODS)
-    if unknown or not opts.methods:
-        raise ConfigError(f"unknown methods {sorted(unknown) or '(none given)'}; allowed: {', '.join(METHODS)}")
-    pairs = _select_pairs(dataset, opts)
-    needed = sorted({n for p in pairs for n in p}, key=dataset.names.index)
-    log.info("%d pairs over %d shapes, torch threads %d", len(pairs), len(needed), torch.get_num_threads())
-
-    # Load everything first: a bad file or an impossible option fails before any training.
-    loaded = {name: dataset.load(name) for name in needed}
+    Everything is loaded first: a bad file or an impossible option fails before any training."""
+    loaded = {name: dataset.load(name) for name in names}
     if "ot" in opts.methods:
         biggest = max(len(shape.points) for shape, _ in loaded.values())
         if biggest > OT_MAX_POINTS:
             raise ConfigError(f"ot: shapes of up to {biggest} points exceed the dense OT limit of {OT_MAX_POINTS}; drop 'ot' from --methods")
     with_flow = needs_flows(opts.methods)
+    prepared: dict[str, PreparedShape] = {}
+    for name in progress(names, desc="shapes", disable=not show_progress):
+        shape, lm = loaded.pop(name)
+        prepared[name] = embed_shape(shape, lm, config, cache, show_progress, with_flow=with_flow)
+    return prepared
+
+
+def _matchers(opts: BenchOptions) -> dict:
+    """The matchers of ``opts.methods`` by name, the OT one with ``opts.ot_reg``."""
     matchers = {m: MATCHERS[m] for m in opts.methods}
     if "ot" in matchers:  # the one matcher setting the benchmark exposes
         matchers["ot"] = functools.partial(match_ot, reg=opts.ot_reg)
-    prepared: dict[str, PreparedShape] = {}
-    for name in progress(needed, desc="shapes", disable=not show_progress):
-        shape, lm = loaded.pop(name)
-        prepared[name] = embed_shape(shape, lm, config, cache, show_progress, with_flow=with_flow)
+    return matchers
 
+
+def _score_pairs(
+    dataset: Dataset, pairs: list[tuple[str, str]], prepared: dict[str, PreparedShape], matchers: dict, config: FuseConfig, geodesic: bool, show_progress: bool
+) -> list[dict]:
+    """One row of scores per pair (every matcher's metrics and map time). Pairs are taken by
+    target, so that each target's distance table and embedding index are built once."""
     rows = []
     by_target: dict[str, list[tuple[str, str]]] = {}
     for a, b in pairs:
@@ -108,8 +108,8 @@ def run_match_benchmark(
         tgt = prepared[target_name]
         y = tgt.shape.points
         eucl_norm = max_pairwise_distance(y)
-        table = GeodesicDistanceTable(tgt.solver) if opts.geodesic else None
-        geo_diam = geodesic_diameter(tgt.solver) if opts.geodesic else None
+        table = GeodesicDistanceTable(tgt.solver) if geodesic else None
+        geo_diam = geodesic_diameter(tgt.solver) if geodesic else None
         index = EmbeddingIndex(tgt.gfe.values)
         for a, b in group:
             src = prepared[a]
@@ -130,18 +130,23 @@ def run_match_benchmark(
             bar.update(1)
         del table  # a full target table can be ~200 MB
     bar.close()
+    return rows
+
+
+def _summary(rows: list[dict], prepared: dict[str, PreparedShape], methods: tuple[str, ...]) -> dict:
+    """Means over pairs of every method's metrics, median timings, counts, and FUSE / KNN."""
 
     def mean(key):
         vals = [r[key] for r in rows if key in r]
         return float(np.mean(vals)) if vals else None
 
-    summary = {f"{m}_{k}": mean(f"{m}_{k}") for m in opts.methods for k in ("eucl", "geod", "coverage", "dirichlet")}
+    summary = {f"{m}_{k}": mean(f"{m}_{k}") for m in methods for k in ("eucl", "geod", "coverage", "dirichlet")}
     trained = [p.train_s for p in prepared.values() if p.flow is not None and not p.cached]
     summary.update(
         {
             "train_s_per_shape": float(np.median(trained)) if trained else None,
             "geodesics_s_per_shape": float(np.median([p.geodesics_s for p in prepared.values()])),
-            "map_s_per_pair": float(np.median([r["fuse_map_s"] for r in rows])) if "fuse" in opts.methods else None,
+            "map_s_per_pair": float(np.median([r["fuse_map_s"] for r in rows])) if "fuse" in methods else None,
             "pairs": len(rows),
             "shapes": len(prepared),
             "flows_cached": sum(p.cached for p in prepared.values() if p.flow is not None),
@@ -149,6 +154,28 @@ def run_match_benchmark(
     )
     if summary.get("fuse_eucl") is not None and summary.get("knn_eucl"):
         summary["fuse_over_knn"] = summary["fuse_eucl"] / summary["knn_eucl"]
+    return summary
+
+
+def run_match_benchmark(
+    dataset: Dataset,
+    config: FuseConfig = FuseConfig(),
+    opts: BenchOptions = BenchOptions(),
+    cache: FlowCache | None = None,
+    show_progress: bool = True,
+) -> dict:
+    """Run the benchmark; returns the result dict that ``fusereg bench match`` writes as JSON."""
+    import torch
+
+    unknown = set(opts.methods) - set(METHODS)
+    if unknown or not opts.methods:
+        raise ConfigError(f"unknown methods {sorted(unknown) or '(none given)'}; allowed: {', '.join(METHODS)}")
+    pairs = _select_pairs(dataset, opts)
+    needed = sorted({n for p in pairs for n in p}, key=dataset.names.index)
+    log.info("%d pairs over %d shapes, torch threads %d", len(pairs), len(needed), torch.get_num_threads())
+
+    prepared = _prepare_shapes(dataset, needed, config, opts, cache, show_progress)
+    rows = _score_pairs(dataset, pairs, prepared, _matchers(opts), config, opts.geodesic, show_progress)
     return {
         "dataset": str(dataset.root),
         "config": config.to_dict(),
@@ -160,7 +187,7 @@ def run_match_benchmark(
             for n, p in prepared.items()
         },
         "pairs": rows,
-        "summary": summary,
+        "summary": _summary(rows, prepared, opts.methods),
         "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
     }
 
