@@ -14,6 +14,12 @@ disagrees must never be handed over as a registration. :func:`assess_fit` measur
   back of the scan's head, which the mean over the whole body dilutes;
 - ``uncovered_share``: the share of fitted vertices with no scan point within ``far``, leaving
   out those whose nearest scan point lies on a hole's rim (parts the scanner did not see);
+- ``one_side_share``: the share of the scan's outward normals within 90 degrees of their mean.
+  A scan taken all around a body has its normals everywhere (0.47-0.61 on the body-scanner
+  scans and meshes of the benchmarks); one seen from one side (a depth camera) has them all
+  facing the camera (1.0). The far side of such a fit touches no scan point, so no test can
+  check it: on the benchmark's depth-camera scans, fits within 6 mm of the scan were 109 mm
+  from the true body. Until single-view registration is built, such a scan fails;
 - ``penetration``: for the legs, and for the arms, the share of one limb's vertices more than
   ``penetration_depth`` inside the other (below its surface along its normal). A labelling with
   only the feet (or hands) swapped fits a body whose legs (arms) pass through each other, and
@@ -33,7 +39,7 @@ import numpy as np
 
 from fusereg.errors import ConfigError
 
-__all__ = ["PlausibilityConfig", "Verdict", "BodyRegions", "assess_fit", "body_regions", "penetration"]
+__all__ = ["PlausibilityConfig", "Verdict", "BodyRegions", "assess_fit", "body_regions", "penetration", "one_side_share"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,6 +56,8 @@ class PlausibilityConfig:
         min_part_points: an extremity region with fewer scan points is not judged (unseen).
         penetration_depth: how deep (m) a limb's vertex must lie inside the other limb to count.
         max_penetration: largest share of a limb's vertices that deep inside its pair.
+        max_one_side_share: largest share of the scan's normals facing one way (1 accepts a
+            scan seen from one side, whose fit cannot be checked: at your own risk).
     """
 
     max_mean_distance: float = 0.015
@@ -61,12 +69,13 @@ class PlausibilityConfig:
     min_part_points: int = 20
     penetration_depth: float = 0.03
     max_penetration: float = 0.003
+    max_one_side_share: float = 0.85
 
     def __post_init__(self):
         for name in ("max_mean_distance", "far", "max_part_distance", "part_radius", "penetration_depth"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"checks.{name} must be > 0 (metres), got {getattr(self, name)}")
-        for name in ("max_far_share", "max_uncovered_share", "max_penetration"):
+        for name in ("max_far_share", "max_uncovered_share", "max_penetration", "max_one_side_share"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"checks.{name} must lie in [0, 1], got {getattr(self, name)}")
         if self.min_part_points < 1:
@@ -81,11 +90,14 @@ class Verdict:
         status: "ok" or "failed".
         reasons: why it failed, one sentence each (empty when ok).
         figures: the measured values (see module doc), lengths in mm.
+        scan_unusable: a test failed on the scan itself (seen from one side only), so no other
+            labelling or fit can pass: a registration need not try them.
     """
 
     status: str
     reasons: tuple[str, ...]
     figures: dict
+    scan_unusable: bool = False
 
     @property
     def ok(self) -> bool:
@@ -98,7 +110,7 @@ class Verdict:
         return float(self.figures["mean_distance_mm"] + (max(parts) if parts else 0.0))
 
     def to_dict(self) -> dict:
-        return {"status": self.status, "reasons": list(self.reasons), "figures": self.figures, "score": round(self.score, 3)}
+        return {"status": self.status, "reasons": list(self.reasons), "figures": self.figures, "score": round(self.score, 3), "scan_unusable": self.scan_unusable}
 
 
 @dataclasses.dataclass(frozen=True, eq=False)
@@ -157,6 +169,7 @@ def assess_fit(
     regions: BodyRegions,
     boundary: np.ndarray | None = None,
     config: PlausibilityConfig = PlausibilityConfig(),
+    normals: np.ndarray | None = None,
 ) -> Verdict:
     """Judge a fit (module doc).
 
@@ -167,6 +180,8 @@ def assess_fit(
         regions: the body's :class:`BodyRegions` (:func:`body_regions` of its template).
         boundary: optional (P,) bool, the scan points on a hole's rim.
         config: the limits.
+        normals: optional (P, 3) outward normals of the scan (``one_side_share``; not judged
+            without them).
     """
     from scipy.spatial import cKDTree
 
@@ -185,6 +200,7 @@ def assess_fit(
         "far_share": round(float(np.mean(dist > config.far)), 4),
         "part_distance_mm": parts,
         "uncovered_share": round(float(np.mean((gap > config.far) & seen)), 4),
+        "one_side_share": None if normals is None else round(one_side_share(normals), 4),
         "penetration": {},
     }
     limbs = regions.limbs
@@ -221,4 +237,21 @@ def assess_fit(
             f"the fitted body's limbs pass through each other ({listed} of a limb more than {1000 * config.penetration_depth:.0f} mm inside the other; "
             f"limit {config.max_penetration:.1%}: a labelling with one pair's sides swapped)"
         )
-    return Verdict("failed" if reasons else "ok", tuple(reasons), figures)
+    one_sided = figures["one_side_share"] is not None and figures["one_side_share"] > config.max_one_side_share
+    if one_sided:
+        reasons.append(
+            f"the scan sees the body from one side only ({figures['one_side_share']:.0%} of its normals face one way; limit "
+            f"{config.max_one_side_share:.0%}): the far side of the fit touches no scan point and cannot be checked "
+            "(single-view registration is not supported yet; checks.max_one_side_share=1 accepts it unchecked)"
+        )
+    return Verdict("failed" if reasons else "ok", tuple(reasons), figures, one_sided)
+
+
+def one_side_share(normals: np.ndarray) -> float:
+    """The share of ``normals`` (N, 3) within 90 degrees of their mean direction (module doc)."""
+    n = np.asarray(normals, dtype=np.float64)
+    n = n / (np.linalg.norm(n, axis=1, keepdims=True) + 1e-12)
+    mean = n.mean(axis=0)
+    if not np.linalg.norm(mean) > 1e-9:
+        return 0.5
+    return float(np.mean(n @ (mean / np.linalg.norm(mean)) > 0))

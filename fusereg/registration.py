@@ -232,8 +232,10 @@ class _Attempts:
         detected = summary["landmarks"].get("source") == "detected"
         within = summary["landmarks"].get("alternatives", 0)
         plausible = lambda: any(s["status"] == "ok" for _, _, s in tried)
+        # A scan that fails a test by itself (seen from one side) fails under every labelling.
+        hopeless = bool(summary.get("scan_unusable"))
         k = 1
-        while detected and k < self.max_attempts and (k <= within or not plausible()):
+        while detected and not hopeless and k < self.max_attempts and (k <= within or not plausible()):
             try:
                 run, s = self.judge(k)
             except NodeError as exc:  # e.g. fewer hypotheses than asked for
@@ -241,7 +243,7 @@ class _Attempts:
                 break
             tried.append(((k, False), run, s))
             k += 1
-        if not plausible():
+        if not plausible() and not hopeless:
             # Touching limbs mix the geodesics and FUSE's map there; the extremities, when right,
             # still anchor the fit: the two best labellings again, with the landmark term.
             for (k, _), _, _ in sorted(tried, key=lambda t: t[2]["check_score"])[:2]:

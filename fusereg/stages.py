@@ -467,10 +467,12 @@ def repose_scan(
 def assess_registration(scan: Shape, fit: BodyFit, template: TriangleMesh, template_landmarks: Landmarks, *, checks: PlausibilityConfig = PlausibilityConfig()) -> dict:
     """Is the fit a plausible registration of the scan? The tests and limits of
     :mod:`fusereg.plausibility`; ``status`` "ok" or "failed" with the reasons."""
+    from fusereg.differential import outward_normals
     from fusereg.plausibility import assess_fit, body_regions
 
     regions = body_regions(template, template_landmarks, checks.part_radius)
-    return assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks).to_dict()
+    normals = outward_normals(scan) if isinstance(scan, TriangleMesh) or scan.normals is not None else None
+    return assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks, normals).to_dict()
 
 
 def fit_correspondence(scan: Shape, fit: BodyFit, template: TriangleMesh, *, scale: float = 0.02) -> TemplateCorrespondence:
@@ -556,6 +558,7 @@ def summarize_body_fit(
     out = {}
     if verdict is not None:
         out.update(status=verdict["status"], reasons=verdict["reasons"], checks=verdict["figures"], check_score=verdict["score"])
+        out["scan_unusable"] = bool(verdict.get("scan_unusable", False))
     if landmarks_report is not None:
         keys = ("source", "confidence", "parts", "chosen", "alternatives", "up", "front")
         out["landmarks"] = {k: landmarks_report[k] for k in keys if k in landmarks_report}
@@ -604,8 +607,8 @@ STAGES = {
     "render_body_fit": (render_body_fit, ("picture",), 1),
     "render_fit_residuals": (render_fit_residuals, ("picture",), 1),
     "render_reposed": (render_reposed, ("picture",), 1),
-    "summarize_body_fit": (summarize_body_fit, ("summary",), 2),  # 2: status, reasons, landmark margins
-    "assess_registration": (assess_registration, ("verdict",), 2),  # 2: limbs passing through each other
+    "summarize_body_fit": (summarize_body_fit, ("summary",), 3),  # 2: status, reasons, landmark margins; 3: scan_unusable
+    "assess_registration": (assess_registration, ("verdict",), 3),  # 2: limbs passing through each other; 3: one-sided scans
     "fit_correspondence": (fit_correspondence, ("correspondence",), 1),
     "fitted_landmarks": (fitted_landmarks, ("landmarks",), 1),
     "fit_distances": (fit_distances, ("distances",), 1),

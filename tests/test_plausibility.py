@@ -9,7 +9,7 @@ import trimesh
 from fusereg.errors import ConfigError
 from fusereg.fitting import closest_surface
 from fusereg.landmarks import HUMAN_LANDMARKS, Landmarks
-from fusereg.plausibility import BodyRegions, PlausibilityConfig, Verdict, assess_fit, body_regions, penetration
+from fusereg.plausibility import BodyRegions, PlausibilityConfig, Verdict, assess_fit, body_regions, one_side_share, penetration
 from fusereg.shapes import TriangleMesh
 
 
@@ -94,6 +94,29 @@ def test_a_body_part_with_no_scan_fails_unless_unseen(body):
     assert unseen.figures["uncovered_share"] < verdict.figures["uncovered_share"] / 4
 
 
+def test_a_scan_seen_from_one_side_fails_as_unusable(body):
+    # A depth camera sees the front: its outward normals all face it, and the far side of any fit
+    # is unchecked. An all-round scan has its normals everywhere.
+    mesh, _, regions = body
+    rng = np.random.default_rng(0)
+    s = mesh.sample(6000, rng)
+    normals = s.points / np.array([0.3, 0.2, 0.85]) ** 2  # the ellipsoid's outward normals
+    everywhere = _judge_with_normals(mesh, regions, s.points, normals)
+    assert everywhere.ok and 0.4 < everywhere.figures["one_side_share"] < 0.65 and not everywhere.scan_unusable
+    front = normals[:, 1] < 0  # what a camera on -y sees
+    one_side = _judge_with_normals(mesh, regions, s.points[front], normals[front], PlausibilityConfig(max_uncovered_share=1.0))
+    assert one_side.figures["one_side_share"] > 0.95 and one_side.scan_unusable and not one_side.ok
+    assert any("sees the body from one side only" in r for r in one_side.reasons)
+    accepted = _judge_with_normals(mesh, regions, s.points[front], normals[front], PlausibilityConfig(max_uncovered_share=1.0, max_one_side_share=1.0))
+    assert not accepted.scan_unusable and not any("one side" in r for r in accepted.reasons)
+    assert one_side_share(np.zeros((3, 3))) == 0.5  # no direction: not one-sided
+
+
+def _judge_with_normals(mesh, regions, points, normals, config=None) -> Verdict:
+    dist = closest_surface(mesh.vertices, mesh.faces, points)[2]
+    return assess_fit(points, mesh.vertices, mesh.faces, dist, regions, None, config or PlausibilityConfig(), normals)
+
+
 def test_an_extremity_without_scan_points_is_not_judged(body):
     mesh, _, regions = body
     points = _scan(mesh)
@@ -141,6 +164,7 @@ def test_limbs_through_each_other_fail_the_fit(body):
         ("min_part_points", 0),
         ("penetration_depth", 0.0),
         ("max_penetration", 2.0),
+        ("max_one_side_share", 1.5),
     ],
 )
 def test_limits_are_validated(key, value):
