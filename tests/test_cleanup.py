@@ -108,7 +108,9 @@ def test_deterministic_under_seed(scene):
     a, ra = clean_scan(scene["points"], config=config)
     b, rb = clean_scan(scene["points"], config=config)
     assert np.array_equal(a.points, b.points) and np.array_equal(a.normals, b.normals)
-    assert ra.removed == rb.removed and ra.floor_plane == rb.floor_plane
+    assert ra.removed == rb.removed
+    # Open3D fits the plane with threaded sums: the same inliers, coefficients equal to rounding.
+    np.testing.assert_allclose(ra.floor_plane, rb.floor_plane, rtol=0, atol=1e-6)
 
 
 def test_clean_point_cloud_takes_name_and_normals():

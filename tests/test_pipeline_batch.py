@@ -114,7 +114,12 @@ def test_batch_argument_errors(tmp_path, scans):
         run_batch(_graph(), sources, tmp_path, fixed={**fixed, "source": sources[0]})
 
 
-def test_a_bug_in_one_input_is_reported_with_its_traceback(tmp_path, scans):
+def test_a_bug_in_one_input_is_reported_with_its_traceback(tmp_path, scans, monkeypatch):
+    from fusereg.pipeline import registry, stage_names
+
+    stage_names()  # the built-ins first: the toy stage leaves with the copy (the registry is process-wide)
+    monkeypatch.setattr(registry, "_STAGES", dict(registry._STAGES))
+
     def test_batch_bug(shape: TriangleMesh | PointCloud) -> TriangleMesh:
         return 1 / 0
 
