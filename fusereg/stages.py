@@ -471,7 +471,8 @@ def assess_registration(scan: Shape, fit: BodyFit, template: TriangleMesh, templ
     from fusereg.plausibility import assess_fit, body_regions
 
     regions = body_regions(template, template_landmarks, checks.part_radius)
-    normals = outward_normals(scan) if isinstance(scan, TriangleMesh) or scan.normals is not None else None
+    # A cloud's cleanup already oriented its normals outward (one_side_share normalizes them).
+    normals = outward_normals(scan) if isinstance(scan, TriangleMesh) else scan.normals
     return assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks, normals).to_dict()
 
 
