@@ -43,13 +43,13 @@ def _settings(args) -> dict:
 
 
 def _fuse_config(args):
-    from fusereg.engine import FuseConfig
+    from fusereg.fuse import FuseConfig
 
     return FuseConfig.from_dict(_settings(args))
 
 
 def _cache(args):
-    from fusereg.engine import FlowCache
+    from fusereg.flow.cache import FlowCache
 
     return None if args.no_cache else FlowCache(args.cache)
 
@@ -81,11 +81,11 @@ def cmd_bench_match(args) -> int:
 
 def cmd_bench_scans(args) -> int:
     from fusereg.bench.scans import ScanBenchOptions, format_scan_table, run_scan_benchmark
-    from fusereg.cleanup import CleanupConfig
     from fusereg.config import build_dataclass
     from fusereg.dataset import load_dataset
-    from fusereg.engine import FuseConfig
-    from fusereg.landmark_detection import DetectorConfig
+    from fusereg.fuse import FuseConfig
+    from fusereg.landmarks.detection import DetectorConfig
+    from fusereg.scan.cleanup import CleanupConfig
 
     data = _settings(args)
     detector = build_dataclass(DetectorConfig, data.pop("detector", None) or {}, "detector")
@@ -143,7 +143,7 @@ def cmd_bench_landmarks(args) -> int:
 
 
 def cmd_landmarks_pick(args) -> int:
-    from fusereg.landmark_picking import pick_landmarks
+    from fusereg.landmarks.picking import pick_landmarks
 
     path = pick_landmarks(args.scan, args.out)
     print(f"wrote {path}")
@@ -158,7 +158,7 @@ def cmd_bench_pipeline(args) -> int:
 
 
 def cmd_match(args) -> int:
-    from fusereg.matching import match_files
+    from fusereg.jobs.match import match_files
 
     config = _fuse_config(args)
     summary = match_files(
@@ -185,12 +185,12 @@ def _print_summary(summary: dict, out: Path) -> None:
 
 def cmd_demo(args) -> int:
     if not args.match:
-        from fusereg.scan_demo import run_scan_demo
+        from fusereg.jobs.demo import run_scan_demo
 
         summary = run_scan_demo(Path(args.out), seed=args.seed, pose=args.pose, config=args.config, overrides=tuple(args.set or ()))
         e = summary["truth_errors"]
         if summary["status"] != "ok":
-            from fusereg.registration import FAILED_EXIT_CODE
+            from fusereg.jobs.register import FAILED_EXIT_CODE
 
             print("demo: registration FAILED: " + "; ".join(summary["reasons"]), file=sys.stderr)
             if e:
@@ -203,7 +203,7 @@ def cmd_demo(args) -> int:
         )
         print(f"report: {Path(args.out) / 'report.md'}")
         return 0
-    from fusereg.demo import run_demo
+    from fusereg.jobs.match_demo import run_demo
 
     config = _fuse_config(args)
     summary = run_demo(Path(args.out), config, seed=args.seed, cache=_cache(args))
@@ -212,7 +212,7 @@ def cmd_demo(args) -> int:
 
 
 def cmd_register(args) -> int:
-    from fusereg.registration import register_scan
+    from fusereg.jobs.register import register_scan
 
     reg = register_scan(
         args.scan,
@@ -226,7 +226,7 @@ def cmd_register(args) -> int:
         overrides=tuple(args.set or ()),
         threads=args.threads,
     )
-    from fusereg.registration import FAILED_EXIT_CODE
+    from fusereg.jobs.register import FAILED_EXIT_CODE
 
     if not reg.ok:
         print("register: FAILED: " + "; ".join(reg.reasons), file=sys.stderr)
@@ -455,7 +455,7 @@ def _declare_bench_match(commands) -> None:
     p.add_argument("--out", help="results JSON")
     p.add_argument("--pairs", type=int, default=0, help="evaluate a seeded subset of N pairs (default: all)")
     p.add_argument("--seed", type=int, default=0, help="seed of the pair subset")
-    from fusereg.correspondence import MATCHERS  # light: numpy only
+    from fusereg.correspondence.maps import MATCHERS  # light: numpy only
 
     p.add_argument("--methods", default=",".join(MATCHERS), help=f"comma-separated: {', '.join(MATCHERS)}")
     p.add_argument("--no-geodesic", action="store_true", help="skip geodesic errors (saves one heat solve per target point)")
@@ -536,7 +536,7 @@ def _declare_bench_pipeline(commands) -> None:
 def _declare_landmarks_pick(commands) -> None:
     p = commands.add_parser("pick", help="pick a scan's landmarks by clicking (needs a screen)")
     p.add_argument("scan", help="the scan or mesh")
-    p.add_argument("--out", required=True, help="landmarks JSON to write (positions, in the format of fusereg.landmarks)")
+    p.add_argument("--out", required=True, help="landmarks JSON to write (positions, in the format of fusereg.landmarks.format)")
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_landmarks_pick, outputs={"out": False})
 

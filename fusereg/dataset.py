@@ -5,7 +5,7 @@ Layout::
     DIR/
       *.off | *.ply | *.obj | *.stl    the shapes (sorted by name)
       landmarks.json                   one table for all shapes (indices shared), or
-                                       {"shapes": {stem: table}} per shape; see fusereg.landmarks
+                                       {"shapes": {stem: table}} per shape; see fusereg.landmarks.format
       gt/SRC__TGT.npy                  optional: (N_src,) int target point index per source
                                        point, -1 where unknown; also read as gt/SRC__TGT.txt
                                        (one integer per line)
@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from fusereg.errors import FuseregError
-from fusereg.landmarks import load_landmarks
+from fusereg.landmarks.format import load_landmarks
 from fusereg.shapes import MESH_SUFFIXES, load_shape
 
 __all__ = ["Dataset", "load_dataset", "load_ground_truth"]
@@ -94,5 +94,5 @@ def load_dataset(root: str | Path) -> Dataset:
     if len(paths) < 2:
         raise FuseregError(f"{root}: a dataset needs at least 2 meshes ({', '.join(MESH_SUFFIXES)}), found {len(paths)}")
     if not (root / "landmarks.json").is_file():
-        raise FileNotFoundError(f"{root}/landmarks.json: missing; it names each shape's landmarks (see fusereg.landmarks)")
+        raise FileNotFoundError(f"{root}/landmarks.json: missing; it names each shape's landmarks (see fusereg.landmarks.format)")
     return Dataset(root, tuple(p.stem for p in paths), tuple(paths))

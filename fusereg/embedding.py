@@ -34,7 +34,7 @@ import numpy as np
 
 from fusereg.errors import ConfigError
 from fusereg.geodesics import HeatGeodesicSolver
-from fusereg.landmarks import Landmarks
+from fusereg.landmarks.format import Landmarks
 
 __all__ = ["EmbeddingSpec", "GeodesicEmbedding", "compute_gfe", "NORMALIZATIONS"]
 
@@ -96,8 +96,11 @@ class EmbeddingSpec:
                 )
 
     def solver(self, shape) -> HeatGeodesicSolver:
-        """The heat-method solver these settings call for on ``shape``."""
-        return HeatGeodesicSolver(shape, self.t_coef, cloud_normal_angle=self.cloud_normal_angle)
+        """The heat-method solver these settings call for on ``shape`` (shared with the other steps
+        of this process that ask for the same, see :func:`fusereg.geodesics.shared_solver`)."""
+        from fusereg.geodesics import shared_solver
+
+        return shared_solver(shape, self.t_coef, cloud_normal_angle=self.cloud_normal_angle)
 
     @property
     def dim(self) -> int:
@@ -165,14 +168,10 @@ def compute_gfe(
     return GeodesicEmbedding(values.astype(np.float64), scale, spec)
 
 
-def _unit(x: np.ndarray) -> np.ndarray:
-    return x / (np.linalg.norm(x, axis=1, keepdims=True) + 1e-12)
-
-
 def orientation_channel(shape, d_up: np.ndarray, d_right: np.ndarray, d_left: np.ndarray) -> np.ndarray:
     """(N,) n . (u x (r - l)) / 2 from three distance fields (see module doc); in [-1, 1]."""
-    from fusereg.differential import field_gradients, outward_normals
+    from fusereg.geometry.differential import field_gradients, outward_normals, unit
 
     grads = field_gradients(shape, np.column_stack([d_up, d_right, d_left]))  # (N, 3, 3)
-    u, r, l = (_unit(-grads[:, k]) for k in range(3))
+    u, r, l = (unit(-grads[:, k]) for k in range(3))
     return 0.5 * np.einsum("ij,ij->i", outward_normals(shape), np.cross(u, r - l))

@@ -2,18 +2,23 @@
 
 :class:`HeatGeodesicSolver` factorizes the shape's operators once; every distance query after that
 is two sparse back-substitutions, so all landmarks (or many metric queries) share one setup.
+:func:`shared_solver` keeps the last few solvers of the process, so the steps that need a shape's
+geodesics one after the other (landmark detection, then the embedding) factorize it once.
 """
 
 from __future__ import annotations
 
+import hashlib
 import logging
+from collections import OrderedDict
 
 import numpy as np
 
 from fusereg.errors import ShapeError
+from fusereg.geometry.differential import unit
 from fusereg.shapes import PointCloud, TriangleMesh
 
-__all__ = ["HeatGeodesicSolver", "filtered_local_triangulation", "geodesic_distances", "geodesic_diameter"]
+__all__ = ["HeatGeodesicSolver", "filtered_local_triangulation", "geodesic_distances", "geodesic_diameter", "shared_solver"]
 
 log = logging.getLogger(__name__)
 
@@ -73,6 +78,30 @@ class HeatGeodesicSolver:
         return np.stack([self.distance(s) for s in np.asarray(sources).ravel()], axis=1)
 
 
+#: Solvers :func:`shared_solver` keeps alive: a scan's and its template's (each holds a sparse
+#: factorization, tens of MB for a large scan).
+SHARED_SOLVERS = 2
+_shared: OrderedDict[str, HeatGeodesicSolver] = OrderedDict()
+
+
+def shared_solver(shape: TriangleMesh | PointCloud, t_coef: float = 1.0, robust: bool = True, cloud_normal_angle: float = 180.0) -> HeatGeodesicSolver:
+    """The :class:`HeatGeodesicSolver` for ``shape`` and these settings, built once and reused
+    while it is among the last :data:`SHARED_SOLVERS` asked for. The key is the shape's content
+    (points, faces, normals) and the settings, so an edited shape gets a new solver."""
+    h = hashlib.sha256(repr((type(shape).__name__, float(t_coef), bool(robust), float(cloud_normal_angle))).encode())
+    for array in (shape.points, getattr(shape, "faces", None), getattr(shape, "normals", None)):
+        h.update(b"-" if array is None else np.ascontiguousarray(array).tobytes())
+    key = h.hexdigest()
+    if key in _shared:
+        _shared.move_to_end(key)
+        return _shared[key]
+    solver = HeatGeodesicSolver(shape, t_coef, robust, cloud_normal_angle)
+    _shared[key] = solver
+    while len(_shared) > SHARED_SOLVERS:
+        _shared.popitem(last=False)
+    return solver
+
+
 def filtered_local_triangulation(points: np.ndarray, normals: np.ndarray, max_angle: float, name: str = "cloud") -> np.ndarray:
     """(F, 3) triangles: each point's local Delaunay fan, without triangles whose corner normals
     differ by more than ``max_angle`` degrees.
@@ -91,7 +120,7 @@ def filtered_local_triangulation(points: np.ndarray, normals: np.ndarray, max_an
     tri = pp3d.PointCloudLocalTriangulation(points).get_local_triangulation().reshape(-1, 3)
     tri = tri[tri[:, 0] >= 0]
     n = np.asarray(normals, dtype=np.float64)
-    n = n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
+    n = unit(n)
     cos_min = np.cos(np.radians(max_angle))
     a, b, c = n[tri[:, 0]], n[tri[:, 1]], n[tri[:, 2]]
     ok = (np.sum(a * b, 1) >= cos_min) & (np.sum(a * c, 1) >= cos_min) & (np.sum(b * c, 1) >= cos_min)
@@ -122,7 +151,7 @@ def filtered_local_triangulation(points: np.ndarray, normals: np.ndarray, max_an
 
 def _cut_off(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     """((n,) bool: the points of the largest component, indices of the points outside it)."""
-    from fusereg.topology import largest_component
+    from fusereg.geometry.topology import largest_component
 
     main = largest_component(faces, n)
     return main, np.nonzero(~main)[0]
@@ -143,7 +172,7 @@ def _bridges(tree, normals: np.ndarray, main: np.ndarray, cut: np.ndarray, cos_m
 def _require_connected(mesh: TriangleMesh) -> None:
     """Refuse meshes in several pieces: the heat method returns finite but meaningless distances
     across pieces, which would silently corrupt every embedding."""
-    from fusereg.topology import components
+    from fusereg.geometry.topology import components
 
     f = mesh.faces
     used = np.unique(f)

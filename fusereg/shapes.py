@@ -187,6 +187,10 @@ class PointCloud:
         return SurfaceSamples(self.points[ids], ids[:, None], np.ones((n, 1)))
 
 
+#: A surface as stages and graphs take it: a mesh or a cloud (a graph checks its inputs against it).
+Surface = TriangleMesh | PointCloud
+
+
 @dataclasses.dataclass(frozen=True, eq=False)
 class ColoredShape:
     """A mesh or cloud with a colour per point, for files a person opens in a viewer.
@@ -206,7 +210,7 @@ class ColoredShape:
         object.__setattr__(self, "colors", c)
 
 
-def load_shape(path: str | Path, kind: str = "auto") -> TriangleMesh | PointCloud:
+def load_shape(path: str | Path, kind: str = "auto") -> Surface:
     """Load a mesh (PLY, OBJ, OFF, STL) or a point cloud (PLY, PCD, XYZ, NPY).
 
     ``kind`` is "auto" (a file with faces is a mesh), "mesh" or "cloud". Raises
@@ -215,7 +219,7 @@ def load_shape(path: str | Path, kind: str = "auto") -> TriangleMesh | PointClou
     return _load(Path(path), kind, drop_non_finite=False)[0]
 
 
-def load_raw_scan(path: str | Path) -> tuple[TriangleMesh | PointCloud, int]:
+def load_raw_scan(path: str | Path) -> tuple[Surface, int]:
     """:func:`load_shape` for a raw scan: points with NaN or Inf coordinates (scanners write
     them for pixels they missed) are dropped instead of refused, with the faces that use them.
 
@@ -224,7 +228,7 @@ def load_raw_scan(path: str | Path) -> tuple[TriangleMesh | PointCloud, int]:
     return _load(Path(path), "auto", drop_non_finite=True)
 
 
-def _load(path: Path, kind: str, drop_non_finite: bool) -> tuple[TriangleMesh | PointCloud, int]:
+def _load(path: Path, kind: str, drop_non_finite: bool) -> tuple[Surface, int]:
     try:
         shape, dropped = _read_shape(path, kind, drop_non_finite)
     except ShapeError as exc:
@@ -258,7 +262,7 @@ def _finite(vertices, faces=None, normals=None, drop: bool = False):
     return vertices[keep], faces, normals, dropped
 
 
-def _check_size(shape: TriangleMesh | PointCloud, path: Path) -> None:
+def _check_size(shape: Surface, path: Path) -> None:
     # Every entry (match, run, bench, register) loads here; below the minimum, a later step fails
     # with a message about its own internals.
     n = len(shape.points)
@@ -272,7 +276,7 @@ def _check_size(shape: TriangleMesh | PointCloud, path: Path) -> None:
 
 def _warn_nonmanifold(faces: np.ndarray, path: Path) -> None:
     # Accepted (scan cleanup handles them), but geodesics may cross where sheets meet.
-    from fusereg.topology import edge_face_counts, nonmanifold_vertex_count
+    from fusereg.geometry.topology import edge_face_counts, nonmanifold_vertex_count
 
     edges = int((edge_face_counts(faces)[1] > 2).sum())
     vertices = nonmanifold_vertex_count(faces)
@@ -286,7 +290,7 @@ def _warn_nonmanifold(faces: np.ndarray, path: Path) -> None:
         )
 
 
-def _read_shape(path: Path, kind: str, drop_non_finite: bool = False) -> tuple[TriangleMesh | PointCloud, int]:
+def _read_shape(path: Path, kind: str, drop_non_finite: bool = False) -> tuple[Surface, int]:
     if kind not in ("auto", "mesh", "cloud"):
         raise ValueError(f"kind must be 'auto', 'mesh' or 'cloud', got {kind!r}")
     if not path.is_file():
@@ -377,7 +381,7 @@ def _load_cloud_open3d(path: Path, name: str, drop_non_finite: bool = False) -> 
     return PointCloud(pts, normals, name=name), dropped
 
 
-def save_shape(shape: TriangleMesh | PointCloud, path: str | Path, colors: np.ndarray | None = None) -> Path:
+def save_shape(shape: Surface, path: str | Path, colors: np.ndarray | None = None) -> Path:
     """Write atomically: meshes as PLY/OBJ/OFF/STL, clouds as PLY/OBJ/XYZ/NPY; ``colors`` (N, 3)
     in [0, 1] per point (PLY and OBJ keep them)."""
     import trimesh

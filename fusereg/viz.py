@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from fusereg.tolerances import DIRECTION, TINY
+
 __all__ = ["Picture", "picture_of", "body_view", "correspondence_colors", "pulled_back_colors", "render_correspondence", "render_error", "LANDMARK_COLORS"]
 
 # VTK's default X11 window fails without a display; EGL renders on the GPU or Mesa headless.
@@ -67,7 +69,7 @@ def correspondence_colors(points: np.ndarray) -> np.ndarray:
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"expected points of shape (N, 3), got {points.shape}")
     lo, hi = np.percentile(points, [1, 99], axis=0)
-    u = np.clip((points - lo) / np.maximum(hi - lo, 1e-12), 0.0, 1.0)
+    u = np.clip((points - lo) / np.maximum(hi - lo, TINY), 0.0, 1.0)
     return 0.1 + 0.85 * (3 * u**2 - 2 * u**3)  # smoothstep: keeps the ends apart and the middle vivid
 
 
@@ -98,7 +100,7 @@ def body_view(points: np.ndarray, landmarks) -> tuple[np.ndarray | None, np.ndar
     up = up / np.linalg.norm(up)
     front = np.cross(p["left_hand"] - p["right_hand"], up)
     front = front - (front @ up) * up
-    if np.linalg.norm(front) < 1e-9:
+    if np.linalg.norm(front) < DIRECTION:
         return up, None
     return up, front / np.linalg.norm(front)
 
@@ -118,7 +120,7 @@ def _frame(points: np.ndarray, up=None, front=None) -> tuple[np.ndarray, np.ndar
         front = -eye[min(others, key=lambda a: spread[a])]
     front = np.asarray(front, dtype=np.float64)
     front = front - (front @ up) * up
-    if np.linalg.norm(front) < 1e-9:
+    if np.linalg.norm(front) < DIRECTION:
         raise ValueError("the view's front direction must not be parallel to its up direction")
     return up, front / np.linalg.norm(front)
 
@@ -198,7 +200,7 @@ def render_correspondence(
         source_faces, target_faces: (F, 3) triangles, or None for a point cloud.
         target_index: (N,) matched target point of each source point.
         path: the PNG to write.
-        landmarks_src, landmarks_tgt: optional :class:`~fusereg.landmarks.Landmarks` or index
+        landmarks_src, landmarks_tgt: optional :class:`~fusereg.landmarks.format.Landmarks` or index
             arrays, drawn as spheres (the k-th landmark in the same colour on both).
         title: text at the top.
         up, front: optional (3,) view directions (see module doc; for Anny bodies z up and -y front).

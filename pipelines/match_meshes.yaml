@@ -4,7 +4,7 @@
 #   fusereg run pipelines/match_meshes.yaml --input source=A.ply --input target=B.ply \
 #       --input landmarks=landmarks.json --out out/match [--config sample_configs/preview.yaml]
 #
-# landmarks.json holds one table for both shapes or {"shapes": {stem: table}} (see fusereg.landmarks).
+# landmarks.json holds one table for both shapes or {"shapes": {stem: table}} (see fusereg.landmarks.format).
 # The optional truth input (.npy/.txt, one target index per source point) turns on error metrics;
 # without it, meshes with identical faces (registrations) use the shared vertex index.
 name: match_meshes

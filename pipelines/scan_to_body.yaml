@@ -9,7 +9,7 @@
 # onto the body model's template (its mean body at rest), the model is fitted to those
 # correspondences by MSE, and the scan is re-posed both ways: inverse-then-forward skinning
 # (reposed_lbs) and the paper's offsets (reposed_offsets). ``--set pose=A`` or the pose_file
-# input picks another target pose. ``verdict`` judges the fit (fusereg.plausibility) and
+# input picks another target pose. ``verdict`` judges the fit (fusereg.body.plausibility) and
 # ``final_correspondence`` is the map the fit gives (``colored_scan``: the scan in its colours;
 # ``residuals``: each scan point's distance to the fit); ``--set scan_landmarks.hypothesis=1``
 # follows the runner-up landmark labelling (``fusereg register`` does so itself when in doubt).
@@ -62,7 +62,7 @@ nodes:
     inputs: {scan: cleaned.scan, correspondence: correspondence, fit: body_fit, model_file: inputs.body_model, pose_file: inputs.pose_file}
     params: {method: offsets}
   verdict:
-    # Is the fit plausible? (fusereg.plausibility: documented tests with limits)
+    # Is the fit plausible? (fusereg.body.plausibility: documented tests with limits)
     stage: assess_registration
     inputs: {scan: cleaned.scan, fit: body_fit, template: template.template, template_landmarks: template.landmarks}
   final_correspondence:

@@ -17,9 +17,9 @@ import torch
 import trimesh
 
 from fusereg.embedding import EmbeddingSpec
-from fusereg.engine import FuseConfig
 from fusereg.flow import ArchConfig, ODEConfig, TrainConfig
-from fusereg.landmarks import HUMAN_LANDMARKS, Landmarks
+from fusereg.fuse import FuseConfig
+from fusereg.landmarks.format import HUMAN_LANDMARKS, Landmarks
 from fusereg.shapes import TriangleMesh
 
 REPO_ROOT = Path(__file__).resolve().parents[1]

@@ -151,7 +151,7 @@ def test_match_writes_its_outputs(match_run):
 
 def test_match_maps_the_deformed_copy_well(match_run):
     out, _, (src, tgt) = match_run
-    from fusereg.metrics import euclidean_errors
+    from fusereg.correspondence.metrics import euclidean_errors
 
     with np.load(out / "first" / "correspondence.npz") as z:
         idx = z["target_index"]

@@ -112,8 +112,8 @@ def test_picked_positions_become_a_landmarks_file(tmp_path):
     import numpy as np
 
     from fusereg.errors import LandmarkError
-    from fusereg.landmark_picking import picks_to_table
-    from fusereg.landmarks import load_landmarks
+    from fusereg.landmarks.format import load_landmarks
+    from fusereg.landmarks.picking import picks_to_table
 
     pts = np.random.default_rng(0).normal(size=(100, 3))
     table = picks_to_table(pts[[3, 10, 20, 30, 40]] + 1e-3)

@@ -8,9 +8,9 @@ import pytest
 
 from fusereg.config import apply_overrides, build_dataclass, coerce_value, load_config_file
 from fusereg.embedding import EmbeddingSpec
-from fusereg.engine import FuseConfig
 from fusereg.errors import ConfigError
 from fusereg.flow import ArchConfig, ODEConfig, TrainConfig
+from fusereg.fuse import FuseConfig
 
 SAMPLE_CONFIGS = sorted((Path(__file__).resolve().parents[1] / "sample_configs").glob("*.y*ml"))
 

@@ -9,7 +9,7 @@ import trimesh
 
 from fusereg.dataset import Dataset, load_dataset
 from fusereg.errors import FuseregError, LandmarkError
-from fusereg.landmarks import HUMAN_LANDMARKS
+from fusereg.landmarks.format import HUMAN_LANDMARKS
 from fusereg.shapes import TriangleMesh
 
 

@@ -7,7 +7,7 @@ from scipy.spatial.transform import Rotation
 from fusereg.embedding import NORMALIZATIONS, EmbeddingSpec, GeodesicEmbedding, compute_gfe
 from fusereg.errors import ConfigError, LandmarkError
 from fusereg.geodesics import HeatGeodesicSolver
-from fusereg.landmarks import HUMAN_LANDMARKS, Landmarks
+from fusereg.landmarks.format import HUMAN_LANDMARKS, Landmarks
 from fusereg.shapes import TriangleMesh
 
 PURE = EmbeddingSpec(orientation_weight=0.0)
@@ -137,7 +137,7 @@ def test_orientation_channel_flips_on_the_mirror_image(ellipsoid, ellipsoid_gfe,
 
 
 def test_orientation_channel_is_positive_on_the_front_of_a_body(anny_body):
-    from fusereg.differential import outward_normals
+    from fusereg.geometry.differential import outward_normals
 
     mesh = anny_body.generate(phenotype={}, pose={}, name="neutral")
     gfe = compute_gfe(mesh, anny_body.landmarks(mesh), EmbeddingSpec(orientation_weight=1.0))
@@ -154,7 +154,7 @@ def test_orientation_channel_tells_front_from_back(make_capsule, capsule_landmar
     # All five landmarks lie in the plane y = 0 of a capsule that is mirror-symmetric in y, so the
     # pure GFE cannot tell y > 0 from y < 0 and nearest neighbours land on either side; the
     # orientation channel separates the two.
-    from fusereg.correspondence import Embedded, match_knn
+    from fusereg.correspondence.maps import Embedded, match_knn
 
     a, b = make_capsule(0), make_capsule(1)
     off_plane = np.abs(a.vertices[:, 1]) > 0.15

@@ -5,7 +5,7 @@ import pytest
 import trimesh
 
 from fusereg.errors import ShapeError
-from fusereg.geodesics import HeatGeodesicSolver, filtered_local_triangulation, geodesic_diameter, geodesic_distances
+from fusereg.geodesics import SHARED_SOLVERS, HeatGeodesicSolver, filtered_local_triangulation, geodesic_diameter, geodesic_distances, shared_solver
 from fusereg.shapes import PointCloud, TriangleMesh
 
 
@@ -182,3 +182,19 @@ def test_cloud_without_normals_ignores_the_normal_filter():
     d90 = HeatGeodesicSolver(bare, cloud_normal_angle=90.0).distance(0)
     np.testing.assert_array_equal(d90, HeatGeodesicSolver(bare).distance(0))
     assert d90[1] < 0.2 * ROUND_THE_FOLD
+
+
+def test_shared_solver_factorizes_a_shape_once(sphere):
+    # Landmark detection and the embedding ask for the same shape's solver one after the other.
+    first = shared_solver(sphere, 1.0)
+    assert shared_solver(TriangleMesh(sphere.vertices.copy(), sphere.faces.copy(), "same"), 1.0) is first
+    assert shared_solver(sphere, 2.0) is not first  # other settings
+    moved = TriangleMesh(sphere.vertices * 1.01, sphere.faces)
+    assert shared_solver(moved, 1.0) is not first  # another shape
+    np.testing.assert_array_equal(first.distance(0), HeatGeodesicSolver(sphere, 1.0).distance(0))
+
+
+def test_shared_solver_keeps_only_the_last_few(sphere):
+    solvers = [shared_solver(TriangleMesh(sphere.vertices * (1 + 0.1 * k), sphere.faces), 1.0) for k in range(SHARED_SOLVERS + 1)]
+    assert shared_solver(TriangleMesh(sphere.vertices * (1 + 0.1 * SHARED_SOLVERS), sphere.faces), 1.0) is solvers[-1]
+    assert shared_solver(TriangleMesh(sphere.vertices * 1.0, sphere.faces), 1.0) is not solvers[0]  # the oldest was let go

@@ -8,10 +8,11 @@ import subprocess
 import sys
 
 LIGHT = [
-    "fusereg.correspondence",
-    "fusereg.engine",
+    "fusereg.correspondence.maps",
+    "fusereg.fuse",
+    "fusereg.flow.cache",
     "fusereg.embedding",
-    "fusereg.landmarks",
+    "fusereg.landmarks.format",
     "fusereg.shapes",
     "fusereg.flow",
     "fusereg.flow.config",

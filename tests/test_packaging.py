@@ -12,14 +12,14 @@ import dataclasses
 import os
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
 
 import numpy as np
 import pytest
+import tomllib
 
 from fusereg.body import random_body
-from fusereg.scanner import PROFILES, save_scan, scan_mesh
+from fusereg.scan.scanner import PROFILES, save_scan, scan_mesh
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -47,7 +47,7 @@ def _run(installed: Path, cwd: Path, *args: str) -> subprocess.CompletedProcess:
 
 
 def test_an_installed_fusereg_finds_its_graphs_outside_the_checkout(installed, tmp_path, capsule_dataset):
-    code = "import fusereg, fusereg.registration as r; print(fusereg.__file__); print(r.GRAPH)"
+    code = "import fusereg, fusereg.jobs.register as r; print(fusereg.__file__); print(r.GRAPH)"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"PYTHONPATH": str(installed)}
     where = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, env=env, capture_output=True, text=True, check=True).stdout.split()
     assert all(Path(p).is_relative_to(installed) for p in where), where
@@ -65,7 +65,7 @@ def test_an_installed_fusereg_finds_its_graphs_outside_the_checkout(installed, t
 
 
 def test_an_installed_fusereg_registers_a_scan_outside_the_checkout(installed, tmp_path, anny_body):
-    # The body, scan and fast settings of tests/test_registration.py (registers "ok" there).
+    # The body, scan and fast settings of tests/jobs/test_register.py (registers "ok" there).
     FAST = ("train.steps=300", "cleaned.cleanup.target_points=3000", "fit.refine_rounds=1")
     SCANNER = dataclasses.replace(PROFILES["body_scanner"], name="small_body_scanner", width=64, height=96, distance=3.2)
     phenotype, pose_dict = random_body(1, anny_body)

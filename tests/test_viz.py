@@ -5,7 +5,7 @@ import pytest
 import trimesh
 from PIL import Image
 
-from fusereg.landmarks import Landmarks
+from fusereg.landmarks.format import Landmarks
 from fusereg.viz import correspondence_colors, pulled_back_colors, render_correspondence, render_error
 
 BACKGROUND = np.array([255, 255, 255])
@@ -108,7 +108,7 @@ def test_render_argument_errors(ellipsoid_mesh, tmp_path):
 
 
 def test_body_view_faces_the_way_the_body_does():
-    from fusereg.landmarks import HUMAN_LANDMARKS, Landmarks
+    from fusereg.landmarks.format import HUMAN_LANDMARKS, Landmarks
     from fusereg.viz import body_view
 
     # A FAUST-like body: y up, facing +z, so its left hand is at +x.

@@ -1,6 +1,6 @@
 """Body-fit benchmark: ``fusereg register`` on virtual scans (and meshes) whose body is known.
 
-Cases, each run through :func:`fusereg.registration.register_scan` exactly as a user's scan
+Cases, each run through :func:`fusereg.jobs.register.register_scan` exactly as a user's scan
 (the scan_to_body graph, automatic landmarks, the Anny model, target pose T):
 
 - ``anny``: seeded Anny bodies (:func:`fusereg.body.random_body`: varied phenotypes, elbows,
@@ -43,8 +43,8 @@ from pathlib import Path
 import numpy as np
 
 from fusereg.errors import ConfigError, FuseregError
+from fusereg.jobs.demo import SCAN_DISTANCE
 from fusereg.pipeline.runner import NodeBug
-from fusereg.scan_demo import SCAN_DISTANCE
 
 __all__ = ["BodyBenchOptions", "run_body_benchmark", "format_body_table", "landmarks_agree", "SUCCESS_SCAN_MM", "SUCCESS_V2V_MM", "SILENT_V2V_MM"]
 
@@ -107,7 +107,7 @@ class BodyBenchOptions:
     pose: str = "T"
 
     def __post_init__(self):
-        from fusereg.scanner import PROFILES
+        from fusereg.scan.scanner import PROFILES
 
         bad = [p for p in self.profiles if p not in PROFILES]
         if bad:
@@ -122,14 +122,14 @@ class BodyBenchOptions:
 
 
 def _scan(mesh, profile: str, seed: int, distance: float):
-    from fusereg.scanner import PROFILES, scan_mesh
+    from fusereg.scan.scanner import PROFILES, scan_mesh
 
     return scan_mesh(mesh, dataclasses.replace(PROFILES[profile], distance=distance), seed=seed)
 
 
 def _register(path: Path, work: Path, name: str, pose: str, overrides: tuple[str, ...]):
     """(record, fit or None, re-posed points or None) of one registration."""
-    from fusereg.registration import register_scan
+    from fusereg.jobs.register import register_scan
 
     reg = register_scan(path, work / name / "out", pose=pose, overrides=overrides)
     rec = {"status": reg.summary["status"], "reasons": reg.reasons, "attempts": len(reg.summary.get("attempts", [])) or 1}
@@ -150,10 +150,10 @@ def run_body_benchmark(
 ) -> dict:
     """Run every case (module doc); returns ``{"cases": [...], "summary": {...}, "options": ...}``."""
     from fusereg.body import create_body, random_body
-    from fusereg.fitting import closest_surface
+    from fusereg.body.fit import closest_surface
+    from fusereg.jobs.demo import truth_errors
     from fusereg.progress import progress
-    from fusereg.scan_demo import truth_errors
-    from fusereg.scanner import save_scan
+    from fusereg.scan.scanner import save_scan
     from fusereg.shapes import save_shape
 
     body = create_body("anny")
@@ -168,7 +168,7 @@ def run_body_benchmark(
     faust, faust_lm = [], []
     if dataset_dir is not None:
         from fusereg.dataset import load_dataset
-        from fusereg.landmarks import HUMAN_LANDMARKS
+        from fusereg.landmarks.format import HUMAN_LANDMARKS
 
         data = load_dataset(dataset_dir)
         names = data.names[: opts.max_faust] if opts.max_faust else data.names

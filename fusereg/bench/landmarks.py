@@ -9,7 +9,7 @@ Every labelling the detector scored is judged against the truth by its extremiti
 :func:`fusereg.bench.body.landmarks_agree` (head top within 12 cm, the hands' and the feet's
 right-minus-left pointing the true way). Scorers, each choosing the cheapest labelling by its
 own intrinsic term plus the same extrinsic side term (step 3 of
-:mod:`fusereg.landmark_detection`):
+:mod:`fusereg.landmarks.detection`):
 
 - ``rules``: no template; the head has the smallest sum of distances to the others, the hands
   are the two nearest it (the detector before hypotheses);
@@ -32,6 +32,7 @@ import time
 import numpy as np
 
 from fusereg.errors import ConfigError, FuseregError
+from fusereg.tolerances import TINY
 
 __all__ = ["LandmarkBenchOptions", "run_landmark_benchmark", "format_landmark_table", "SCORERS"]
 
@@ -70,7 +71,7 @@ def _detect(shape, template_info, config):
     """(cleaned shape, detection) as ``fusereg register`` makes them."""
     from fusereg import stages
     from fusereg.embedding import EmbeddingSpec
-    from fusereg.landmark_detection import detect_landmarks
+    from fusereg.landmarks.detection import detect_landmarks
 
     cleaned, _ = stages.clean_scan(shape)
     return cleaned, detect_landmarks(cleaned, EmbeddingSpec().solver(cleaned), template_info, config)
@@ -80,14 +81,14 @@ def _judge(cleaned, detection, truth: np.ndarray, template_info, config) -> dict
     """Which labelling each scorer picks, and whether it is right."""
     from fusereg.bench.body import landmarks_agree
     from fusereg.embedding import EmbeddingSpec
-    from fusereg.landmark_detection import _rules_group, _variants, find_extremities
+    from fusereg.landmarks.detection import _rules_group, _variants, find_extremities
 
     points = cleaned.points
     right = lambda order: landmarks_agree(points[detection.candidates[list(order)]], truth)
     hyps = detection.hypotheses
     side = lambda h: (max(0.0, -h.hands) + max(0.0, -h.feet)) / config.side_tolerance
     best_gap = min(h.matrix for h in hyps)
-    matrix = min(hyps, key=lambda h: (h.matrix / max(best_gap, 1e-12) - 1.0) / config.class_tolerance + side(h))
+    matrix = min(hyps, key=lambda h: (h.matrix / max(best_gap, TINY) - 1.0) / config.class_tolerance + side(h))
     # The rules name the five most persistent candidates (the detector's, in the same order).
     ext = find_extremities(points, EmbeddingSpec().solver(cleaned), config)
     ruled = [h for h in hyps if h.order in _variants(list(_rules_group(ext)))]
@@ -108,11 +109,11 @@ def run_landmark_benchmark(dataset_dir=None, opts: LandmarkBenchOptions = Landma
     from fusereg.body import create_body, random_body
     from fusereg.body.poses import hard_body
     from fusereg.embedding import EmbeddingSpec
-    from fusereg.landmark_detection import DetectorConfig, template_landmarks
-    from fusereg.landmarks import HUMAN_LANDMARKS
+    from fusereg.jobs.demo import SCAN_DISTANCE
+    from fusereg.landmarks.detection import DetectorConfig, template_landmarks
+    from fusereg.landmarks.format import HUMAN_LANDMARKS
     from fusereg.progress import progress
-    from fusereg.scan_demo import SCAN_DISTANCE
-    from fusereg.scanner import PROFILES, scan_mesh
+    from fusereg.scan.scanner import PROFILES, scan_mesh
 
     body = create_body("anny")
     template = body.template()

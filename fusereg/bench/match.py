@@ -1,9 +1,9 @@
 """``fusereg bench match``: FUSE and its baselines on every pair of a correspondence dataset.
 
 For each shape: heat geodesics, GFE and a flow (trained, or reused from the flow cache), by
-:func:`fusereg.engine.embed_shape` as ``fusereg match`` does. For each pair (source before target
-in name order): the maps of every method (:data:`fusereg.correspondence.MATCHERS`), scored by
-the metrics of :mod:`fusereg.metrics` against the dataset's ground truth. Prints a table of
+:func:`fusereg.fuse.embed_shape` as ``fusereg match`` does. For each pair (source before target
+in name order): the maps of every method (:data:`fusereg.correspondence.maps.MATCHERS`), scored by
+the metrics of :mod:`fusereg.correspondence.metrics` against the dataset's ground truth. Prints a table of
 means and saves a JSON with per-pair values, the resolved config, versions and a ``summary``.
 """
 
@@ -16,13 +16,8 @@ import time
 
 import numpy as np
 
-from fusereg.correspondence import MATCHERS, OT_MAX_POINTS, EmbeddingIndex, match_ot, needs_flows
-from fusereg.dataset import Dataset
-from fusereg.engine import FlowCache, FuseConfig, PreparedShape, embed_shape
-from fusereg.errors import ConfigError
-from fusereg.geodesics import geodesic_diameter
-from fusereg.matching import software_versions
-from fusereg.metrics import (
+from fusereg.correspondence.maps import MATCHERS, OT_MAX_POINTS, EmbeddingIndex, match_ot, needs_flows
+from fusereg.correspondence.metrics import (
     GeodesicDistanceTable,
     coverage,
     dirichlet_energy,
@@ -31,6 +26,12 @@ from fusereg.metrics import (
     max_pairwise_distance,
     shape_edges,
 )
+from fusereg.dataset import Dataset
+from fusereg.errors import ConfigError
+from fusereg.flow.cache import FlowCache
+from fusereg.fuse import FuseConfig, PreparedShape, embed_shape
+from fusereg.geodesics import geodesic_diameter
+from fusereg.jobs.match import software_versions
 from fusereg.progress import progress
 
 __all__ = ["BenchOptions", "run_match_benchmark", "format_table", "METHODS"]

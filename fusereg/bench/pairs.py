@@ -59,7 +59,7 @@ class PairsBenchOptions:
     seed: int = 0
 
     def __post_init__(self):
-        from fusereg.scanner import PROFILES
+        from fusereg.scan.scanner import PROFILES
 
         if self.profile != "mesh" and self.profile not in PROFILES:
             raise ConfigError(f"profile {self.profile!r}; allowed: mesh, {', '.join(PROFILES)}")
@@ -92,9 +92,9 @@ def _register(mesh, lm_true, k: int, opts: PairsBenchOptions, path: Path, work: 
 
     from fusereg.bench.body import landmarks_agree
     from fusereg.body import create_body
-    from fusereg.registration import register_scan
-    from fusereg.scan_demo import SCAN_DISTANCE
-    from fusereg.scanner import PROFILES, save_scan, scan_mesh
+    from fusereg.jobs.demo import SCAN_DISTANCE
+    from fusereg.jobs.register import register_scan
+    from fusereg.scan.scanner import PROFILES, save_scan, scan_mesh
 
     scan = None
     if opts.profile != "mesh":
@@ -144,10 +144,10 @@ def run_pairs_benchmark(
     """Register every shape and map every pair (module doc); returns cases, pairs and summary."""
     from scipy.spatial import cKDTree
 
-    from fusereg.correspondence import Embedded, match
+    from fusereg.correspondence.maps import Embedded, match
+    from fusereg.correspondence.metrics import max_pairwise_distance
     from fusereg.dataset import load_dataset
-    from fusereg.landmarks import HUMAN_LANDMARKS
-    from fusereg.metrics import max_pairwise_distance
+    from fusereg.landmarks.format import HUMAN_LANDMARKS
     from fusereg.progress import progress
 
     data = load_dataset(dataset_dir)

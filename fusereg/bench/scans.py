@@ -1,7 +1,7 @@
 """Scan -> template benchmark on virtual scans with exact ground truth.
 
 Every shape of a dataset (meshes sharing the template's connectivity, e.g. FAUST registrations)
-is scanned by :func:`fusereg.scanner.scan_mesh` in each profile (seeded), then run through the
+is scanned by :func:`fusereg.scan.scanner.scan_mesh` in each profile (seeded), then run through the
 scan stages exactly as ``pipelines/scan_to_template.yaml`` does: cleanup, automatic landmarks,
 geodesic embedding, the scan's flow (the template's is trained once), and the map onto the
 template's surface by FUSE and by nearest neighbour on the same embedding.
@@ -26,17 +26,17 @@ import time
 
 import numpy as np
 
-from fusereg.cleanup import CleanupConfig, clean_point_cloud
-from fusereg.correspondence import needs_flows
+from fusereg.correspondence.maps import needs_flows
+from fusereg.correspondence.metrics import max_pairwise_distance
+from fusereg.correspondence.template import METHODS, match_to_template
 from fusereg.dataset import Dataset
 from fusereg.embedding import compute_gfe
-from fusereg.engine import FuseConfig
 from fusereg.errors import ConfigError, FuseregError
-from fusereg.landmark_detection import DetectorConfig, detect_landmarks, template_landmarks
-from fusereg.landmarks import load_landmarks
-from fusereg.metrics import max_pairwise_distance
+from fusereg.fuse import FuseConfig
+from fusereg.landmarks.detection import DetectorConfig, detect_landmarks, template_landmarks
+from fusereg.landmarks.format import load_landmarks
 from fusereg.progress import progress
-from fusereg.template import METHODS, match_to_template
+from fusereg.scan.cleanup import CleanupConfig, clean_point_cloud
 
 __all__ = ["ScanBenchOptions", "run_scan_benchmark", "format_scan_table"]
 
@@ -50,9 +50,9 @@ class ScanBenchOptions:
     """What the scan benchmark runs.
 
     Attributes:
-        profiles: scanner profiles (see fusereg.scanner.PROFILES).
+        profiles: scanner profiles (see fusereg.scan.scanner.PROFILES).
         seed: scan seed (shape i is scanned with seed + i).
-        methods: some of :data:`fusereg.template.METHODS` ("fuse", "knn").
+        methods: some of :data:`fusereg.correspondence.template.METHODS` ("fuse", "knn").
         max_shapes: use the first N shapes only (0: all).
         large_scan: also time one raw scan of about 100k points (floor and outliers on) from
             cleanup to correspondence.
@@ -71,7 +71,7 @@ class ScanBenchOptions:
     finetune_lr: float = 1e-3
 
     def __post_init__(self):
-        from fusereg.scanner import PROFILES
+        from fusereg.scan.scanner import PROFILES
 
         bad = [p for p in self.profiles if p not in PROFILES]
         if bad or not self.profiles:
@@ -93,8 +93,8 @@ def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_in
     """One virtual scan through the scan stages; the GFEs are built on both shapes' extremities."""
     from scipy.spatial import cKDTree
 
-    from fusereg.engine import train_shape_flow
-    from fusereg.scanner import scan_mesh
+    from fusereg.flow.cache import load_or_train_flow
+    from fusereg.scan.scanner import scan_mesh
 
     timings = {}
     scan = scan_mesh(shape, profile, seed=seed, **(scan_kw or {}))
@@ -124,9 +124,9 @@ def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_in
         t0 = time.perf_counter()
         if opts.finetune_steps:
             tune = dataclasses.replace(config.train, steps=opts.finetune_steps, lr=opts.finetune_lr)
-            flow = train_shape_flow(cloud, gfe, config.arch, tune, show_progress=False, init=tpl_flow)
+            flow = load_or_train_flow(cloud, gfe, config.arch, tune, show_progress=False, init=tpl_flow)[0]
         else:
-            flow = train_shape_flow(cloud, gfe, config.arch, config.train, show_progress=False)
+            flow = load_or_train_flow(cloud, gfe, config.arch, config.train, show_progress=False)[0]
         timings["train"] = time.perf_counter() - t0
 
     _, nearest_hit = cKDTree(scan.points).query(cloud.points)
@@ -153,7 +153,7 @@ def run_scan_benchmark(
     show_progress: bool = True,
 ) -> dict:
     """Run the benchmark (module doc) and return per-scan records and a ``summary``."""
-    from fusereg.engine import train_shape_flow
+    from fusereg.flow.cache import load_or_train_flow
     from fusereg.shapes import TriangleMesh, load_shape
 
     template = load_shape(template_path, kind="mesh")
@@ -172,7 +172,7 @@ def run_scan_benchmark(
     tpl_solver = config.embedding.solver(template)
     tpl_info = template_landmarks(template, tpl_lm, tpl_solver, detector)
     tpl_gfe = compute_gfe(template, tpl_info.extremities, config.embedding, tpl_solver)
-    tpl_flow = train_shape_flow(template, tpl_gfe, config.arch, config.train, show_progress=False) if needs_flows(opts.methods) else None
+    tpl_flow = load_or_train_flow(template, tpl_gfe, config.arch, config.train, show_progress=False)[0] if needs_flows(opts.methods) else None
     template_s = time.perf_counter() - t0
     diameter = max_pairwise_distance(template.points)
 

@@ -3,7 +3,7 @@
 ``create_body("anny")`` (the default, nothing to download) or ``create_body("smplx",
 model_path=DIR)`` with the user's SMPL-X files. A body model turns a shape vector and a pose into
 a skinned :class:`~fusereg.shapes.TriangleMesh` of a fixed topology, and names the
-:data:`~fusereg.landmarks.HUMAN_LANDMARKS` on it. Importing this package is cheap: the model
+:data:`~fusereg.landmarks.format.HUMAN_LANDMARKS` on it. Importing this package is cheap: the model
 itself (torch, the model data) loads when it is first created.
 """
 

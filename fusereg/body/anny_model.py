@@ -7,7 +7,7 @@ A thin layer over the ``anny`` package (NAVER Labs' parametric human model):
   tongue are separate pieces, which would leave geodesic distances undefined), so every body has
   the same N = 13,348 vertices, the same faces, and vertex i is the same point of the body on
   every phenotype and pose. ``vertex_ids`` maps them back to Anny's template vertices.
-- :meth:`AnnyBody.landmarks` gives :data:`~fusereg.landmarks.HUMAN_LANDMARKS` as fixed vertex
+- :meth:`AnnyBody.landmarks` gives :data:`~fusereg.landmarks.format.HUMAN_LANDMARKS` as fixed vertex
   indices, chosen once on the neutral body.
 - :func:`random_body` draws a seeded phenotype and a mild pose.
 
@@ -34,9 +34,9 @@ import numpy as np
 
 from fusereg.body.model import BodyParams, ParametricBody
 from fusereg.errors import ConfigError
-from fusereg.landmarks import HUMAN_LANDMARKS
+from fusereg.geometry.topology import largest_component
+from fusereg.landmarks.format import HUMAN_LANDMARKS
 from fusereg.shapes import TriangleMesh
-from fusereg.topology import largest_component
 
 __all__ = ["AnnyBody", "random_body", "PHENOTYPE_RANGES"]
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from fusereg.errors import FuseregError
 from fusereg.shapes import blend
+from fusereg.tolerances import DIRECTION
 
 __all__ = ["blend_transforms", "skin", "unskin", "transfer_weights"]
 
@@ -46,7 +47,7 @@ def unskin(points: np.ndarray, weights: np.ndarray, transforms: np.ndarray) -> n
     """
     m = blend_transforms(weights, transforms)
     a = m[:, :3, :3]
-    if np.any(np.abs(np.linalg.det(a)) < 1e-9):
+    if np.any(np.abs(np.linalg.det(a)) < DIRECTION):
         raise FuseregError("unskin: a blended skinning transform is singular; cannot undo the pose")
     return np.linalg.solve(a, (points - m[:, :3, 3])[..., None])[..., 0]
 

@@ -10,7 +10,7 @@ there), ``transforms[j]`` carries rest-pose points skinned to joint j to the pos
 similarity included), and ``weights`` (N, J) are the per-vertex skinning weights (LBS is
 :func:`fusereg.body.lbs.skin`). The global similarity (rotation, translation, scale) is kept
 outside the model, so every model has the same one and a fit can start from a closed-form
-alignment (:mod:`fusereg.alignment`).
+alignment (:mod:`fusereg.geometry.alignment`).
 
 A subclass sets the attributes documented on :class:`ParametricBody` and implements
 :meth:`ParametricBody._forward_model`; the rest (numpy forward, template, named poses, pose
@@ -36,8 +36,9 @@ import numpy as np
 
 from fusereg.body.lbs import skin
 from fusereg.errors import ConfigError, FuseregError
-from fusereg.landmarks import HUMAN_LANDMARKS, Landmarks
+from fusereg.landmarks.format import HUMAN_LANDMARKS, Landmarks
 from fusereg.shapes import TriangleMesh
+from fusereg.tolerances import DIRECTION
 
 __all__ = ["BodyParams", "BodyOutput", "ParametricBody", "NAMED_POSES"]
 
@@ -289,7 +290,7 @@ class ParametricBody:
             target = np.cos(below) * out - np.sin(below) * up
             axis = np.cross(d, target)
             angle = np.arctan2(np.linalg.norm(axis), d @ target)
-            if np.linalg.norm(axis) > 1e-9:
+            if np.linalg.norm(axis) > DIRECTION:
                 pose[s] = axis / np.linalg.norm(axis) * angle
         return pose
 

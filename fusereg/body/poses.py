@@ -48,6 +48,8 @@ import numpy as np
 from fusereg.body.anny_model import PHENOTYPE_RANGES, AnnyBody
 from fusereg.body.model import BodyParams
 from fusereg.errors import ConfigError
+from fusereg.geometry.differential import vertex_normals
+from fusereg.tolerances import TINY
 
 __all__ = ["HARD_POSES", "hard_body", "hard_pose"]
 
@@ -115,7 +117,7 @@ def _between(a, b) -> np.ndarray:
     a, b = _unit(a), _unit(b)
     axis = np.cross(a, b)
     s, c = np.linalg.norm(axis), float(a @ b)
-    if s < 1e-12:
+    if s < TINY:
         # Parallel: nothing to do; opposite: half a turn about any axis normal to a.
         return np.eye(3) if c > 0 else _matrix(np.cross(a, [1.0, 0, 0] if abs(a[0]) < 0.9 else [0, 1.0, 0]), 180.0)
     return _matrix(axis, np.rad2deg(np.arctan2(s, c)))
@@ -141,15 +143,6 @@ def _frame_t(normal, along):
     a = along - (along @ n) * n
     a = a / torch.linalg.norm(a)
     return torch.stack([n, a, torch.linalg.cross(n, a)], dim=1)
-
-
-def _vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
-    """(N, 3) unit area-weighted vertex normals."""
-    fn = np.cross(points[faces[:, 1]] - points[faces[:, 0]], points[faces[:, 2]] - points[faces[:, 0]])
-    n = np.zeros_like(points)
-    for k in range(3):
-        np.add.at(n, faces[:, k], fn)
-    return n / np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
 
 
 # -- the skeleton -------------------------------------------------------------------------------
@@ -178,7 +171,7 @@ class _Rig:
         self.parents = np.asarray(body._model.bone_parents)
         self.dominant = body.weights.argmax(axis=1)
         self._t0, self._rest, self._h0 = _tensor(zero.transforms), _tensor(zero.rest_vertices), _tensor(zero.joints)
-        self._rest_normals = _tensor(_vertex_normals(zero.rest_vertices, body.faces))
+        self._rest_normals = _tensor(vertex_normals(zero.rest_vertices, body.faces))
         self._weights = _tensor(body.weights)
         self._subsets: dict = {}
         #: elbow or knee label -> its bend at zero pose in the plane its hinge turns in, degrees

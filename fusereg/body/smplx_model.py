@@ -31,7 +31,7 @@ import numpy as np
 
 from fusereg.body.model import ParametricBody
 from fusereg.errors import ConfigError
-from fusereg.landmarks import HUMAN_LANDMARKS
+from fusereg.landmarks.format import HUMAN_LANDMARKS
 
 __all__ = ["GENDERS", "SMPLXBody", "model_file"]
 

@@ -1,7 +1,7 @@
-"""Per-shape flows: velocity network, flow-matching training, ODE solvers, saved flows.
+"""Per-shape flows: velocity network, flow-matching training, ODE solvers, saved and cached flows.
 
 The public names below are resolved on first access (PEP 562), so importing this package, or
-:mod:`fusereg.flow.config` and :mod:`fusereg.flow.shape_flow`, does not import torch; the modules
+:mod:`fusereg.flow.config`, :mod:`fusereg.flow.shape_flow` and :mod:`fusereg.flow.cache`, does not import torch; the modules
 that need it (model, solver, train) load when one of their names is used.
 """
 
@@ -11,9 +11,10 @@ import importlib
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
+    from fusereg.flow.cache import FlowCache, load_or_train_flow
     from fusereg.flow.config import COUPLINGS, ArchConfig, ODEConfig, TrainConfig
     from fusereg.flow.model import VelocityMLP
-    from fusereg.flow.shape_flow import ShapeFlow, train_flow
+    from fusereg.flow.shape_flow import ShapeFlow
     from fusereg.flow.solver import STEPPERS, integrate
     from fusereg.flow.train import TIME_SAMPLERS, train_velocity
 
@@ -22,7 +23,8 @@ __all__ = [
     "VelocityMLP",
     "ODEConfig",
     "ShapeFlow",
-    "train_flow",
+    "FlowCache",
+    "load_or_train_flow",
     "STEPPERS",
     "integrate",
     "COUPLINGS",
@@ -38,14 +40,15 @@ _LAZY = {
     "TrainConfig": "config",
     "COUPLINGS": "config",
     "ShapeFlow": "shape_flow",
-    "train_flow": "shape_flow",
+    "FlowCache": "cache",
+    "load_or_train_flow": "cache",
     "VelocityMLP": "model",
     "STEPPERS": "solver",
     "integrate": "solver",
     "TIME_SAMPLERS": "train",
     "train_velocity": "train",
 }
-_SUBMODULES = ("config", "model", "shape_flow", "solver", "train")
+_SUBMODULES = ("cache", "config", "model", "shape_flow", "solver", "train")
 
 
 def __getattr__(name: str):

@@ -22,7 +22,7 @@ if TYPE_CHECKING:  # torch and the modules built on it are imported where they a
 
     from fusereg.flow.model import VelocityMLP
 
-__all__ = ["ShapeFlow", "ODEConfig", "train_flow", "FORMAT"]
+__all__ = ["ShapeFlow", "ODEConfig", "FORMAT"]
 
 FORMAT = "fusereg.shape_flow/1"
 
@@ -123,32 +123,33 @@ class ShapeFlow:
         meta = {k: v for k, v in header.items() if k not in ("format", "dim", "arch")}
         return cls(model, mean, std, meta)
 
+    @classmethod
+    def train(
+        cls,
+        data: np.ndarray,
+        arch: ArchConfig = ArchConfig(),
+        cfg: TrainConfig = TrainConfig(),
+        meta: dict | None = None,
+        show_progress: bool = True,
+        desc: str = "flow",
+        init: ShapeFlow | None = None,
+    ) -> ShapeFlow:
+        """Standardize ``data`` (n, dim) (``cfg.standardize``) and train a flow onto it.
 
-def train_flow(
-    data: np.ndarray,
-    arch: ArchConfig = ArchConfig(),
-    cfg: TrainConfig = TrainConfig(),
-    meta: dict | None = None,
-    show_progress: bool = True,
-    desc: str = "flow",
-    init: ShapeFlow | None = None,
-) -> ShapeFlow:
-    """Standardize ``data`` (n, dim) (``cfg.standardize``) and train a flow onto it.
+        ``init``: fine-tune this flow instead of starting afresh; its standardization is kept, so
+        the network sees the new data in the coordinates it was trained in.
+        """
+        from fusereg import __version__
+        from fusereg.flow.train import STANDARDIZERS, train_velocity
 
-    ``init``: fine-tune this flow instead of starting afresh; its standardization is kept, so
-    the network sees the new data in the coordinates it was trained in.
-    """
-    from fusereg import __version__
-    from fusereg.flow.train import STANDARDIZERS, train_velocity
-
-    data = np.asarray(data, dtype=np.float64)
-    if init is not None:
-        if data.ndim != 2 or init.dim != data.shape[1]:
-            raise ConfigError(f"init flow has dimension {init.dim}; the data has shape {data.shape}")
-        mean, std = init.mean.numpy().astype(np.float64), init.std.numpy().astype(np.float64)
-        arch = init.model.arch
-    else:
-        mean, std = STANDARDIZERS[cfg.standardize](data)
-    model, stats = train_velocity((data - mean) / std, arch, cfg, show_progress, desc, init.model if init is not None else None)
-    info = {"train": dataclasses.asdict(cfg), "stats": stats, "version": __version__, **(meta or {})}
-    return ShapeFlow(model, mean, std, info)
+        data = np.asarray(data, dtype=np.float64)
+        if init is not None:
+            if data.ndim != 2 or init.dim != data.shape[1]:
+                raise ConfigError(f"init flow has dimension {init.dim}; the data has shape {data.shape}")
+            mean, std = init.mean.numpy().astype(np.float64), init.std.numpy().astype(np.float64)
+            arch = init.model.arch
+        else:
+            mean, std = STANDARDIZERS[cfg.standardize](data)
+        model, stats = train_velocity((data - mean) / std, arch, cfg, show_progress, desc, init.model if init is not None else None)
+        info = {"train": dataclasses.asdict(cfg), "stats": stats, "version": __version__, **(meta or {})}
+        return cls(model, mean, std, info)

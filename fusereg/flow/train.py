@@ -16,6 +16,7 @@ from fusereg.errors import ConfigError
 from fusereg.flow.config import COUPLINGS, SCHEDULES, ArchConfig, TrainConfig
 from fusereg.flow.model import VelocityMLP
 from fusereg.progress import progress
+from fusereg.tolerances import STD_FLOOR
 
 __all__ = ["TrainConfig", "train_velocity", "STANDARDIZERS", "TIME_SAMPLERS", "COUPLINGS", "SCHEDULES", "resolve_device"]
 
@@ -67,8 +68,8 @@ def ot_pairs(x0: np.ndarray, x1: np.ndarray, chunk: int) -> np.ndarray:
 #: scales all dimensions alike, so the relative geometry of the embedding is kept. Keys are
 #: ``fusereg.flow.config.STANDARDIZATIONS`` (validated there).
 STANDARDIZERS = {
-    "per_dim": lambda x: (x.mean(axis=0), x.std(axis=0) + 1e-8),
-    "isotropic": lambda x: (x.mean(axis=0), np.full(x.shape[1], x.std() + 1e-8)),
+    "per_dim": lambda x: (x.mean(axis=0), x.std(axis=0) + STD_FLOOR),
+    "isotropic": lambda x: (x.mean(axis=0), np.full(x.shape[1], x.std() + STD_FLOOR)),
     "center": lambda x: (x.mean(axis=0), np.ones(x.shape[1])),
     "none": lambda x: (np.zeros(x.shape[1]), np.ones(x.shape[1])),
 }

@@ -33,16 +33,16 @@ from pathlib import Path
 
 import numpy as np
 
+from fusereg.body.fit import BodyFit
 from fusereg.body.model import BodyParams
-from fusereg.correspondence import Correspondence
+from fusereg.correspondence.maps import Correspondence
+from fusereg.correspondence.template import TemplateCorrespondence
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding
 from fusereg.errors import FuseregError
-from fusereg.fitting import BodyFit
 from fusereg.flow.shape_flow import ShapeFlow
 from fusereg.io import atomic_path, read_json, write_json, write_npz
-from fusereg.landmarks import Landmarks, parse_landmarks
+from fusereg.landmarks.format import Landmarks, parse_landmarks
 from fusereg.shapes import ColoredShape, PointCloud, TriangleMesh
-from fusereg.template import TemplateCorrespondence
 from fusereg.viz import Picture
 
 __all__ = ["Kind", "KINDS", "kind_of", "port_types", "file_hash"]

@@ -384,7 +384,7 @@ def _execute(node: Node, key: str, input_hashes: dict, kwargs: dict, nodes_dir: 
 
 
 def _write_run(graph: Graph, paths: dict[str, Path], hashes: dict[str, str], result: RunResult) -> None:
-    from fusereg.matching import software_versions
+    from fusereg.jobs.match import software_versions
 
     write_json(
         result.out_dir / "run.json",

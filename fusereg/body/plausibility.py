@@ -1,0 +1,259 @@
+"""Is a fitted body a plausible registration of its scan? Documented tests with limits.
+
+A wrong landmark labelling (a raised hand taken for the head, left and right mirrored) does
+not stop a fit: the body still settles somewhere, and the ICP rounds pull its surface onto the
+scan's. What gives it away is where the scan and the fit still disagree, and a result that
+disagrees must never be handed over as a registration. :func:`assess_fit` measures, in metres:
+
+- ``mean_distance``: the mean distance from the scan points to the fitted surface;
+- ``far_share``: the share of scan points farther than ``far`` from it (parts the fit does not
+  explain: an arm placed where the scan has none);
+- ``part_distance``: per extremity (head top, hands, feet), the mean distance of the scan points
+  whose nearest fitted vertex lies within ``part_radius`` (geodesic, on the template) of that
+  landmark. A body fitted facing backwards has its toes in the scan's heels and its face in the
+  back of the scan's head, which the mean over the whole body dilutes;
+- ``uncovered_share``: the share of fitted vertices with no scan point within ``far``, leaving
+  out those whose nearest scan point lies on a hole's rim (parts the scanner did not see);
+- ``one_side_share``: the share of the scan's outward normals within 90 degrees of their mean.
+  A scan taken all around a body has its normals everywhere (0.47-0.61 on the body-scanner
+  scans and meshes of the benchmarks); one seen from one side (a depth camera) has them all
+  facing the camera (1.0). The far side of such a fit touches no scan point, so no test can
+  check it: on the benchmark's depth-camera scans, fits within 6 mm of the scan were 109 mm
+  from the true body. Until single-view registration is built, such a scan fails;
+- ``penetration``: for the legs, and for the arms, the share of one limb's vertices more than
+  ``penetration_depth`` inside the other (below its surface along its normal). A labelling with
+  only the feet (or hands) swapped fits a body whose legs (arms) pass through each other, and
+  its surface can still lie within millimetres of the scan's: on the FAUST scans and Anny
+  bodies of the calibration such fits had 0.4-1.8 % of a leg 3 cm deep in the other, every
+  right fit none (touching limbs press in by a centimetre or two: a foot on a knee, 2 cm).
+
+Each has a limit in :class:`PlausibilityConfig`; a fit beyond any is ``"failed"`` with the
+reasons, in words. :attr:`Verdict.score` ranks the fits of rival labellings (lower is better).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+
+from fusereg.errors import ConfigError
+from fusereg.geometry.differential import unit
+from fusereg.tolerances import DIRECTION
+
+__all__ = ["PlausibilityConfig", "Verdict", "BodyRegions", "assess_fit", "body_regions", "penetration", "one_side_share"]
+
+
+@dataclasses.dataclass(frozen=True)
+class PlausibilityConfig:
+    """Limits of :func:`assess_fit` (metres, shares in [0, 1]).
+
+    Attributes:
+        max_mean_distance: largest mean distance from scan points to the fitted surface.
+        far: a scan point (fitted vertex) farther than this from the fit (the scan) is unexplained.
+        max_far_share: largest share of unexplained scan points.
+        max_part_distance: largest mean distance around any one extremity.
+        max_uncovered_share: largest share of unexplained fitted vertices (seen parts only).
+        part_radius: geodesic radius, on the template, of each extremity's region.
+        min_part_points: an extremity region with fewer scan points is not judged (unseen).
+        penetration_depth: how deep (m) a limb's vertex must lie inside the other limb to count.
+        max_penetration: largest share of a limb's vertices that deep inside its pair.
+        max_one_side_share: largest share of the scan's normals facing one way (1 accepts a
+            scan seen from one side, whose fit cannot be checked: at your own risk).
+    """
+
+    max_mean_distance: float = 0.015
+    far: float = 0.03
+    max_far_share: float = 0.08
+    max_part_distance: float = 0.025
+    max_uncovered_share: float = 0.10
+    part_radius: float = 0.15
+    min_part_points: int = 20
+    penetration_depth: float = 0.03
+    max_penetration: float = 0.003
+    max_one_side_share: float = 0.85
+
+    def __post_init__(self):
+        for name in ("max_mean_distance", "far", "max_part_distance", "part_radius", "penetration_depth"):
+            if not getattr(self, name) > 0:
+                raise ConfigError(f"checks.{name} must be > 0 (metres), got {getattr(self, name)}")
+        for name in ("max_far_share", "max_uncovered_share", "max_penetration", "max_one_side_share"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ConfigError(f"checks.{name} must lie in [0, 1], got {getattr(self, name)}")
+        if self.min_part_points < 1:
+            raise ConfigError(f"checks.min_part_points must be >= 1, got {self.min_part_points}")
+
+
+@dataclasses.dataclass(frozen=True)
+class Verdict:
+    """The outcome of :func:`assess_fit`.
+
+    Attributes:
+        status: "ok" or "failed".
+        reasons: why it failed, one sentence each (empty when ok).
+        figures: the measured values (see module doc), lengths in mm.
+        scan_unusable: a test failed on the scan itself (seen from one side only), so no other
+            labelling or fit can pass: a registration need not try them.
+    """
+
+    status: str
+    reasons: tuple[str, ...]
+    figures: dict
+    scan_unusable: bool = False
+
+    @property
+    def ok(self) -> bool:
+        return self.status == "ok"
+
+    @property
+    def score(self) -> float:
+        """Mean distance plus the worst extremity's, in mm (lower is better): ranks rival fits."""
+        parts = [v for v in self.figures["part_distance_mm"].values() if v is not None]
+        return float(self.figures["mean_distance_mm"] + (max(parts) if parts else 0.0))
+
+    def to_dict(self) -> dict:
+        return {"status": self.status, "reasons": list(self.reasons), "figures": self.figures, "score": round(self.score, 3), "scan_unusable": self.scan_unusable}
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class BodyRegions:
+    """Parts of a body model's surface the tests look at, as (V,) bool vertex masks.
+
+    Attributes:
+        extremities: landmark name -> the vertices within ``part_radius`` (geodesic) of it.
+        limbs: "right_hand", "left_hand", "right_foot", "left_foot" -> that arm (leg): the
+            vertices nearer its hand (foot) than 0.5 (0.45) x the hand's (foot's) distance to
+            the head top, i.e. up to the shoulder (the hip).
+    """
+
+    extremities: dict
+    limbs: dict
+
+
+def body_regions(template, landmarks, part_radius: float = PlausibilityConfig.part_radius, solver=None) -> BodyRegions:
+    """The :class:`BodyRegions` of a template (its HUMAN_LANDMARKS), from heat geodesics."""
+    from fusereg.geodesics import HeatGeodesicSolver
+    from fusereg.landmarks.format import HUMAN_LANDMARKS
+
+    lm = landmarks.reorder(HUMAN_LANDMARKS)
+    solver = solver or HeatGeodesicSolver(template)
+    d = solver.distances(lm.indices)
+    head = lm.indices[0]
+    extremities = {name: d[:, k] < part_radius for k, name in enumerate(lm.names)}
+    share = {"right_hand": 0.5, "left_hand": 0.5, "right_foot": 0.45, "left_foot": 0.45}
+    limbs = {name: d[:, k] < share[name] * d[head, k] for k, name in enumerate(lm.names) if name in share}
+    return BodyRegions(extremities, limbs)
+
+
+def penetration(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray, b: np.ndarray, depth: float) -> float:
+    """Share of the vertices of region ``a`` lying more than ``depth`` inside region ``b`` of the
+    same closed surface (below b's nearest vertex along its outward normal, within 3 depths)."""
+    from scipy.spatial import cKDTree
+
+    from fusereg.geometry.differential import outward_normals
+    from fusereg.shapes import TriangleMesh
+
+    if not a.any() or not b.any():
+        return 0.0
+    normals = outward_normals(TriangleMesh(vertices, faces))
+    ib = np.flatnonzero(b)
+    gap, j = cKDTree(vertices[ib]).query(vertices[a])
+    q = ib[j]
+    below = -np.einsum("ij,ij->i", vertices[a] - vertices[q], normals[q])
+    return float(np.mean((below > depth) & (gap < 3 * depth)))
+
+
+def assess_fit(
+    points: np.ndarray,
+    vertices: np.ndarray,
+    faces: np.ndarray,
+    surface_distance: np.ndarray,
+    regions: BodyRegions,
+    boundary: np.ndarray | None = None,
+    config: PlausibilityConfig = PlausibilityConfig(),
+    normals: np.ndarray | None = None,
+) -> Verdict:
+    """Judge a fit (module doc).
+
+    Args:
+        points: (P, 3) the cleaned scan points (metres).
+        vertices, faces: (V, 3), (F, 3) the fitted body.
+        surface_distance: (P,) each scan point's distance to the fitted surface.
+        regions: the body's :class:`BodyRegions` (:func:`body_regions` of its template).
+        boundary: optional (P,) bool, the scan points on a hole's rim.
+        config: the limits.
+        normals: optional (P, 3) outward normals of the scan (``one_side_share``; not judged
+            without them).
+    """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=np.float64)
+    dist = np.asarray(surface_distance, dtype=np.float64)
+    mm = lambda v: round(1000.0 * float(v), 2)
+    _, nearest_vertex = cKDTree(vertices).query(points)
+    gap, nearest_point = cKDTree(points).query(vertices)
+    seen = np.ones(len(vertices), bool) if boundary is None else ~np.asarray(boundary, bool)[nearest_point]
+    parts = {}
+    for name, mask in regions.extremities.items():
+        sel = mask[nearest_vertex]
+        parts[name] = mm(dist[sel].mean()) if sel.sum() >= config.min_part_points else None
+    figures = {
+        "mean_distance_mm": mm(dist.mean()),
+        "far_share": round(float(np.mean(dist > config.far)), 4),
+        "part_distance_mm": parts,
+        "uncovered_share": round(float(np.mean((gap > config.far) & seen)), 4),
+        "one_side_share": None if normals is None else round(one_side_share(normals), 4),
+        "penetration": {},
+    }
+    limbs = regions.limbs
+    for pair, (r, l) in (("legs", ("right_foot", "left_foot")), ("arms", ("right_hand", "left_hand"))):
+        if r in limbs and l in limbs:
+            deep = max(
+                penetration(vertices, faces, limbs[r], limbs[l], config.penetration_depth),
+                penetration(vertices, faces, limbs[l], limbs[r], config.penetration_depth),
+            )
+            figures["penetration"][pair] = round(deep, 4)
+    reasons = []
+    if figures["mean_distance_mm"] > 1000 * config.max_mean_distance:
+        reasons.append(
+            f"the scan lies {figures['mean_distance_mm']:.1f} mm from the fitted surface on average (limit {1000 * config.max_mean_distance:.0f} mm)"
+        )
+    if figures["far_share"] > config.max_far_share:
+        reasons.append(
+            f"{figures['far_share']:.0%} of the scan points are more than {1000 * config.far:.0f} mm from the fitted surface (limit {config.max_far_share:.0%})"
+        )
+    bad = {k: v for k, v in parts.items() if v is not None and v > 1000 * config.max_part_distance}
+    if bad:
+        listed = ", ".join(f"{k} {v:.0f} mm" for k, v in bad.items())
+        reasons.append(
+            f"the fit misses the scan around {listed} (limit {1000 * config.max_part_distance:.0f} mm; a wrong labelling or a body facing the wrong way)"
+        )
+    if figures["uncovered_share"] > config.max_uncovered_share:
+        reasons.append(
+            f"{figures['uncovered_share']:.0%} of the fitted body is more than {1000 * config.far:.0f} mm from any scan point (limit {config.max_uncovered_share:.0%})"
+        )
+    crossed = {k: v for k, v in figures["penetration"].items() if v > config.max_penetration}
+    if crossed:
+        listed = ", ".join(f"{k} {v:.1%}" for k, v in crossed.items())
+        reasons.append(
+            f"the fitted body's limbs pass through each other ({listed} of a limb more than {1000 * config.penetration_depth:.0f} mm inside the other; "
+            f"limit {config.max_penetration:.1%}: a labelling with one pair's sides swapped)"
+        )
+    one_sided = figures["one_side_share"] is not None and figures["one_side_share"] > config.max_one_side_share
+    if one_sided:
+        reasons.append(
+            f"the scan sees the body from one side only ({figures['one_side_share']:.0%} of its normals face one way; limit "
+            f"{config.max_one_side_share:.0%}): the far side of the fit touches no scan point and cannot be checked "
+            "(single-view registration is not supported yet; checks.max_one_side_share=1 accepts it unchecked)"
+        )
+    return Verdict("failed" if reasons else "ok", tuple(reasons), figures, one_sided)
+
+
+def one_side_share(normals: np.ndarray) -> float:
+    """The share of ``normals`` (N, 3) within 90 degrees of their mean direction (module doc)."""
+    n = np.asarray(normals, dtype=np.float64)
+    n = unit(n)
+    mean = n.mean(axis=0)
+    if not np.linalg.norm(mean) > DIRECTION:
+        return 0.5
+    return float(np.mean(n @ (mean / np.linalg.norm(mean)) > 0))

@@ -1,0 +1,211 @@
+"""Match two shape files with FUSE and write the map, a coloured source, a picture and a summary.
+
+:func:`match_shapes` runs FUSE on shapes already in memory; :func:`match_files` loads two files
+and their landmarks, calls it, and writes into one folder (every file atomically):
+
+    correspondence.npz   target_index (N_source,) int64, distance (N_source,) float64
+    source_colored.ply   the source painted with its matched target colours
+    correspondence.png   source and target side by side (see fusereg.viz)
+    summary.json         counts, timings, the resolved config and the versions
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+
+from fusereg.correspondence.maps import Correspondence, match
+from fusereg.flow.cache import FlowCache
+from fusereg.fuse import FuseConfig, PreparedShape, embed_shape
+from fusereg.landmarks.format import Landmarks, load_landmarks
+
+__all__ = ["MatchResult", "match_shapes", "match_files", "software_versions"]
+
+log = logging.getLogger(__name__)
+
+_VERSIONED = ("numpy", "scipy", "torch", "potpourri3d", "trimesh", "pyvista", "anny")
+
+
+def software_versions() -> dict[str, str]:
+    """Versions of Python, fusereg and the packages that shape a result (absent ones left out)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    from fusereg import __version__
+
+    out = {"fusereg": __version__, "python": platform.python_version(), "platform": platform.platform()}
+    for name in _VERSIONED:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            pass
+    return out
+
+
+@dataclasses.dataclass(frozen=True, eq=False)
+class MatchResult:
+    """One FUSE map with the prepared shapes it came from.
+
+    Attributes:
+        source, target: the shapes with their embeddings and flows (see :class:`PreparedShape`).
+        correspondence: the map source -> target.
+    """
+
+    source: PreparedShape
+    target: PreparedShape
+    correspondence: Correspondence
+
+
+def match_shapes(
+    source,
+    source_landmarks: Landmarks,
+    target,
+    target_landmarks: Landmarks,
+    config: FuseConfig = FuseConfig(),
+    cache: FlowCache | None = None,
+    show_progress: bool = True,
+) -> MatchResult:
+    """Embed both shapes (flows trained or taken from ``cache``) and map source -> target by FUSE.
+
+    The flows are those of the ``match_meshes`` graph and ``bench match`` for the same shapes and
+    settings (one cache key, :func:`fusereg.flow.cache.flow_key`)."""
+    prepared = []
+    for shape, lm in ((source, source_landmarks), (target, target_landmarks)):
+        log.info("%s: %d points, embedding and flow", getattr(shape, "name", "shape"), len(shape.points))
+        prepared.append(embed_shape(shape, lm, config, cache, show_progress))
+    src, tgt = prepared
+    corr = match(src.embedded, tgt.embedded, config.ode)
+    log.info("FUSE map %s -> %s in %.2fs", src.embedded.name, tgt.embedded.name, corr.seconds)
+    return MatchResult(src, tgt, corr)
+
+
+def _landmarks(spec, shape, stem: str) -> Landmarks:
+    if isinstance(spec, Landmarks):
+        return spec.check(len(shape.points), stem)
+    return load_landmarks(spec, shape.points, shape_name=stem)
+
+
+def _write_map(out_dir: Path, source, target, corr: Correspondence) -> dict[str, Path]:
+    """Write correspondence.npz and source_colored.ply into ``out_dir`` (created if missing);
+    their paths by output name."""
+    from fusereg.io import write_npz
+    from fusereg.shapes import save_shape
+    from fusereg.viz import pulled_back_colors
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    outputs = {"correspondence": write_npz(out_dir / "correspondence.npz", target_index=corr.target_index, distance=corr.distance)}
+    colors = pulled_back_colors(target.points, corr.target_index)
+    outputs["source_colored"] = save_shape(source, out_dir / "source_colored.ply", colors=colors)
+    return outputs
+
+
+def _picture(path: Path, source, target, corr: Correspondence, source_landmarks: Landmarks, target_landmarks: Landmarks, title: str) -> Path:
+    """Draw the map source -> target, with both shapes' landmarks, into ``path``."""
+    from fusereg.viz import render_correspondence
+
+    return render_correspondence(
+        source.points,
+        getattr(source, "faces", None),
+        target.points,
+        getattr(target, "faces", None),
+        corr.target_index,
+        path,
+        source_landmarks,
+        target_landmarks,
+        title=title,
+    )
+
+
+def match_files(
+    source_path: str | Path,
+    target_path: str | Path,
+    out_dir: Path,
+    config: FuseConfig = FuseConfig(),
+    source_landmarks: str | Path | Landmarks | None = None,
+    target_landmarks: str | Path | Landmarks | None = None,
+    cache: FlowCache | None = None,
+    render: bool = True,
+    show_progress: bool = True,
+) -> dict:
+    """FUSE map between two shape files, written into ``out_dir`` (see module doc).
+
+    Args:
+        source_path, target_path: meshes or point clouds (see :func:`fusereg.shapes.load_shape`).
+        out_dir: output folder, created if missing (an existing file there is refused before
+            any work).
+        config: FUSE settings.
+        source_landmarks: landmarks JSON of the source (a per-shape table is looked up by the
+            file's stem; see :mod:`fusereg.landmarks.format`), or :class:`Landmarks`.
+        target_landmarks: the same for the target (default: ``source_landmarks``).
+        cache: flow cache (None: always train, store nothing).
+        render: also write ``correspondence.png``.
+        show_progress: show training progress bars.
+
+    Returns:
+        The summary also written to ``summary.json``.
+    """
+    from fusereg.correspondence.metrics import coverage
+    from fusereg.io import check_output_path, write_json
+    from fusereg.shapes import load_shape
+
+    if source_landmarks is None:
+        raise ValueError("source_landmarks is required: a landmarks JSON file or Landmarks")
+    target_landmarks = source_landmarks if target_landmarks is None else target_landmarks
+    source_path, target_path = Path(source_path), Path(target_path)
+    out_dir = check_output_path(out_dir)
+    t_start = time.perf_counter()
+
+    source, target = load_shape(source_path), load_shape(target_path)
+    src_lm = _landmarks(source_landmarks, source, source_path.stem)
+    tgt_lm = _landmarks(target_landmarks, target, target_path.stem)
+    load_s = time.perf_counter() - t_start
+
+    result = match_shapes(source, src_lm, target, tgt_lm, config, cache, show_progress)
+    corr = result.correspondence
+
+    t0 = time.perf_counter()
+    outputs = _write_map(out_dir, source, target, corr)
+    write_s = time.perf_counter() - t0
+
+    render_s = 0.0
+    if render:
+        t0 = time.perf_counter()
+        order = config.embedding.landmarks
+        title = f"FUSE: {source_path.name} -> {target_path.name}"
+        outputs["picture"] = _picture(out_dir / "correspondence.png", source, target, corr, src_lm.reorder(order), tgt_lm.reorder(order), title)
+        render_s = time.perf_counter() - t0
+
+    summary = {
+        "source": str(source_path),
+        "target": str(target_path),
+        "method": corr.method,
+        "n_source": len(source.points),
+        "n_target": len(target.points),
+        "source_kind": type(source).__name__,
+        "target_kind": type(target).__name__,
+        "landmarks": list(config.embedding.landmarks),
+        "coverage": coverage(corr.target_index, len(target.points)),
+        "mean_match_distance": float(np.mean(corr.distance)),
+        "flows_cached": {"source": result.source.cached, "target": result.target.cached},
+        "timings_s": {
+            "load": load_s,
+            "geodesics_source": result.source.geodesics_s,
+            "geodesics_target": result.target.geodesics_s,
+            "train_source": result.source.train_s,
+            "train_target": result.target.train_s,
+            "match": corr.seconds,
+            "write": write_s,
+            "render": render_s,
+            "total": time.perf_counter() - t_start,
+        },
+        "outputs": {**{k: str(v) for k, v in outputs.items()}, "summary": str(out_dir / "summary.json")},
+        "config": config.to_dict(),
+        "versions": software_versions(),
+    }
+    write_json(out_dir / "summary.json", summary)
+    log.info("wrote %s", out_dir)
+    return summary

@@ -1,0 +1,265 @@
+"""Body steps as stages: the model's template, the fit, re-posing, the verdict, the fit's own map, pictures."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+
+from fusereg.body.fit import BodyFit, FitConfig
+from fusereg.body.plausibility import PlausibilityConfig
+from fusereg.correspondence.template import TemplateCorrespondence
+from fusereg.errors import ConfigError, FuseregError
+from fusereg.landmarks.format import Landmarks
+from fusereg.shapes import ColoredShape, PointCloud, Surface, TriangleMesh
+from fusereg.viz import Picture
+
+log = logging.getLogger(__name__)
+
+# -- body models ----------------------------------------------------------------------------------
+
+BodyName = Literal["anny", "smplx"]
+
+
+Gender = Literal["neutral", "male", "female"]
+
+
+def _body(body: str, model_file: Path | None, gender: str):
+    """The body model (built once per process); SMPL-X needs the user's model file."""
+    from fusereg.body import create_body
+
+    if body == "smplx":
+        if model_file is None:
+            raise ConfigError(
+                "the smplx body needs its model file: pass --input body_model=DIR/SMPLX_NEUTRAL.npz (SMPL-X npz "
+                "files come from https://smpl-x.is.tue.mpg.de after registration); body=anny needs nothing"
+            )
+        return create_body("smplx", model_path=str(model_file), gender=gender)
+    return create_body(body)
+
+
+def body_template(model_file: Path | None = None, *, body: BodyName = "anny", gender: Gender = "neutral") -> tuple[TriangleMesh, Landmarks]:
+    """The body model's template (its mean body in the rest pose) and the template's landmarks."""
+    model = _body(body, model_file, gender)
+    template = model.template()
+    return template, model.landmarks(template)
+
+
+def fit_body(
+    scan: Surface,
+    correspondence: TemplateCorrespondence,
+    model_file: Path | None = None,
+    scan_landmarks: Landmarks | None = None,
+    template_landmarks: Landmarks | None = None,
+    *,
+    body: BodyName = "anny",
+    gender: Gender = "neutral",
+    fit: FitConfig = FitConfig(),
+) -> BodyFit:
+    """Fit the body model to the scan by MSE on its template correspondences (see fusereg.body.fit).
+
+    The scan's outward normals give the refine rounds' point-to-plane distances, and its hole
+    rims (:func:`fusereg.body.fit.scan_boundary`; on a mesh, the vertices of edges with one
+    triangle) the body parts the scanner did not see. With ``fit.landmark_weight`` > 0, the
+    scan's landmarks (indices into its points) pull the template's (model vertices) of the same
+    names: the graph gives the extremities both embeddings are built on, whose definitions agree.
+    """
+    from fusereg.body import fit as body_fit
+    from fusereg.geometry.differential import outward_normals
+
+    model = _body(body, model_file, gender)
+    c = correspondence
+    normals = outward_normals(scan)
+    boundary = _rims(scan, normals) if fit.model_to_scan > 0 else None
+    pairs = None
+    if fit.landmark_weight > 0 and scan_landmarks is not None and template_landmarks is not None:
+        names = [n for n in template_landmarks.names if n in scan_landmarks.names]
+        pairs = (template_landmarks.reorder(names).indices, scan.points[scan_landmarks.reorder(names).indices])
+    return body_fit.fit_body(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary, landmarks=pairs)
+
+
+def _rims(scan: Surface, normals: np.ndarray | None = None) -> np.ndarray:
+    """(P,) bool: the scan points on a hole's rim (a mesh's boundary edges; a cloud's
+    :func:`fusereg.body.fit.scan_boundary`)."""
+    from fusereg.body.fit import scan_boundary
+    from fusereg.geometry.differential import outward_normals
+    from fusereg.geometry.topology import boundary_vertices
+
+    if isinstance(scan, TriangleMesh):
+        return boundary_vertices(scan.faces, len(scan.points))
+    return scan_boundary(scan.points, outward_normals(scan) if normals is None else normals)
+
+
+def repose_scan(
+    scan: Surface,
+    correspondence: TemplateCorrespondence,
+    fit: BodyFit,
+    model_file: Path | None = None,
+    pose_file: Path | None = None,
+    *,
+    body: BodyName = "anny",
+    gender: Gender = "neutral",
+    pose: Literal["rest", "T", "A"] = "T",  # fusereg.body.NAMED_POSES
+    method: Literal["lbs", "offsets"] = "lbs",
+    attach: Literal["fitted_surface", "correspondence"] = "fitted_surface",
+) -> ColoredShape:
+    """The scan moved into a target pose (``pose_file`` wins over the named ``pose``); see fusereg.body.repose.
+
+    ``attach``: each scan point follows the body at its nearest point on the fitted surface
+    (default: within millimetres of the scan, so it picks the right body part far more often than
+    the dense map, whose points can be centimetres off) or at its template correspondence.
+    Coloured by the body point each scan point follows; a mesh scan stays a mesh.
+    """
+    from fusereg.body import repose
+    from fusereg.viz import correspondence_colors
+
+    model = _body(body, model_file, gender)
+    target = model.load_pose(pose_file) if pose_file is not None else model.named_pose(pose)
+    if attach == "fitted_surface":
+        tri, bary = fit.surface_triangle, fit.surface_barycentric
+    else:
+        tri, bary = correspondence.triangle, correspondence.barycentric
+    moved = repose.repose_scan(model, fit.params, scan.points, tri, bary, target, method)
+    colors = correspondence_colors(np.vstack([moved.body.vertices, moved.points]))[len(moved.body.vertices) :]
+    name = f"{scan.name}_{method}"
+    shape = TriangleMesh(moved.points, scan.faces, name=name) if isinstance(scan, TriangleMesh) else PointCloud(moved.points, name=name)
+    return ColoredShape(shape, colors)
+
+
+def assess_registration(scan: Surface, fit: BodyFit, template: TriangleMesh, template_landmarks: Landmarks, *, checks: PlausibilityConfig = PlausibilityConfig()) -> dict:
+    """Is the fit a plausible registration of the scan? The tests and limits of
+    :mod:`fusereg.body.plausibility`; ``status`` "ok" or "failed" with the reasons."""
+    from fusereg.body.plausibility import assess_fit, body_regions
+    from fusereg.geometry.differential import outward_normals
+
+    regions = body_regions(template, template_landmarks, checks.part_radius)
+    # A cloud's cleanup already oriented its normals outward (one_side_share normalizes them).
+    normals = outward_normals(scan) if isinstance(scan, TriangleMesh) else scan.normals
+    return assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks, normals).to_dict()
+
+
+def fit_correspondence(scan: Surface, fit: BodyFit, template: TriangleMesh, *, scale: float = 0.02) -> TemplateCorrespondence:
+    """The correspondence the fit gives: each scan point's closest point on the fitted body, whose
+    triangles are the template's, so the same triangle and barycentric weights place it on the
+    template (the fit found them: ``fit.surface_triangle``, ``fit.surface_barycentric``).
+    ``distance`` is that closest-point distance (metres) and ``confidence``
+    ``exp(-(distance / scale)^2 / 2)``."""
+    import time
+
+    from fusereg.shapes import surface_points
+
+    t0 = time.perf_counter()
+    if len(fit.surface_triangle) != len(scan.points):
+        raise FuseregError(f"fit_correspondence: a fit of {len(fit.surface_triangle)} scan points, but the scan {scan.name!r} has {len(scan.points)}")
+    tri, bary, dist = fit.surface_triangle, fit.surface_barycentric, fit.surface_distance
+    points = surface_points(template.vertices, template.faces, tri, bary)
+    corners = template.faces[tri]
+    vertex = corners[np.arange(len(tri)), np.argmax(bary, axis=1)]
+    confidence = np.exp(-0.5 * (dist / scale) ** 2)
+    return TemplateCorrespondence(tri, bary, points, vertex, dist, confidence, "fit", time.perf_counter() - t0)
+
+
+def fitted_landmarks(scan: Surface, fit: BodyFit, template_landmarks: Landmarks) -> dict:
+    """The template's landmarks read off the fitted body: their positions (metres, the cleaned
+    scan's frame), the nearest scan point of each and its distance."""
+    from scipy.spatial import cKDTree
+
+    lm = template_landmarks
+    positions = fit.vertices[lm.indices]
+    gap, nearest = cKDTree(scan.points).query(positions)
+    return {
+        "names": list(lm.names),
+        "positions": positions.tolist(),
+        "scan_indices": nearest.tolist(),
+        "scan_distance_mm": [round(1000 * float(g), 2) for g in gap],
+    }
+
+
+def render_body_fit(scan: Surface, fit: BodyFit, scan_landmarks: Landmarks | None = None) -> Picture:
+    """Picture: the fitted body (grey) with the scan points over it, front and back."""
+    from fusereg import viz
+
+    up, front = viz.body_view(scan.points, scan_landmarks)
+    title = f"{fit.params.model} fit: mean scan-to-surface {1000 * fit.surface_distance.mean():.1f} mm"
+    return viz.picture_of(viz.render_overlay, fit.vertices, fit.faces, scan.points, title=title, up=up, front=front)
+
+
+def render_fit_residuals(scan: Surface, fit: BodyFit, scan_landmarks: Landmarks | None = None) -> Picture:
+    """Heat map on the scan: each point's distance to the fitted surface, in mm."""
+    from fusereg import viz
+
+    up, front = viz.body_view(scan.points, scan_landmarks)
+    values = 1000 * fit.surface_distance
+    return viz.picture_of(viz.render_error, scan.points, None, values, title=f"scan to fitted surface (mm): {scan.name}", label="mm", up=up, front=front)
+
+
+def render_reposed(reposed: ColoredShape, template: TriangleMesh, template_landmarks: Landmarks | None = None) -> Picture:
+    """Picture of a re-posed scan (in template colours), viewed like the template body."""
+    from fusereg import viz
+
+    up, front = viz.body_view(template.vertices, template_landmarks)
+    return viz.picture_of(
+        viz.render_overlay, None, None, reposed.shape.points, colors=reposed.colors, title=f"re-posed scan: {reposed.shape.name}", up=up, front=front
+    )
+
+
+def summarize_body_fit(
+    fit: BodyFit,
+    correspondence: TemplateCorrespondence,
+    verdict: dict | None = None,
+    landmarks_report: dict | None = None,
+    model_file: Path | None = None,
+    *,
+    body: BodyName = "anny",
+    gender: Gender = "neutral",
+) -> dict:
+    """Figures of a fit without ground truth (mm): residuals, scan-to-surface distances, time,
+    parameters; with ``verdict`` (:func:`assess_registration`), its ``status`` and ``reasons``;
+    with ``landmarks_report``, the landmark detection's confidence and margins."""
+    model = _body(body, model_file, gender)
+    mm = lambda a: round(float(1000 * a), 3)
+    out = {}
+    if verdict is not None:
+        out.update(status=verdict["status"], reasons=verdict["reasons"], checks=verdict["figures"], check_score=verdict["score"])
+        out["scan_unusable"] = bool(verdict.get("scan_unusable", False))
+    if landmarks_report is not None:
+        keys = ("source", "confidence", "parts", "chosen", "alternatives", "up", "front")
+        out["landmarks"] = {k: landmarks_report[k] for k in keys if k in landmarks_report}
+    return out | {
+        "model": fit.params.model,
+        "points": len(fit.residual),
+        "correspondence_residual_mm": {"mean": mm(fit.residual.mean()), "median": mm(np.median(fit.residual))},
+        "scan_to_surface_mm": {
+            "mean": mm(fit.surface_distance.mean()),
+            "median": mm(np.median(fit.surface_distance)),
+            "p95": mm(np.percentile(fit.surface_distance, 95)),
+        },
+        "share_downweighted": float(np.mean(fit.weight < 0.5 * correspondence.confidence)),
+        "fit_seconds": round(fit.seconds, 2),
+        "losses": fit.losses,
+        "params": fit.params.to_dict(model),
+    }
+
+
+def fit_distances(fit: BodyFit) -> np.ndarray:
+    """(P,) each scan point's distance to the fitted body's surface, metres (``fit.surface_distance``)."""
+    return fit.surface_distance
+
+
+#: name -> (function, output names, version). Bump a version when a stage's results change meaning.
+STAGES = {
+    "body_template": (body_template, ("template", "landmarks"), 1),
+    # fit_body: 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads; 4: landmark term; 5: keeps the closest surface points
+    "fit_body": (fit_body, ("fit",), 5),
+    "repose_scan": (repose_scan, ("reposed",), 2),
+    "render_body_fit": (render_body_fit, ("picture",), 1),
+    "render_fit_residuals": (render_fit_residuals, ("picture",), 1),
+    "render_reposed": (render_reposed, ("picture",), 1),
+    "summarize_body_fit": (summarize_body_fit, ("summary",), 3),  # 2: status, reasons, landmark margins; 3: scan_unusable
+    "assess_registration": (assess_registration, ("verdict",), 3),  # 2: limbs passing through each other; 3: one-sided scans
+    "fit_correspondence": (fit_correspondence, ("correspondence",), 1),
+    "fitted_landmarks": (fitted_landmarks, ("landmarks",), 1),
+    "fit_distances": (fit_distances, ("distances",), 1),
+}

@@ -1,0 +1,172 @@
+"""fusereg.body.plausibility: each documented test passes a fit that explains its scan and fails one that does not."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from fusereg.body.fit import closest_surface
+from fusereg.body.plausibility import BodyRegions, PlausibilityConfig, Verdict, assess_fit, body_regions, one_side_share, penetration
+from fusereg.errors import ConfigError
+from fusereg.landmarks.format import HUMAN_LANDMARKS, Landmarks
+from fusereg.shapes import TriangleMesh
+
+
+@pytest.fixture(scope="module")
+def body():
+    """An ellipsoid 1.7 m tall as the fitted body, five 'extremities' on it, and their regions."""
+    m = trimesh.creation.icosphere(subdivisions=4)
+    mesh = TriangleMesh(m.vertices * [0.3, 0.2, 0.85], m.faces, name="body")
+    dirs = np.array([[0, 0, 1.0], [-1, 0, 0.3], [-0.3, 0, -1], [0.3, 0, -1], [1, 0, 0.3]])
+    unit = m.vertices / np.linalg.norm(m.vertices, axis=1, keepdims=True)
+    lm = Landmarks(HUMAN_LANDMARKS, np.argmax(unit @ (dirs / np.linalg.norm(dirs, axis=1, keepdims=True)).T, axis=0))
+    return mesh, lm, body_regions(mesh, lm, 0.15)
+
+
+def _scan(mesh, n=6000, noise=0.002, seed=0):
+    rng = np.random.default_rng(seed)
+    s = mesh.sample(n, rng)
+    return s.points + rng.normal(0, noise, s.points.shape)
+
+
+def _nearest(mesh, points) -> np.ndarray:
+    from scipy.spatial import cKDTree
+
+    return cKDTree(mesh.vertices).query(points)[1]
+
+
+def _judge(mesh, regions, points, boundary=None, config=None) -> Verdict:
+    config = config or PlausibilityConfig()
+    dist = closest_surface(mesh.vertices, mesh.faces, points)[2]
+    return assess_fit(points, mesh.vertices, mesh.faces, dist, regions, boundary, config)
+
+
+def test_regions_surround_each_landmark(body):
+    _, lm, regions = body
+    assert isinstance(regions, BodyRegions) and list(regions.extremities) == list(HUMAN_LANDMARKS)
+    for name, i in zip(lm.names, lm.indices):
+        assert regions.extremities[name][i] and 0.005 < regions.extremities[name].mean() < 0.2
+    assert sorted(regions.limbs) == ["left_foot", "left_hand", "right_foot", "right_hand"]
+    for name, mask in regions.limbs.items():
+        assert mask[lm.indices[lm.names.index(name)]] and not mask[lm.indices[0]]
+
+
+def test_a_fit_that_explains_its_scan_is_ok(body):
+    mesh, _, regions = body
+    verdict = _judge(mesh, regions, _scan(mesh))
+    assert verdict.ok and verdict.reasons == () and verdict.status == "ok"
+    f = verdict.figures
+    assert f["mean_distance_mm"] < 3 and f["far_share"] == 0 and f["uncovered_share"] < 0.01
+    assert all(v is not None and v < 5 for v in f["part_distance_mm"].values())
+    d = verdict.to_dict()
+    assert d["status"] == "ok" and d["score"] == pytest.approx(verdict.score, abs=1e-3)
+
+
+def test_a_scan_far_from_the_fit_fails_with_its_reasons(body):
+    mesh, _, regions = body
+    verdict = _judge(mesh, regions, _scan(mesh) * 1.1)  # 8 cm taller, 3 cm wider: a wrong shape
+    assert not verdict.ok
+    assert any("on average" in r for r in verdict.reasons) and any("more than 30 mm" in r for r in verdict.reasons)
+
+
+def test_a_misfit_extremity_fails_though_the_mean_is_fine(body):
+    mesh, _, regions = body
+    points = _scan(mesh)
+    # The 'right foot' of the scan points the other way: its points 5 cm off the fit.
+    points[regions.extremities["right_foot"][_nearest(mesh, points)]] += [0.0, 0.05, 0.0]
+    verdict = _judge(mesh, regions, points)
+    assert verdict.figures["mean_distance_mm"] < 15
+    assert not verdict.ok and any("right_foot" in r for r in verdict.reasons)
+    assert verdict.score > _judge(mesh, regions, _scan(mesh)).score
+
+
+def test_a_body_part_with_no_scan_fails_unless_unseen(body):
+    mesh, _, regions = body
+    points = _scan(mesh)
+    keep = points[:, 2] < 0.5  # the scan lacks the top of the body
+    verdict = _judge(mesh, regions, points[keep])
+    assert not verdict.ok and any("of the fitted body" in r for r in verdict.reasons)
+    assert verdict.figures["part_distance_mm"]["head_top"] is None  # no scan points there: not judged
+    # The same cut marked as a hole's rim: the top is unseen, not missing.
+    rim = points[keep][:, 2] > 0.47
+    unseen = _judge(mesh, regions, points[keep], boundary=rim)
+    assert unseen.figures["uncovered_share"] < verdict.figures["uncovered_share"] / 4
+
+
+def test_a_scan_seen_from_one_side_fails_as_unusable(body):
+    # A depth camera sees the front: its outward normals all face it, and the far side of any fit
+    # is unchecked. An all-round scan has its normals everywhere.
+    mesh, _, regions = body
+    rng = np.random.default_rng(0)
+    s = mesh.sample(6000, rng)
+    normals = s.points / np.array([0.3, 0.2, 0.85]) ** 2  # the ellipsoid's outward normals
+    everywhere = _judge_with_normals(mesh, regions, s.points, normals)
+    assert everywhere.ok and 0.4 < everywhere.figures["one_side_share"] < 0.65 and not everywhere.scan_unusable
+    front = normals[:, 1] < 0  # what a camera on -y sees
+    one_side = _judge_with_normals(mesh, regions, s.points[front], normals[front], PlausibilityConfig(max_uncovered_share=1.0))
+    assert one_side.figures["one_side_share"] > 0.95 and one_side.scan_unusable and not one_side.ok
+    assert any("sees the body from one side only" in r for r in one_side.reasons)
+    accepted = _judge_with_normals(mesh, regions, s.points[front], normals[front], PlausibilityConfig(max_uncovered_share=1.0, max_one_side_share=1.0))
+    assert not accepted.scan_unusable and not any("one side" in r for r in accepted.reasons)
+    assert one_side_share(np.zeros((3, 3))) == 0.5  # no direction: not one-sided
+
+
+def _judge_with_normals(mesh, regions, points, normals, config=None) -> Verdict:
+    dist = closest_surface(mesh.vertices, mesh.faces, points)[2]
+    return assess_fit(points, mesh.vertices, mesh.faces, dist, regions, None, config or PlausibilityConfig(), normals)
+
+
+def test_an_extremity_without_scan_points_is_not_judged(body):
+    mesh, _, regions = body
+    points = _scan(mesh)
+    verdict = _judge(mesh, regions, points[~regions.extremities["left_hand"][_nearest(mesh, points)]], config=PlausibilityConfig(max_uncovered_share=1.0))
+    assert verdict.figures["part_distance_mm"]["left_hand"] is None and verdict.ok
+
+
+def _two_balls(gap: float) -> tuple[TriangleMesh, np.ndarray, np.ndarray]:
+    """One mesh of two 10 cm balls whose centres are 0.2 + gap apart (gap < 0: they overlap)."""
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.1)
+    n = len(ball.vertices)
+    v = np.vstack([ball.vertices, ball.vertices + [0.2 + gap, 0, 0]])
+    a = np.arange(2 * n) < n
+    return TriangleMesh(v, np.vstack([ball.faces, ball.faces + n]), name="balls"), a, ~a
+
+
+def test_penetration_counts_limbs_deep_in_each_other_not_touching_ones():
+    deep, a, b = _two_balls(-0.08)  # 8 cm of one inside the other
+    assert penetration(deep.vertices, deep.faces, a, b, 0.02) > 0.05
+    pressed, a, b = _two_balls(-0.005)  # pressed 5 mm together, as a hand on a hip
+    assert penetration(pressed.vertices, pressed.faces, a, b, 0.02) == 0.0
+    apart, a, b = _two_balls(0.1)
+    assert penetration(apart.vertices, apart.faces, a, b, 0.02) == 0.0
+
+
+def test_limbs_through_each_other_fail_the_fit(body):
+    _, _, regions = body
+    balls, a, b = _two_balls(-0.08)
+    crossed = BodyRegions(regions.extremities, {"right_foot": a, "left_foot": b})
+    points = _scan(balls, 4000, 0.0)
+    dist = closest_surface(balls.vertices, balls.faces, points)[2]
+    verdict = assess_fit(points, balls.vertices, balls.faces, dist, crossed, config=PlausibilityConfig(max_uncovered_share=1.0, max_part_distance=1.0))
+    assert verdict.figures["penetration"]["legs"] > 0.05 and "arms" not in verdict.figures["penetration"]
+    assert not verdict.ok and any("pass through each other" in r for r in verdict.reasons)
+
+
+@pytest.mark.parametrize(
+    "key, value",
+    [
+        ("max_mean_distance", 0.0),
+        ("far", -1.0),
+        ("max_far_share", 1.5),
+        ("max_uncovered_share", -0.1),
+        ("part_radius", 0.0),
+        ("min_part_points", 0),
+        ("penetration_depth", 0.0),
+        ("max_penetration", 2.0),
+        ("max_one_side_share", 1.5),
+    ],
+)
+def test_limits_are_validated(key, value):
+    with pytest.raises(ConfigError, match=f"checks.{key}"):
+        PlausibilityConfig(**{key: value})

@@ -1,0 +1,72 @@
+"""fusereg.jobs.match: FUSE between shapes in memory and between files, across representations."""
+
+import json
+
+import numpy as np
+import pytest
+
+from fusereg.correspondence.metrics import euclidean_errors
+from fusereg.flow.cache import FlowCache
+from fusereg.jobs.match import MatchResult, match_files, match_shapes, software_versions
+
+
+def test_match_shapes(make_capsule, capsule_landmarks, tiny_fuse_config, tmp_path):
+    src, tgt = make_capsule(0), make_capsule(1)
+    cache = FlowCache(tmp_path)
+    result = match_shapes(src, capsule_landmarks, tgt, capsule_landmarks, tiny_fuse_config, cache, show_progress=False)
+    assert isinstance(result, MatchResult)
+    assert result.correspondence.method == "fuse" and result.correspondence.target_index.shape == (578,)
+    assert result.source.shape is src and result.target.shape is tgt
+    assert euclidean_errors(result.correspondence.target_index, np.arange(578), tgt.points).mean() < 0.1
+    again = match_shapes(src, capsule_landmarks, tgt, capsule_landmarks, tiny_fuse_config, cache, show_progress=False)
+    assert again.source.cached and again.target.cached
+    np.testing.assert_array_equal(again.correspondence.target_index, result.correspondence.target_index)
+
+
+def test_match_a_point_cloud_file_to_a_mesh_file(ellipsoid, tiny_fuse_config, tmp_path):
+    from fusereg.shapes import save_shape
+
+    mesh, lm = ellipsoid
+    cloud_path = tmp_path / "scan.npy"
+    np.save(cloud_path, mesh.vertices)  # the mesh's vertices as a scan, same point order
+    mesh_path = save_shape(mesh, tmp_path / "template.ply")
+    out = tmp_path / "out"
+    summary = match_files(cloud_path, mesh_path, out, tiny_fuse_config, source_landmarks=lm, render=False, show_progress=False)
+    assert summary["source_kind"] == "PointCloud" and summary["target_kind"] == "TriangleMesh"
+    assert summary["n_source"] == summary["n_target"] == 642
+    assert summary["flows_cached"] == {"source": False, "target": False}
+    assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(summary))
+    assert sorted(p.name for p in out.iterdir()) == ["correspondence.npz", "source_colored.ply", "summary.json"]
+    with np.load(out / "correspondence.npz") as z:
+        idx = z["target_index"]
+    assert euclidean_errors(idx, np.arange(642), mesh.vertices).mean() < 0.05
+
+
+def test_landmarks_are_required(capsule_dataset, tmp_path):
+    with pytest.raises(ValueError, match="source_landmarks is required"):
+        match_files(capsule_dataset / "capsule_0.off", capsule_dataset / "capsule_1.off", tmp_path)
+
+
+def test_landmark_objects_are_checked_against_the_shape(capsule_dataset, capsule_landmarks, tmp_path):
+    from fusereg.errors import LandmarkError
+    from fusereg.landmarks.format import Landmarks
+
+    far = Landmarks(capsule_landmarks.names, capsule_landmarks.indices + 1000)
+    with pytest.raises(LandmarkError, match="capsule_0"):
+        match_files(capsule_dataset / "capsule_0.off", capsule_dataset / "capsule_1.off", tmp_path / "o", source_landmarks=far)
+
+
+def test_software_versions():
+    v = software_versions()
+    assert {"fusereg", "python", "platform", "numpy", "torch"} <= set(v)
+
+
+def test_match_files_checks_its_folder_first(capsule_dataset, tmp_path, monkeypatch):
+    from fusereg.errors import FuseregError
+    from fusereg.jobs import match
+
+    monkeypatch.setattr(match, "match_shapes", lambda *a, **k: pytest.fail("computed before checking the output folder"))
+    file = tmp_path / "f"
+    file.write_text("")
+    with pytest.raises(FuseregError, match=f"output folder {file} is an existing file, not a folder"):
+        match.match_files(capsule_dataset / "capsule_0.off", capsule_dataset / "capsule_1.off", file, source_landmarks=capsule_dataset / "landmarks.json")
