@@ -22,7 +22,14 @@ gradients of their distance fields) and n the outward normal, the extra coordina
 
 is about +w on the front and -w on the back. It is intrinsic given a consistent outward
 orientation (fusereg orients closed meshes by their signed volume, other shapes away from their
-centroid) and costs no further solves. Set the weight to 0 for the paper's pure GFE.
+centroid) and costs no further solves. Set the weight to 0 for the paper's pure GFE. Inside a
+volume (:class:`~fusereg.volume.tetmesh.TetMesh`), n is the direction away from the nearest
+boundary (minus the gradient of the depth below; the surface's own normal on the boundary).
+
+Depth channel (volumes only, ``depth_weight`` > 0, also beyond the paper): distances to five
+extremities cannot tell a point under the skin from one deep inside the torso at the same
+distances; the depth below the boundary, ``w_d * depth(p) / s`` (s the GFE's scale, so it is as
+pose-invariant as the GFE), can. It costs one more solve (heat from the whole boundary).
 """
 
 from __future__ import annotations
@@ -66,6 +73,7 @@ class EmbeddingSpec:
             :class:`~fusereg.geodesics.HeatGeodesicSolver`.
         orientation_weight: weight w of the front/back orientation channel (0: pure GFE).
         orientation_landmarks: the (up, right, left) landmarks that define it.
+        depth_weight: weight w_d of the depth channel on volumes (0: off; surfaces have none).
     """
 
     landmarks: tuple[str, ...] = ("head_top", "right_hand", "right_foot", "left_foot", "left_hand")
@@ -74,6 +82,7 @@ class EmbeddingSpec:
     cloud_normal_angle: float = 90.0
     orientation_weight: float = 0.2
     orientation_landmarks: tuple[str, str, str] = ("head_top", "right_hand", "left_hand")
+    depth_weight: float = 1.0
 
     def __post_init__(self):
         object.__setattr__(self, "landmarks", tuple(self.landmarks))
@@ -86,6 +95,8 @@ class EmbeddingSpec:
         if not 0 < self.cloud_normal_angle <= 180:
             raise ConfigError(f"cloud_normal_angle must lie in (0, 180] degrees, got {self.cloud_normal_angle}")
         object.__setattr__(self, "orientation_landmarks", tuple(self.orientation_landmarks))
+        if self.depth_weight < 0:
+            raise ConfigError(f"depth_weight must be >= 0, got {self.depth_weight}")
         if self.orientation_weight < 0:
             raise ConfigError(f"orientation_weight must be >= 0, got {self.orientation_weight}")
         if self.orientation_weight > 0:
@@ -104,8 +115,13 @@ class EmbeddingSpec:
 
     @property
     def dim(self) -> int:
-        """Embedding dimension: one per landmark, plus the orientation channel when enabled."""
+        """Embedding dimension on a surface: one per landmark, plus the orientation channel when enabled."""
         return len(self.landmarks) + (self.orientation_weight > 0)
+
+    @property
+    def volume_dim(self) -> int:
+        """Embedding dimension on a volume: :attr:`dim`, plus the depth channel when enabled."""
+        return self.dim + (self.depth_weight > 0)
 
     def to_dict(self) -> dict:
         return {
@@ -115,6 +131,7 @@ class EmbeddingSpec:
             "cloud_normal_angle": self.cloud_normal_angle,
             "orientation_weight": self.orientation_weight,
             "orientation_landmarks": list(self.orientation_landmarks),
+            "depth_weight": self.depth_weight,
         }
 
     @classmethod
@@ -129,8 +146,8 @@ class GeodesicEmbedding:
     """A shape's GFE at its points.
 
     Attributes:
-        values: (N, spec.dim) normalized geodesic distances (dimensionless), then the orientation
-            channel when enabled.
+        values: (N, spec.dim or spec.volume_dim) normalized geodesic distances (dimensionless), then the
+            orientation channel and (volumes) the depth channel when enabled.
         scale: s, in the shape's units: raw distance = values * scale.
         spec: how it was computed.
     """
@@ -162,16 +179,23 @@ def compute_gfe(
     if not scale > 0:
         raise ConfigError(f"{getattr(shape, 'name', 'shape')}: GFE scale is {scale}; are the landmarks distinct?")
     values = dist / scale
+    # A volume (tets) has a depth below its boundary: the depth channel, and the outward
+    # direction the orientation channel needs inside.
+    depth = solver.boundary_depth() if hasattr(shape, "tets") else None
     if spec.orientation_weight > 0:
         up, right, left = (dist[:, spec.landmarks.index(n)] for n in spec.orientation_landmarks)
-        values = np.column_stack([values, spec.orientation_weight * orientation_channel(shape, up, right, left)])
+        values = np.column_stack([values, spec.orientation_weight * orientation_channel(shape, up, right, left, depth)])
+    if depth is not None and spec.depth_weight > 0:
+        values = np.column_stack([values, spec.depth_weight * depth / scale])
     return GeodesicEmbedding(values.astype(np.float64), scale, spec)
 
 
-def orientation_channel(shape, d_up: np.ndarray, d_right: np.ndarray, d_left: np.ndarray) -> np.ndarray:
-    """(N,) n . (u x (r - l)) / 2 from three distance fields (see module doc); in [-1, 1]."""
-    from fusereg.geometry.differential import field_gradients, outward_normals, unit
+def orientation_channel(shape, d_up: np.ndarray, d_right: np.ndarray, d_left: np.ndarray, depth: np.ndarray | None = None) -> np.ndarray:
+    """(N,) n . (u x (r - l)) / 2 from three distance fields (see module doc); in [-1, 1].
+    ``depth`` (N,): on a volume, the depth below its boundary, whose descent gives n inside."""
+    from fusereg.geometry.differential import field_gradients, outward_normals, unit, volume_outward
 
     grads = field_gradients(shape, np.column_stack([d_up, d_right, d_left]))  # (N, 3, 3)
     u, r, l = (unit(-grads[:, k]) for k in range(3))
-    return 0.5 * np.einsum("ij,ij->i", outward_normals(shape), np.cross(u, r - l))
+    n = outward_normals(shape) if depth is None else volume_outward(shape, depth)
+    return 0.5 * np.einsum("ij,ij->i", n, np.cross(u, r - l))

@@ -84,18 +84,24 @@ SHARED_SOLVERS = 2
 _shared: OrderedDict[str, HeatGeodesicSolver] = OrderedDict()
 
 
-def shared_solver(shape: TriangleMesh | PointCloud, t_coef: float = 1.0, robust: bool = True, cloud_normal_angle: float = 180.0) -> HeatGeodesicSolver:
-    """The :class:`HeatGeodesicSolver` for ``shape`` and these settings, built once and reused
+def shared_solver(shape, t_coef: float = 1.0, robust: bool = True, cloud_normal_angle: float = 180.0) -> HeatGeodesicSolver:
+    """The :class:`HeatGeodesicSolver` for ``shape`` and these settings (on a volume, a
+    :class:`~fusereg.volume.geodesics.TetHeatGeodesicSolver`), built once and reused
     while it is among the last :data:`SHARED_SOLVERS` asked for. The key is the shape's content
     (points, faces, normals) and the settings, so an edited shape gets a new solver."""
     h = hashlib.sha256(repr((type(shape).__name__, float(t_coef), bool(robust), float(cloud_normal_angle))).encode())
-    for array in (shape.points, getattr(shape, "faces", None), getattr(shape, "normals", None)):
+    for array in (shape.points, getattr(shape, "faces", None), getattr(shape, "tets", None), getattr(shape, "normals", None)):
         h.update(b"-" if array is None else np.ascontiguousarray(array).tobytes())
     key = h.hexdigest()
     if key in _shared:
         _shared.move_to_end(key)
         return _shared[key]
-    solver = HeatGeodesicSolver(shape, t_coef, robust, cloud_normal_angle)
+    if hasattr(shape, "tets"):  # a volume: geodesics through its interior
+        from fusereg.volume.geodesics import TetHeatGeodesicSolver
+
+        solver = TetHeatGeodesicSolver(shape, t_coef)
+    else:
+        solver = HeatGeodesicSolver(shape, t_coef, robust, cloud_normal_angle)
     _shared[key] = solver
     while len(_shared) > SHARED_SOLVERS:
         _shared.popitem(last=False)

@@ -72,7 +72,7 @@ class FlowCache:
 
 def flow_key(shape, gfe, arch: ArchConfig, train: TrainConfig, init: ShapeFlow | None = None) -> str:
     """Cache key of the flow :func:`load_or_train_flow` trains, from what it is trained on: the
-    shape's surface (its training points are sampled there), the GFE coordinates the flow carries,
+    shape's surface or volume (its training points are sampled there), the GFE coordinates the flow carries,
     the architecture, the training settings with their seed (not the device), the flow it
     fine-tunes (``init``) and the package version. Not file names, landmarks or the orientation
     channel: whatever of them matters is in the GFE values."""
@@ -80,9 +80,9 @@ def flow_key(shape, gfe, arch: ArchConfig, train: TrainConfig, init: ShapeFlow |
 
     h = hashlib.sha256()
     h.update(np.ascontiguousarray(shape.points, dtype=np.float64).tobytes())
-    faces = getattr(shape, "faces", None)
-    if faces is not None:
-        h.update(np.ascontiguousarray(faces, dtype=np.int64).tobytes())
+    for cells in (getattr(shape, "faces", None), getattr(shape, "tets", None)):  # a mesh's triangles, a volume's tets
+        if cells is not None:
+            h.update(np.ascontiguousarray(cells, dtype=np.int64).tobytes())
     h.update(np.ascontiguousarray(gfe.values[:, : len(gfe.spec.landmarks)], dtype=np.float64).tobytes())
     if init is not None:
         for value in init.model.state_dict().values():

@@ -93,9 +93,20 @@ def outward_normals(shape) -> np.ndarray:
     return _cloud_frames(shape)[2]
 
 
+def volume_outward(mesh, depth: np.ndarray) -> np.ndarray:
+    """(N, 3) unit directions out of a tetrahedral volume: away from the nearest boundary inside
+    (down the depth field ``depth`` (N,)), the boundary surface's outward normal on it."""
+    n = unit(-field_gradients(mesh, np.asarray(depth, dtype=np.float64)[:, None])[:, 0])
+    surface, ids = mesh.boundary_mesh()
+    n[ids] = vertex_normals(surface.vertices, surface.faces)  # boundary faces wind outward
+    return n
+
+
 def field_gradients(shape, fields: np.ndarray) -> np.ndarray:
     """(N, k, 3) tangent gradients of k scalar fields given at the points, fields (N, k)."""
     fields = np.asarray(fields, dtype=np.float64)
+    if hasattr(shape, "tets"):
+        return _tet_gradients(shape, fields)
     if isinstance(shape, TriangleMesh):
         v, f = shape.vertices, shape.faces
         a, b, c = v[f[:, 0]], v[f[:, 1]], v[f[:, 2]]
@@ -125,3 +136,19 @@ def field_gradients(shape, fields: np.ndarray) -> np.ndarray:
     atb = np.einsum("nki,nkf->nif", x, df)
     coef = np.linalg.solve(ata, atb)  # (N, 2, F)
     return np.einsum("nif,nij->nfj", coef, np.stack([t1, t2], axis=1))
+
+
+def _tet_gradients(mesh, fields: np.ndarray) -> np.ndarray:
+    """(N, k, 3): each tet's constant gradient of the linear fields, averaged at the vertices by
+    tet volume."""
+    from fusereg.volume.geodesics import tet_gradient
+
+    t = len(mesh.tets)
+    g = (tet_gradient(mesh.vertices, mesh.tets) @ fields).reshape(t, 3, -1).transpose(0, 2, 1)  # (T, k, 3)
+    w = mesh.tet_volumes()
+    out = np.zeros((len(mesh.vertices), fields.shape[1], 3))
+    acc = np.zeros(len(mesh.vertices))
+    for c in range(4):
+        np.add.at(out, mesh.tets[:, c], g * w[:, None, None])
+        np.add.at(acc, mesh.tets[:, c], w)
+    return out / (acc[:, None, None] + AREA)
