@@ -1,6 +1,7 @@
 """The ``fusereg`` command line: parse, validate, call the library.
 
 fusereg match SOURCE TARGET [--landmarks F] [--target-landmarks F] --out DIR
+fusereg match-volumes SOURCE TARGET --landmarks F [--fields F] [--truth F] --out DIR
 fusereg bench match --dataset DIR --out results.json [--pairs N]
 fusereg demo [--out DIR]
 fusereg run PIPELINE [--config F] [--set K=V] [--input NAME=PATH ...] --out DIR
@@ -172,6 +173,27 @@ def cmd_match(args) -> int:
         render=not args.no_render,
     )
     _print_summary(summary, Path(args.out))
+    return 0
+
+
+def cmd_match_volumes(args) -> int:
+    from fusereg.jobs.match_volumes import match_volumes, summary_line
+
+    result = match_volumes(
+        args.source,
+        args.target,
+        args.landmarks,
+        Path(args.out),
+        target_landmarks=args.target_landmarks,
+        fields=args.fields,
+        truth=args.truth,
+        method=args.method,
+        config=args.config,
+        overrides=tuple(args.set or ()),
+        threads=args.threads,
+        render=not args.no_render,
+    )
+    print(summary_line(result))
     return 0
 
 
@@ -384,6 +406,25 @@ def _declare_match(commands) -> None:
     p.set_defaults(func=cmd_match, outputs={"out": True})
 
 
+def _declare_match_volumes(commands) -> None:
+    from fusereg.correspondence.maps import MATCHERS  # light: numpy only
+
+    p = commands.add_parser("match-volumes", help="match two volumes (tet meshes, or closed surfaces filled with tets) with FUSE and carry fields over")
+    p.add_argument("source", help="tet file (.vtu, .msh, .vtk, .mesh, .node/.ele) or closed surface mesh")
+    p.add_argument("target", help="as the source")
+    p.add_argument("--landmarks", required=True, help="landmarks JSON of both (per-shape tables by file stem), or of the source with --target-landmarks")
+    p.add_argument("--target-landmarks", help="landmarks JSON of the target")
+    p.add_argument("--fields", help="tet file over the target's vertices and tets whose arrays are carried to the source (default: the target's positions)")
+    p.add_argument("--truth", help="ground truth .npy: target vertex per source vertex, or (N, 3) true positions (adds errors)")
+    p.add_argument("--method", default="fuse", choices=tuple(MATCHERS), help="matcher (default fuse)")
+    p.add_argument("--out", required=True, help="output folder (results under readable names, run/ keeps the pipeline's nodes)")
+    p.add_argument("--no-render", action="store_true", help="skip the picture")
+    _add_settings(p)
+    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_match_volumes, outputs={"out": True})
+
+
 def _declare_demo(commands) -> None:
     p = commands.add_parser("demo", help="the main job on a known body: Anny body -> virtual scan -> fitted body and re-posed scan")
     p.add_argument("--out", default="out/demo", help="output folder (default out/demo)")
@@ -551,6 +592,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
     for declare in (
         _declare_match,
+        _declare_match_volumes,
         _declare_demo,
         _declare_register,
         _declare_run,

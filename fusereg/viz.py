@@ -23,7 +23,7 @@ import numpy as np
 
 from fusereg.tolerances import DIRECTION, TINY
 
-__all__ = ["Picture", "picture_of", "body_view", "correspondence_colors", "pulled_back_colors", "render_correspondence", "render_error", "LANDMARK_COLORS"]
+__all__ = ["Picture", "picture_of", "body_view", "correspondence_colors", "pulled_back_colors", "render_correspondence", "render_error", "render_volumes", "LANDMARK_COLORS"]
 
 # VTK's default X11 window fails without a display; EGL renders on the GPU or Mesa headless.
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
@@ -334,4 +334,37 @@ def render_overlay(
         else:
             plotter.add_mesh(cloud, color="royalblue", render_points_as_spheres=True, point_size=3)
         _finish_panel(plotter, col, look, up, title)
+    return _screenshot(plotter, path)
+
+
+def render_volumes(source, target, target_index: np.ndarray, path: str | Path, title: str | None = None, *, up=None, front=None) -> Path:
+    """PNG of a map between two tet meshes (:class:`~fusereg.volume.tetmesh.TetMesh`): each cut
+    by the plane through its middle that faces the camera, the target's tets coloured by
+    position, the source's by the colours the map pulls back, each inside its faint surface."""
+    import pyvista as pv
+
+    target_index = np.asarray(target_index, dtype=np.int64).ravel()
+    if len(target_index) != len(source.vertices) or (len(target_index) and not 0 <= target_index.min() <= target_index.max() < len(target.vertices)):
+        raise ValueError(f"target_index must hold one target vertex in [0, {len(target.vertices)}) per source vertex ({len(source.vertices)})")
+    src, tgt = _centered(source.vertices), _centered(target.vertices)
+    tgt_colors = correspondence_colors(tgt)
+    up, front = _frame(np.concatenate([src, tgt]), up, front)
+    right = np.cross(-front, up)  # screen right, the camera on the front side
+    size = max(np.ptp(src, axis=0).max(), np.ptp(tgt, axis=0).max())
+    half_gap = 0.5 * (np.abs(src @ right).max() + np.abs(tgt @ right).max()) + 0.05 * size
+    plotter = pv.Plotter(off_screen=True, window_size=_WINDOW, border=False)
+    plotter.set_background(_BACKGROUND)
+    for volume, points, colors, offset in ((source, src, tgt_colors[target_index], -half_gap * right), (target, tgt, tgt_colors, half_gap * right)):
+        cells = np.column_stack([np.full(len(volume.tets), 4), volume.tets]).ravel()
+        grid = pv.UnstructuredGrid(cells, np.full(len(volume.tets), pv.CellType.TETRA, dtype=np.uint8), points + offset)
+        grid.point_data["rgb"] = (np.clip(colors, 0, 1) * 255).astype(np.uint8)
+        # Drop the half between the camera (on the front side) and the plane: the cut shows the inside.
+        cut = grid.clip(normal=front, origin=offset)
+        plotter.add_mesh(cut, scalars="rgb", rgb=True)
+        _add_shape(plotter, points, volume.boundary_faces, offset, colors=np.full((len(points), 3), 0.6), opacity=0.12)
+    plotter.add_text("cut through the middle:  source (pulled-back colours)  |  target", position="lower_edge", font_size=10, color="black")
+    if title:
+        plotter.add_text(title, position="upper_left", font_size=12, color="black")
+    plotter.view_vector(front, viewup=up)
+    plotter.reset_camera()
     return _screenshot(plotter, path)

@@ -78,12 +78,16 @@ class Landmarks:
         return {"landmarks": dict(zip(self.names, self.indices.tolist())), "order": list(self.names)}
 
 
-def parse_landmarks(table: dict, points: np.ndarray | None = None, what: str = "landmarks", max_snap: float | None = MAX_SNAP) -> Landmarks:
+def parse_landmarks(
+    table: dict, points: np.ndarray | None = None, what: str = "landmarks", max_snap: float | None = MAX_SNAP, allowed: np.ndarray | None = None
+) -> Landmarks:
     """Landmarks from a parsed JSON table (see module doc); positions need ``points`` (N, 3).
 
     ``what`` names the table in messages (the file) and becomes the result's ``source``.
     ``max_snap``: the farthest a position may be from its nearest point, as a share of the
     bounding-box diagonal of ``points`` (default :data:`MAX_SNAP` = 0.05); None: any distance.
+    ``allowed``: the point indices landmarks may take (a volume's boundary vertices: landmarks
+    live on the surface); positions snap among them and an index outside them is refused.
     Raises LandmarkError naming the landmark, its distance (in the points' units) and ``what``.
     """
     if max_snap is not None and not (isinstance(max_snap, (int, float)) and max_snap >= 0):
@@ -97,9 +101,12 @@ def parse_landmarks(table: dict, points: np.ndarray | None = None, what: str = "
         raise LandmarkError(f"{what}: 'order' names {missing} that 'landmarks' lacks")
     indices = []
     tree = None
+    candidates = None if allowed is None or points is None else np.asarray(allowed, dtype=np.int64)
     for name in order:
         value = entries[name]
         if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            if candidates is not None and int(value) not in set(candidates.tolist()):
+                raise LandmarkError(f"{what}: landmark {name!r} is point {int(value)}, which is not on the shape's boundary surface; landmarks live on the boundary")
             indices.append(int(value))
         elif isinstance(value, (list, tuple)) and len(value) == 3 and all(isinstance(c, (int, float)) for c in value):
             if points is None:
@@ -107,10 +114,10 @@ def parse_landmarks(table: dict, points: np.ndarray | None = None, what: str = "
             if tree is None:
                 from scipy.spatial import cKDTree
 
-                tree = cKDTree(points)
+                tree = cKDTree(points if candidates is None else points[candidates])
             distance, index = tree.query(np.asarray(value, dtype=float))
             _check_snap(name, float(distance), points, max_snap, what)
-            indices.append(int(index))
+            indices.append(int(index) if candidates is None else int(candidates[index]))
         else:
             raise LandmarkError(f"{what}: landmark {name!r} must be a point index or [x, y, z], got {value!r}")
     lm = Landmarks(tuple(order), np.array(indices, dtype=np.int64), what)
@@ -131,11 +138,13 @@ def _check_snap(name: str, distance: float, points: np.ndarray, max_snap: float 
         )
 
 
-def load_landmarks(path: str | Path, points: np.ndarray | None = None, shape_name: str | None = None, max_snap: float | None = MAX_SNAP) -> Landmarks:
+def load_landmarks(
+    path: str | Path, points: np.ndarray | None = None, shape_name: str | None = None, max_snap: float | None = MAX_SNAP, allowed: np.ndarray | None = None
+) -> Landmarks:
     """Read a landmarks JSON file; with a per-shape table, pick ``shape_name``'s entry.
 
-    Positions are snapped to the nearest of ``points`` (N, 3) when within ``max_snap`` of the
-    bounding-box diagonal (see :func:`parse_landmarks`). Raises FileNotFoundError, or
+    Positions are snapped to the nearest of ``points`` (N, 3) (of the ``allowed`` ones, when
+    given) when within ``max_snap`` of the bounding-box diagonal (see :func:`parse_landmarks`). Raises FileNotFoundError, or
     FuseregError / LandmarkError naming the file (invalid JSON, a key given twice, ...).
     """
     from fusereg.io import read_json
@@ -148,4 +157,4 @@ def load_landmarks(path: str | Path, points: np.ndarray | None = None, shape_nam
         if shape_name not in table["shapes"]:
             raise LandmarkError(f"{path}: no landmarks for shape {shape_name!r}; has {sorted(table['shapes'])}")
         table = table["shapes"][shape_name]
-    return parse_landmarks(table, points, what=str(path), max_snap=max_snap)
+    return parse_landmarks(table, points, what=str(path), max_snap=max_snap, allowed=allowed)

@@ -8,7 +8,7 @@ the files themselves).
 
     kind            Python type(s)                       file
     file            pathlib.Path (graph inputs only)     the user's file, hashed by content
-    shape           TriangleMesh, PointCloud             .npz  (points, faces or normals, name)
+    shape           TriangleMesh, PointCloud, TetMesh    .npz  (points, faces, normals or tets, name)
     landmarks       Landmarks                            .json (the landmarks file format)
     gfe             GeodesicEmbedding                    .npz  (values, scale, spec as JSON)
     flow            ShapeFlow                            .safetensors (see fusereg.flow)
@@ -16,6 +16,7 @@ the files themselves).
     template_map    TemplateCorrespondence               .npz  (triangle, barycentric, points, vertex, ...)
     body_fit        BodyFit                              .npz  (parameters as JSON, fitted vertices, residuals, ...)
     colored         ColoredShape                         .ply  (points or mesh with per-point colours; for viewing)
+    volume_fields   TetMeshFile                          .vtu  (tets with named per-vertex and per-tet arrays)
     metrics         dict (JSON data)                     .json
     picture         Picture                              .png
     array           numpy.ndarray                        .npy
@@ -44,6 +45,7 @@ from fusereg.io import atomic_path, read_json, write_json, write_npz
 from fusereg.landmarks.format import Landmarks, parse_landmarks
 from fusereg.shapes import ColoredShape, PointCloud, TriangleMesh
 from fusereg.viz import Picture
+from fusereg.volume.tetmesh import TetMesh, TetMeshFile, read_tetmesh, save_tetmesh
 
 __all__ = ["Kind", "KINDS", "kind_of", "port_types", "file_hash"]
 
@@ -82,7 +84,9 @@ def _npz(path: Path) -> dict:
 
 
 def _save_shape(shape, path: Path) -> None:
-    if isinstance(shape, TriangleMesh):
+    if isinstance(shape, TetMesh):
+        write_npz(path, kind=np.array("volume"), points=shape.vertices, tets=shape.tets, name=np.array(shape.name))
+    elif isinstance(shape, TriangleMesh):
         write_npz(path, kind=np.array("mesh"), points=shape.vertices, faces=shape.faces, name=np.array(shape.name))
     else:
         extra = {} if shape.normals is None else {"normals": shape.normals}
@@ -91,6 +95,8 @@ def _save_shape(shape, path: Path) -> None:
 
 def _load_shape(path: Path):
     d = _npz(path)
+    if str(d["kind"]) == "volume":
+        return TetMesh(d["points"], d["tets"], name=str(d["name"]))
     if str(d["kind"]) == "mesh":
         return TriangleMesh(d["points"], d["faces"], name=str(d["name"]))
     return PointCloud(d["points"], d.get("normals"), name=str(d["name"]))
@@ -176,7 +182,7 @@ KINDS: dict[str, Kind] = {
     k.name: k
     for k in (
         Kind("file", (Path,), "", _no_save, Path),
-        Kind("shape", (TriangleMesh, PointCloud), ".npz", _save_shape, _load_shape),
+        Kind("shape", (TriangleMesh, PointCloud, TetMesh), ".npz", _save_shape, _load_shape),
         Kind("landmarks", (Landmarks,), ".json", lambda v, p: write_json(p, v.to_json()), lambda p: parse_landmarks(read_json(p), what=str(p))),
         Kind("gfe", (GeodesicEmbedding,), ".npz", _save_gfe, _load_gfe),
         Kind("flow", (ShapeFlow,), ".safetensors", lambda v, p: v.save(p), ShapeFlow.load),
@@ -184,6 +190,7 @@ KINDS: dict[str, Kind] = {
         Kind("template_map", (TemplateCorrespondence,), ".npz", _save_template_map, _load_template_map),
         Kind("body_fit", (BodyFit,), ".npz", _save_body_fit, _load_body_fit),
         Kind("colored", (ColoredShape,), ".ply", _save_colored, _load_colored),
+        Kind("volume_fields", (TetMeshFile,), ".vtu", lambda v, p: save_tetmesh(v.mesh, p, v.point_data, v.cell_data), read_tetmesh),
         Kind("metrics", (dict,), ".json", lambda v, p: write_json(p, v), read_json),
         Kind("picture", (Picture,), ".png", lambda v, p: v.save(p), lambda p: Picture(Path(p).read_bytes())),
         Kind("array", (np.ndarray,), ".npy", _save_array, lambda p: np.load(p, allow_pickle=False)),

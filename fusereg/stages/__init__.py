@@ -5,12 +5,12 @@ pipeline graph binds them by the names in :data:`STAGES` (conventions: see
 :mod:`fusereg.pipeline.registry`). Heavy libraries load inside the functions that need them, so
 listing and validating a graph stays fast. One module per use: :mod:`~fusereg.stages.fuse` (shapes,
 embeddings, flows, maps), :mod:`~fusereg.stages.scan` (raw scans onto a template),
-:mod:`~fusereg.stages.body` (fit, re-pose, judge).
+:mod:`~fusereg.stages.body` (fit, re-pose, judge), :mod:`~fusereg.stages.volume` (tet meshes).
 """
 
 from __future__ import annotations
 
-from fusereg.stages import body, fuse, scan
+from fusereg.stages import body, fuse, scan, volume
 from fusereg.stages.body import (  # noqa: F401  (re-exported: stages are called by name)
     assess_registration,
     body_template,
@@ -44,9 +44,16 @@ from fusereg.stages.scan import (  # noqa: F401  (re-exported: stages are called
     summarize_template_correspondence,
     template_correspondence,
 )
+from fusereg.stages.volume import (  # noqa: F401  (re-exported: stages are called by name)
+    evaluate_volumes,
+    load_volume,
+    load_volume_landmarks,
+    render_volume_correspondence,
+    transfer_fields,
+)
 
 #: name -> (function, output names, version), from each module's table.
-STAGES = {**fuse.STAGES, **scan.STAGES, **body.STAGES}
+STAGES = {**fuse.STAGES, **scan.STAGES, **body.STAGES, **volume.STAGES}
 
 __all__ = [
     "STAGES",
@@ -77,4 +84,9 @@ __all__ = [
     "fit_correspondence",
     "fitted_landmarks",
     "fit_distances",
+    "load_volume",
+    "load_volume_landmarks",
+    "transfer_fields",
+    "evaluate_volumes",
+    "render_volume_correspondence",
 ]

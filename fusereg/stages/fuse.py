@@ -16,6 +16,7 @@ from fusereg.flow.shape_flow import ShapeFlow
 from fusereg.landmarks.format import Landmarks
 from fusereg.shapes import Surface
 from fusereg.viz import Picture
+from fusereg.volume.tetmesh import TetMesh
 
 log = logging.getLogger(__name__)
 
@@ -45,13 +46,13 @@ def load_landmarks(path: Path, shape: Surface) -> Landmarks:
     return landmarks.load_landmarks(path, shape.points, shape_name=shape.name)
 
 
-def geodesic_embedding(shape: Surface, landmarks: Landmarks, *, embedding: EmbeddingSpec = EmbeddingSpec()) -> GeodesicEmbedding:
+def geodesic_embedding(shape: Surface | TetMesh, landmarks: Landmarks, *, embedding: EmbeddingSpec = EmbeddingSpec()) -> GeodesicEmbedding:
     """Heat-method geodesics from the landmarks and the GFE at every point."""
     return compute_gfe(shape, landmarks, embedding)
 
 
 def train_flow(
-    shape: Surface,
+    shape: Surface | TetMesh,
     gfe: GeodesicEmbedding,
     init: ShapeFlow | None = None,
     *,

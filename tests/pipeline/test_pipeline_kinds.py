@@ -22,6 +22,7 @@ from fusereg.landmarks.format import Landmarks
 from fusereg.pipeline.kinds import KINDS, file_hash, kind_of, port_types
 from fusereg.shapes import ColoredShape, PointCloud, TriangleMesh
 from fusereg.viz import Picture
+from fusereg.volume.tetmesh import TetMesh, TetMeshFile
 
 
 def _png() -> bytes:
@@ -74,7 +75,9 @@ def values(capsule, capsule_landmarks, gfe, flow) -> dict:
             ("mesh", capsule),
             ("cloud", PointCloud(pts[:100], name="cloud")),
             ("cloud_normals", PointCloud(pts[:100], rng.normal(size=(100, 3)), name="with_normals")),
+            ("volume", _box()),
         ],
+        "volume_fields": [("fields", TetMeshFile(_box(), {"target_vertex": np.arange(8, dtype=np.int64), "rgb": rng.random((8, 3))}, {"material": rng.random(6)}))],
         "landmarks": [("capsule", capsule_landmarks)],
         "gfe": [("capsule", gfe), ("float32", GeodesicEmbedding(gfe.values.astype(np.float32), 0.1 + 1e-17, EmbeddingSpec(orientation_weight=0.0)))],
         "flow": [("tiny", flow)],
@@ -97,6 +100,12 @@ def values(capsule, capsule_landmarks, gfe, flow) -> dict:
     }
 
 
+def _box() -> TetMesh:
+    # The unit cube split into six tets round its diagonal.
+    v = np.array([[x, y, z] for x in (0.0, 1.0) for y in (0.0, 1.0) for z in (0.0, 1.0)])
+    return TetMesh(v, np.array([[0, 4, 6, 7], [0, 4, 5, 7], [0, 1, 5, 7], [0, 1, 3, 7], [0, 2, 3, 7], [0, 2, 6, 7]]), name="box")
+
+
 def _same(kind: str, a, b) -> None:
     """Assert ``a`` and ``b`` are the same value of ``kind`` (arrays: same dtype and bits)."""
 
@@ -111,6 +120,8 @@ def _same(kind: str, a, b) -> None:
         arrays(a.points, b.points)
         if isinstance(a, TriangleMesh):
             arrays(a.faces, b.faces)
+        elif isinstance(a, TetMesh):
+            arrays(a.tets, b.tets)
         elif a.normals is None:
             assert b.normals is None
         else:
@@ -147,6 +158,13 @@ def _same(kind: str, a, b) -> None:
         assert b.colors.shape == a.colors.shape and b.colors.dtype == np.float64
         assert np.abs(b.colors - a.colors).max() <= 1 / 255
         assert b.colors.min() >= 0 and b.colors.max() <= 1
+    elif kind == "volume_fields":
+        arrays(a.mesh.vertices, b.mesh.vertices)
+        arrays(a.mesh.tets, b.mesh.tets)
+        for mine, theirs in ((a.point_data, b.point_data), (a.cell_data, b.cell_data)):
+            assert sorted(mine) == sorted(theirs)
+            for name in mine:
+                arrays(mine[name], theirs[name])
     elif kind == "picture":
         assert a.png == b.png
     elif kind == "array":
@@ -174,7 +192,7 @@ def test_round_trip_is_exact(kind, values, tmp_path):
         _same(kind, value, k.load(path))
 
 
-@pytest.mark.parametrize("kind", ["shape", "gfe", "correspondence", "template_map", "body_fit", "colored", "array", "flow", "landmarks", "metrics", "picture"])
+@pytest.mark.parametrize("kind", ["shape", "gfe", "correspondence", "template_map", "body_fit", "colored", "array", "flow", "landmarks", "metrics", "picture", "volume_fields"])
 def test_equal_values_give_byte_identical_files(kind, values, tmp_path):
     # The pipeline's cache compares outputs by hash: saving a value twice, or saving what was loaded
     # back, must give the same bytes.
@@ -256,6 +274,7 @@ def test_suffixes():
         "template_map": ".npz",
         "body_fit": ".npz",
         "colored": ".ply",
+        "volume_fields": ".vtu",
         "metrics": ".json",
         "picture": ".png",
         "array": ".npy",

@@ -1,0 +1,142 @@
+"""``fusereg match-volumes``: a FUSE map between two volumes, and the target's fields carried over.
+
+The job runs the shipped ``match_volumes`` graph (tet files as they are, closed surfaces filled
+with tets first; boundary landmarks; geodesics inside the volumes with the depth channel; one
+flow per volume; the composed map) into ``out/run`` and writes, each atomically:
+
+    map.npz              target_vertex (N_source,) int64, distance (N_source,) in the target's embedding
+    source_mapped.vtu    the source volume with target_vertex, correspondence_rgb, map_distance and
+                         the target's fields pulled back (default example: target_position)
+    source.vtu, target.vtu  both volumes as matched (the filled ones when surfaces were given)
+    correspondence.png   both volumes cut through the middle, coloured by the map
+    summary.json         counts, timings, the metrics (errors when a truth file is given)
+    report.md            the pipeline's report
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+from fusereg.pipeline.graph import shipped_graph
+
+__all__ = ["VolumeMatch", "match_volumes", "GRAPH"]
+
+#: The graph this job runs.
+GRAPH = shipped_graph("match_volumes")
+
+
+@dataclasses.dataclass(frozen=True)
+class VolumeMatch:
+    """What :func:`match_volumes` wrote.
+
+    Attributes:
+        out_dir: the output folder.
+        files: output name -> path.
+        summary: the contents of summary.json.
+    """
+
+    out_dir: Path
+    files: dict[str, Path]
+    summary: dict
+
+
+def match_volumes(
+    source: str | Path,
+    target: str | Path,
+    landmarks: str | Path,
+    out_dir: str | Path,
+    *,
+    target_landmarks: str | Path | None = None,
+    fields: str | Path | None = None,
+    truth: str | Path | None = None,
+    method: str = "fuse",
+    config: str | Path | dict | None = None,
+    overrides: tuple = (),
+    threads: int | None = None,
+    render: bool = True,
+) -> VolumeMatch:
+    """Map the volume ``source`` onto ``target`` (module doc).
+
+    Args:
+        source, target: tet files (.vtu, .msh, .vtk, .mesh, .node/.ele) or closed surface meshes.
+        landmarks: landmarks JSON for both (one table, or per-shape tables by file stem), or for
+            the source only when ``target_landmarks`` is given. On the boundary: indices must be
+            boundary vertices, positions snap to the boundary.
+        fields: a tet file over the target's vertices and tets whose arrays are carried over.
+        truth: (N_source,) target vertices or (N_source, 3) true positions (.npy): adds errors.
+        method: a matcher of :data:`fusereg.correspondence.maps.MATCHERS`.
+        config, overrides: settings for the graph's nodes, as for ``fusereg run``.
+        threads: torch CPU threads.
+        render: draw correspondence.png.
+    """
+    from fusereg.io import check_output_path, write_json, write_npz
+    from fusereg.pipeline import load_graph, run_graph
+
+    out_dir = check_output_path(out_dir)
+    inputs = {"source": source, "target": target, "landmarks": landmarks}
+    inputs.update({k: v for k, v in (("fields", fields), ("truth", truth)) if v is not None})
+    sets = [{"map": {"method": method}}, *overrides]
+    graph = load_graph(GRAPH, config, sets)
+    if target_landmarks is not None:
+        inputs["landmarks"] = _both_landmarks(Path(source), landmarks, Path(target), target_landmarks, out_dir / "landmarks_both.json")
+    if not render:
+        graph = graph.subgraph([n for n in graph.nodes if n != "picture"])
+    run = run_graph(graph, inputs, out_dir / "run", threads=threads)
+    corr = run.value("map")
+    files = {"map.npz": write_npz(out_dir / "map.npz", target_vertex=corr.target_index, distance=corr.distance)}
+    for name, node in (("source_mapped.vtu", "transferred"), ("source.vtu", "source_volume"), ("target.vtu", "target_volume")):
+        files[name] = _export_volume(run, node, out_dir / name)
+    if render:
+        files["correspondence.png"] = run.export("picture", out_dir / "correspondence.png")
+    summary = {"method": method, **run.value("metrics"), "seconds": round(run.seconds, 2), "nodes_computed": len(run.executed)}
+    files["summary.json"] = write_json(out_dir / "summary.json", summary)
+    if (out_dir / "run" / "report.md").is_file():
+        files["report.md"] = _copy(out_dir / "run" / "report.md", out_dir / "report.md")
+    return VolumeMatch(out_dir, files, summary)
+
+
+def _both_landmarks(source: Path, source_file, target: Path, target_file, path: Path) -> Path:
+    """One landmarks file with a table per volume (by file stem), from one file for each."""
+    from fusereg.errors import ConfigError
+    from fusereg.io import read_json, write_json
+
+    if source.stem == target.stem:
+        raise ConfigError(f"{source} and {target} share the name {source.stem!r}: give one landmarks file with both tables, or rename one")
+    tables = {}
+    for volume, file in ((source, source_file), (target, target_file)):
+        table = read_json(file)
+        if isinstance(table, dict) and "shapes" in table:
+            if volume.stem not in table["shapes"]:
+                raise ConfigError(f"{file}: no landmarks for {volume.stem!r}; has {sorted(table['shapes'])}")
+            table = table["shapes"][volume.stem]
+        tables[volume.stem] = table
+    return write_json(path, {"shapes": tables})
+
+
+def _export_volume(run, node: str, path: Path) -> Path:
+    """A node's volume as a .vtu file (its arrays too, for the transferred one)."""
+    from fusereg.volume.tetmesh import TetMeshFile, save_tetmesh
+
+    value = run.value(node)
+    if isinstance(value, TetMeshFile):
+        return save_tetmesh(value.mesh, path, value.point_data, value.cell_data)
+    return save_tetmesh(value, path)
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    from fusereg.io import atomic_path
+
+    with atomic_path(dst) as tmp:
+        Path(tmp).write_bytes(src.read_bytes())
+    return dst
+
+
+def summary_line(result: VolumeMatch) -> str:
+    """One line for the terminal: counts, time, and the errors when known."""
+    s = result.summary
+    line = f"match-volumes: {s['source_vertices']} -> {s['target_vertices']} vertices ({s['method']}), {s['seconds']:.1f} s, coverage {s['coverage']:.2f}"
+    if "eucl" in s:
+        line += f"; error {s['eucl']:.4f} (interior {s['interior_eucl']:.4f}, boundary {s['boundary_eucl']:.4f})"
+    return line + f"\nresults: {result.out_dir}"
+
