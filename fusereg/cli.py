@@ -100,6 +100,32 @@ def cmd_bench_scans(args) -> int:
     return _emit(result, format_scan_table(result), args.out)
 
 
+def cmd_bench_volumes(args) -> int:
+    from fusereg.errors import ConfigError
+
+    if bool(args.generate) == bool(args.dataset):
+        raise ConfigError("bench volumes: give --generate DIR (write a dataset) or --dataset DIR (score one)")
+    if args.generate:
+        from fusereg.bench.volumes import VOLUME_TET_CONFIG, generate_volume_dataset
+        from fusereg.config import build_dataclass
+
+        tets = build_dataclass(type(VOLUME_TET_CONFIG), {**_asdict(VOLUME_TET_CONFIG), **(_settings(args).get("tetrahedra") or {})}, "tetrahedra")
+        root = generate_volume_dataset(args.generate, bodies=args.bodies, seed=args.seed, config=tets, show_progress=not args.quiet)
+        print(f"wrote {root}")
+        return 0
+    from fusereg.bench.volumes import format_volume_table, run_volume_benchmark
+
+    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    result = run_volume_benchmark(args.dataset, _fuse_config(args), methods, args.pairs or None, _cache(args), show_progress=not args.quiet)
+    return _emit(result, format_volume_table(result), args.out)
+
+
+def _asdict(obj) -> dict:
+    import dataclasses
+
+    return dataclasses.asdict(obj)
+
+
 def cmd_bench_body(args) -> int:
     from fusereg.bench.body import BodyBenchOptions, format_body_table, run_body_benchmark
 
@@ -206,6 +232,20 @@ def _print_summary(summary: dict, out: Path) -> None:
 
 
 def cmd_demo(args) -> int:
+    if args.match and args.volumes:
+        from fusereg.errors import ConfigError
+
+        raise ConfigError("demo: --match and --volumes are two demos; pick one")
+    if args.volumes:
+        from fusereg.jobs.volume_demo import run_volume_demo
+
+        s = run_volume_demo(Path(args.out), seed=args.seed, config=args.config, overrides=tuple(args.set or ()))
+        print(
+            f"demo: volume map {s['source_vertices']} -> {s['target_vertices']} vertices, error {s['eucl']:.4f} of the body's extent "
+            f"(interior {s['interior_eucl']:.4f}, boundary {s['boundary_eucl']:.4f}); {s['seconds']:.0f} s"
+        )
+        print(f"results: {args.out}")
+        return 0
     if not args.match:
         from fusereg.jobs.demo import run_scan_demo
 
@@ -431,6 +471,7 @@ def _declare_demo(commands) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--pose", default="T", help="target pose of the re-posed scan: T, A, rest (default T)")
     p.add_argument("--match", action="store_true", help="instead: FUSE between two generated Anny bodies (the correspondence demo)")
+    p.add_argument("--volumes", action="store_true", help="instead: FUSE between the tet volumes of two Anny bodies, scored against their known truth")
     _add_common(p)
     p.set_defaults(func=cmd_demo, outputs={"out": True})
 
@@ -563,6 +604,19 @@ def _declare_bench_landmarks(commands) -> None:
     p.set_defaults(func=cmd_bench_landmarks, outputs={"out": False})
 
 
+def _declare_bench_volumes(commands) -> None:
+    p = commands.add_parser("volumes", help="FUSE inside tet volumes of Anny bodies with known truth (--generate writes the dataset, --dataset scores it)")
+    p.add_argument("--generate", metavar="DIR", help="write a dataset with known truth into DIR (fTetWild settings: --set tetrahedra.edge_length_fac=...)")
+    p.add_argument("--bodies", type=int, default=6, help="bodies to generate (default 6: 15 pairs)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the bodies' phenotypes and poses")
+    p.add_argument("--dataset", metavar="DIR", help="a volume dataset to score (see the README's volume dataset format)")
+    p.add_argument("--methods", default="fuse,knn", help="comma-separated matchers (default fuse,knn)")
+    p.add_argument("--pairs", type=int, default=0, help="score the first N unordered pairs (default: all)")
+    p.add_argument("--out", help="results JSON")
+    _add_common(p)
+    p.set_defaults(func=cmd_bench_volumes, outputs={"out": False, "generate": True})
+
+
 def _declare_bench_pipeline(commands) -> None:
     p = commands.add_parser("pipeline", help="overhead of fusereg run: fresh run, unchanged reruns, one changed parameter")
     p.add_argument("--dataset", required=True, help="folder of meshes with landmarks.json; its first two shapes are used")
@@ -609,6 +663,7 @@ def build_parser() -> argparse.ArgumentParser:
         _declare_bench_register_pairs,
         _declare_bench_landmarks,
         _declare_bench_pipeline,
+        _declare_bench_volumes,
     ):
         declare(bench)
     lm = sub.add_parser("landmarks", help="landmark tools").add_subparsers(dest="landmarks", required=True)

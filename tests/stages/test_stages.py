@@ -273,7 +273,8 @@ def test_match_methods_are_exactly_the_matchers():
 
     from fusereg.correspondence.maps import MATCHERS
     from fusereg.correspondence.template import METHODS
-    from fusereg.stages import Method, TemplateMethod
+    from fusereg.stages.fuse import Method
+    from fusereg.stages.scan import TemplateMethod
 
     assert typing.get_args(Method) == tuple(MATCHERS)
     assert typing.get_args(TemplateMethod) == METHODS == ("fuse", "knn")
