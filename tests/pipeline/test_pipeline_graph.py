@@ -209,7 +209,7 @@ def test_type_mismatch_names_both_types():
     data = mini()
     data["nodes"]["flow"]["inputs"]["shape"] = "gfe"  # a GeodesicEmbedding into a shape input
     msg = config_error(data)
-    assert msg == f"{SOURCE}: nodes.flow.inputs.shape: gfe.gfe gives GeodesicEmbedding, but train_flow.shape takes TriangleMesh | PointCloud"
+    assert msg == f"{SOURCE}: nodes.flow.inputs.shape: gfe.gfe gives GeodesicEmbedding, but train_flow.shape takes TriangleMesh | PointCloud | TetMesh"
 
 
 def test_optional_graph_input_cannot_feed_a_required_port():
