@@ -503,23 +503,13 @@ class VolumeDataset:
 
 
 def _check_truth_file(path: Path, n_source: int, n_target: int) -> None:
-    """FuseregError naming ``path`` unless it holds (n_source, 3) floats or (n_source,) indices in range."""
+    """An error naming ``path`` unless it holds one of the truth forms (read from its header and
+    data without loading the meshes; see :mod:`fusereg.volume.truth`)."""
+    from fusereg.volume.truth import check_truth, read_truth
+
     if not path.is_file():
         raise FileNotFoundError(f"{path}: missing ground-truth file (every ordered pair of shapes has one)")
-    try:
-        gt = np.load(path, mmap_mode="r", allow_pickle=False)
-    except (ValueError, OSError, EOFError) as exc:
-        raise FuseregError(f"{path}: not a readable .npy array ({exc})") from None
-    if gt.shape == (n_source, 3) and np.issubdtype(gt.dtype, np.floating):
-        return
-    if gt.shape == (n_source,) and np.issubdtype(gt.dtype, np.integer):
-        if n_source and (gt.min() < 0 or gt.max() >= n_target):
-            raise FuseregError(f"{path}: target vertex indices must lie in [0, {n_target}), got [{gt.min()}, {gt.max()}]")
-        return
-    raise FuseregError(
-        f"{path}: ground truth has shape {gt.shape} and dtype {gt.dtype}; expected ({n_source}, 3) float true positions "
-        f"or ({n_source},) int target vertex indices"
-    )
+    check_truth(read_truth(path, mmap=True), n_source, n_target, path)
 
 
 def load_volume_dataset(root: str | Path) -> VolumeDataset:

@@ -92,7 +92,7 @@ def match_volumes(
     summary = {"method": method, **run.value("metrics"), "seconds": round(run.seconds, 2), "nodes_computed": len(run.executed)}
     files["summary.json"] = write_json(out_dir / "summary.json", summary)
     if (out_dir / "run" / "report.md").is_file():
-        files["report.md"] = _copy(out_dir / "run" / "report.md", out_dir / "report.md")
+        files["report.md"] = _moved_report(out_dir / "run" / "report.md", out_dir / "report.md")
     return VolumeMatch(out_dir, files, summary)
 
 
@@ -124,11 +124,12 @@ def _export_volume(run, node: str, path: Path) -> Path:
     return save_tetmesh(value, path)
 
 
-def _copy(src: Path, dst: Path) -> Path:
+def _moved_report(src: Path, dst: Path) -> Path:
+    """The run's report one folder up, its links to the nodes' pictures pointed into run/."""
     from fusereg.io import atomic_path
 
     with atomic_path(dst) as tmp:
-        Path(tmp).write_bytes(src.read_bytes())
+        Path(tmp).write_text(src.read_text().replace("](nodes/", "](run/nodes/"))
     return dst
 
 

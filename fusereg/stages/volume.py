@@ -83,8 +83,10 @@ def evaluate_volumes(source: TetMesh, target: TetMesh, correspondence: Correspon
     """Map quality against the truth, when given (:func:`fusereg.volume.truth.volume_errors`):
     the mean error over all, interior and boundary source vertices, as a share of the target's
     largest extent; without truth, only the map's own figures."""
+    from fusereg.correspondence.metrics import coverage
+
     out = {"source_vertices": len(source.vertices), "target_vertices": len(target.vertices), "map_s": round(correspondence.seconds, 3)}
-    out["coverage"] = float(len(np.unique(correspondence.target_index)) / len(target.vertices))
+    out["coverage"] = coverage(correspondence.target_index, len(target.vertices))
     if truth_file is None:
         return out
     from fusereg.volume.truth import load_truth, volume_errors

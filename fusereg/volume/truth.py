@@ -21,29 +21,40 @@ from fusereg.correspondence.metrics import max_pairwise_distance
 from fusereg.errors import ShapeError
 from fusereg.volume.tetmesh import TetMesh
 
-__all__ = ["load_truth", "volume_errors"]
+__all__ = ["check_truth", "read_truth", "load_truth", "volume_errors"]
 
 
-def load_truth(path: str | Path, source: TetMesh, target: TetMesh) -> np.ndarray:
-    """(N_source, 3) true positions in ``target`` from a truth file of either form (module doc)."""
+def check_truth(truth: np.ndarray, n_source: int, n_target: int, path: str | Path) -> None:
+    """ShapeError naming ``path`` unless ``truth`` is one of the two forms (module doc) for
+    ``n_source`` source and ``n_target`` target vertices."""
+    if truth.shape == (n_source,) and np.issubdtype(truth.dtype, np.integer):
+        if n_source and (truth.min() < 0 or truth.max() >= n_target):
+            raise ShapeError(f"{path}: target vertex indices must lie in [0, {n_target}), got [{truth.min()}, {truth.max()}]")
+        return
+    if truth.shape == (n_source, 3) and np.issubdtype(truth.dtype, np.floating) and np.isfinite(truth).all():
+        return
+    raise ShapeError(
+        f"{path}: expected ({n_source},) target vertex indices or ({n_source}, 3) finite positions, "
+        f"got an array of shape {truth.shape} and type {truth.dtype}"
+    )
+
+
+def read_truth(path: str | Path, mmap: bool = False) -> np.ndarray:
+    """The array of a truth file, as stored (FileNotFoundError or ShapeError naming it)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such truth file")
     try:
-        truth = np.load(path, allow_pickle=False)
-    except (ValueError, OSError) as exc:
+        return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
         raise ShapeError(f"{path}: not a readable .npy array ({exc})") from None
-    n = len(source.vertices)
-    if truth.shape == (n,) and np.issubdtype(truth.dtype, np.integer):
-        if truth.min(initial=0) < 0 or truth.max(initial=0) >= len(target.vertices):
-            raise ShapeError(f"{path}: target vertex indices must lie in [0, {len(target.vertices)})")
-        return target.vertices[truth]
-    if truth.shape == (n, 3) and np.issubdtype(truth.dtype, np.floating) and np.isfinite(truth).all():
-        return truth.astype(np.float64)
-    raise ShapeError(
-        f"{path}: expected ({n},) target vertex indices or ({n}, 3) finite positions for {source.name} -> {target.name}, "
-        f"got an array of shape {truth.shape} and type {truth.dtype}"
-    )
+
+
+def load_truth(path: str | Path, source: TetMesh, target: TetMesh) -> np.ndarray:
+    """(N_source, 3) true positions in ``target`` from a truth file of either form (module doc)."""
+    truth = read_truth(path)
+    check_truth(truth, len(source.vertices), len(target.vertices), path)
+    return target.vertices[truth] if truth.ndim == 1 else truth.astype(np.float64)
 
 
 def volume_errors(source: TetMesh, target: TetMesh, target_index: np.ndarray, truth: np.ndarray, extent: float | None = None) -> dict:
