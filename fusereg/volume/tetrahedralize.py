@@ -39,11 +39,19 @@ class TetrahedralizeConfig:
             the bounding-box diagonal; larger is faster (on that body, 3e-3 instead of fTetWild's
             1e-3 halves the time) and smoother, smaller follows the input more closely.
         num_threads: threads fTetWild uses (0: all cores).
+        stop_energy: fTetWild stops improving tets once their worst AMIPS energy is below this
+            (its default 10; 3 is a perfect tet). With ``num_opt_iter``, the speed knob:
+            measured on FAUST tr_reg_000 at edge_length_fac 0.015, one thread, stop_energy 100
+            and 20 iterations take 26 s instead of 56 s (4.9k vertices instead of 5.8k), at the
+            price of flatter tets (a poorer Laplacian); the defaults keep fTetWild's quality.
+        num_opt_iter: most rounds of tet improvement (fTetWild's default 80).
     """
 
     edge_length_fac: float = 0.01
     epsilon: float = 3e-3
     num_threads: int = 0
+    stop_energy: float = 10.0
+    num_opt_iter: int = 80
 
     def __post_init__(self):
         if not 0 < self.edge_length_fac <= 1:
@@ -52,6 +60,10 @@ class TetrahedralizeConfig:
             raise ConfigError(f"epsilon must lie in (0, 1), got {self.epsilon}")
         if self.num_threads < 0:
             raise ConfigError(f"num_threads must be >= 0 (0: all cores), got {self.num_threads}")
+        if not self.stop_energy > 3:
+            raise ConfigError(f"stop_energy must be > 3 (the energy of a perfect tet), got {self.stop_energy}")
+        if self.num_opt_iter < 1:
+            raise ConfigError(f"num_opt_iter must be >= 1, got {self.num_opt_iter}")
 
 
 @contextlib.contextmanager
@@ -103,6 +115,8 @@ def tetrahedralize(mesh: TriangleMesh, config: TetrahedralizeConfig = Tetrahedra
             edge_length_fac=config.edge_length_fac,
             epsilon=config.epsilon,
             num_threads=config.num_threads,
+            stop_energy=config.stop_energy,
+            num_opt_iter=config.num_opt_iter,
             # fTetWild's own corner order is inverted (negative volumes) for VTK and for TetMesh.
             vtk_ordering=True,
             quiet=True,

@@ -67,7 +67,7 @@ def test_non_manifold_surfaces_are_refused():
         tetrahedralize(finned)
 
 
-@pytest.mark.parametrize("field, value", [("edge_length_fac", 0.0), ("edge_length_fac", 2.0), ("epsilon", 0.0), ("num_threads", -1)])
+@pytest.mark.parametrize("field, value", [("edge_length_fac", 0.0), ("edge_length_fac", 2.0), ("epsilon", 0.0), ("num_threads", -1), ("stop_energy", 3.0), ("num_opt_iter", 0)])
 def test_bad_settings_are_refused_naming_the_field(field, value):
     with pytest.raises(ConfigError, match=field):
         TetrahedralizeConfig(**{field: value})
