@@ -1,7 +1,7 @@
 """The ``fusereg`` command line: parse, validate, call the library.
 
 fusereg match SOURCE TARGET [--landmarks F] [--target-landmarks F] --out DIR
-fusereg match-volumes SOURCE TARGET --landmarks F [--fields F] [--truth F] --out DIR
+fusereg match-volumes SOURCE TARGET [--landmarks F] [--fields F] [--truth F] --out DIR
 fusereg bench match --dataset DIR --out results.json [--pairs N]
 fusereg demo [--out DIR]
 fusereg run PIPELINE [--config F] [--set K=V] [--input NAME=PATH ...] --out DIR
@@ -9,7 +9,8 @@ fusereg batch PIPELINE --inputs GLOB [--vary NAME] [--input NAME=PATH ...] --out
 fusereg stages | fusereg graph PIPELINE
 
 Exit codes: 0 done; 2 bad input, a one-line "fusereg: error:" naming the file or key (``-v`` adds
-the traceback); 1 a bug, always with its traceback; 3 ``register``/``demo``: an implausible fit;
+the traceback); 1 a bug, always with its traceback; 3 ``register``/``demo``: an implausible fit,
+``match-volumes``: an implausible map;
 130 interrupted. Output paths are checked before any work.
 """
 
@@ -219,6 +220,11 @@ def cmd_match_volumes(args) -> int:
         threads=args.threads,
         render=not args.no_render,
     )
+    if not result.ok:
+        from fusereg.jobs.match_volumes import FAILED_EXIT_CODE
+
+        print(summary_line(result), file=sys.stderr)
+        return FAILED_EXIT_CODE
     print(summary_line(result))
     return 0
 
@@ -240,6 +246,11 @@ def cmd_demo(args) -> int:
         from fusereg.jobs.volume_demo import run_volume_demo
 
         s = run_volume_demo(Path(args.out), seed=args.seed, config=args.config, overrides=tuple(args.set or ()))
+        if s["status"] != "ok":
+            from fusereg.jobs.match_volumes import FAILED_EXIT_CODE
+
+            print("demo: volume map FAILED: " + "; ".join(s["reasons"]) + f" (its error against the truth: {s['eucl']:.4f})", file=sys.stderr)
+            return FAILED_EXIT_CODE
         print(
             f"demo: volume map {s['source_vertices']} -> {s['target_vertices']} vertices, error {s['eucl']:.4f} of the body's extent "
             f"(interior {s['interior_eucl']:.4f}, boundary {s['boundary_eucl']:.4f}); {s['seconds']:.0f} s"
@@ -449,10 +460,17 @@ def _declare_match(commands) -> None:
 def _declare_match_volumes(commands) -> None:
     from fusereg.correspondence.maps import MATCHERS  # light: numpy only
 
-    p = commands.add_parser("match-volumes", help="match two volumes (tet meshes, or closed surfaces filled with tets) with FUSE and carry fields over")
+    p = commands.add_parser(
+        "match-volumes",
+        help="match two volumes (tet meshes, or closed surfaces filled with tets) with FUSE and carry fields over; exit code 3 when the map is implausible",
+    )
     p.add_argument("source", help="tet file (.vtu, .msh, .vtk, .mesh, .node/.ele) or closed surface mesh")
     p.add_argument("target", help="as the source")
-    p.add_argument("--landmarks", required=True, help="landmarks JSON of both (per-shape tables by file stem), or of the source with --target-landmarks")
+    p.add_argument(
+        "--landmarks",
+        help="landmarks JSON of both (per-shape tables by file stem), or of the source with --target-landmarks; for a surface input, "
+        "indices count its own vertices; without it, landmarks are detected on each volume's boundary (against Anny's template)",
+    )
     p.add_argument("--target-landmarks", help="landmarks JSON of the target")
     p.add_argument("--fields", help="tet file over the target's vertices and tets whose arrays are carried to the source (default: the target's positions)")
     p.add_argument("--truth", help="ground truth .npy: target vertex per source vertex, or (N, 3) true positions (adds errors)")

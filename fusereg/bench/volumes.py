@@ -568,7 +568,9 @@ def run_volume_benchmark(
     Returns: ``{"pairs": [...], "shapes": {...}, "summary": {...}, "config", "versions", ...}``.
     Per directed map: ``{method}_eucl`` (all source vertices), ``{method}_interior_eucl``,
     ``{method}_boundary_eucl``: mean error over the target's largest pairwise distance
-    (dimensionless, lower is better), ``{method}_s`` the map's seconds, and ``oracle_eucl`` the
+    (dimensionless, lower is better), ``{method}_s`` the map's seconds, ``{method}_flipped`` and
+    ``{method}_plausible`` the verdict's figure and outcome (:mod:`fusereg.correspondence.verdict`;
+    summarized as ``{method}_plausible_share`` and ``{method}_flipped_max``), and ``oracle_eucl`` the
     floor a map onto target vertices cannot beat (nearest target vertex to the true position).
     ``summary`` holds :data:`SUMMARY_KEYS` (errors: means over maps; ``pair_total_s``: median
     over unordered pairs of both shapes' tetrahedralization (meta.json) + geodesics + flow
@@ -577,6 +579,7 @@ def run_volume_benchmark(
     """
     from fusereg.correspondence.maps import EmbeddingIndex, matcher, needs_flows
     from fusereg.correspondence.metrics import max_pairwise_distance
+    from fusereg.correspondence.verdict import judge_volume_map
     from fusereg.fuse import FuseConfig, embed_shape
     from fusereg.jobs.match import software_versions
     from fusereg.volume.truth import volume_errors
@@ -626,6 +629,8 @@ def run_volume_benchmark(
                 errors = volume_errors(s.shape, t.shape, corr.target_index, truth, extent=norm)
                 row |= {f"{m}_{k}": errors[k] for k in ("eucl", "interior_eucl", "boundary_eucl", "median_eucl")}
                 row[f"{m}_s"] = corr.seconds
+                verdict = judge_volume_map(s.shape, t.shape, corr.target_index, s.landmarks, t.landmarks)
+                row[f"{m}_flipped"], row[f"{m}_plausible"] = verdict.flipped_share, verdict.plausible
             rows.append(row)
             bar.update()
             log.info("%s -> %s: %s", src, tgt, ", ".join(f"{m} {row[f'{m}_eucl']:.4f}" for m in matchers))
@@ -635,6 +640,8 @@ def run_volume_benchmark(
     for m in methods:
         for part in ("", "_interior", "_boundary"):
             summary[f"{m}{part}_eucl"] = _mean([r[f"{m}{part}_eucl"] for r in rows])
+        summary[f"{m}_plausible_share"] = _mean([r[f"{m}_plausible"] for r in rows])
+        summary[f"{m}_flipped_max"] = float(max(r[f"{m}_flipped"] for r in rows))
     summary["oracle_eucl"] = _mean([r["oracle_eucl"] for r in rows])
     if "knn" in methods:
         for m in methods:

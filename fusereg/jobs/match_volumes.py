@@ -9,8 +9,15 @@ flow per volume; the composed map) into ``out/run`` and writes, each atomically:
                          the target's fields pulled back (default example: target_position)
     source.vtu, target.vtu  both volumes as matched (the filled ones when surfaces were given)
     correspondence.png   both volumes cut through the middle, coloured by the map
-    summary.json         counts, timings, the metrics (errors when a truth file is given)
-    report.md            the pipeline's report
+    summary.json         counts, timings, the metrics (errors when a truth file is given), and
+                         the verdict: ``status`` "ok" or "failed" and its ``reasons``
+    report.md            the verdict, then the pipeline's report
+
+The verdict (:mod:`fusereg.correspondence.verdict`) needs no truth: a map that turns much of the
+source inside out (landmarks mislabelled on one volume), or whose landmarks land far from their
+namesakes, fails. A failed map writes no map.npz and no source_mapped.vtu (nothing that looks
+like a result), only summary.json, report.md and the picture to look at; the CLI exits with
+code 3. Without landmarks, they are detected on each volume's boundary.
 """
 
 from __future__ import annotations
@@ -20,7 +27,10 @@ from pathlib import Path
 
 from fusereg.pipeline.graph import shipped_graph
 
-__all__ = ["VolumeMatch", "match_volumes", "GRAPH"]
+__all__ = ["VolumeMatch", "match_volumes", "GRAPH", "FAILED_EXIT_CODE"]
+
+#: Exit code of ``fusereg match-volumes`` for an implausible map (as ``fusereg register``'s).
+FAILED_EXIT_CODE = 3
 
 #: The graph this job runs.
 GRAPH = shipped_graph("match_volumes")
@@ -40,11 +50,19 @@ class VolumeMatch:
     files: dict[str, Path]
     summary: dict
 
+    @property
+    def ok(self) -> bool:
+        return self.summary.get("status") == "ok"
+
+    @property
+    def reasons(self) -> list[str]:
+        return list(self.summary.get("reasons", []))
+
 
 def match_volumes(
     source: str | Path,
     target: str | Path,
-    landmarks: str | Path,
+    landmarks: str | Path | None,
     out_dir: str | Path,
     *,
     target_landmarks: str | Path | None = None,
@@ -62,7 +80,8 @@ def match_volumes(
         source, target: tet files (.vtu, .msh, .vtk, .mesh, .node/.ele) or closed surface meshes.
         landmarks: landmarks JSON for both (one table, or per-shape tables by file stem), or for
             the source only when ``target_landmarks`` is given. On the boundary: indices must be
-            boundary vertices, positions snap to the boundary.
+            boundary vertices (of a surface input: its own vertices), positions snap to the
+            boundary. None: detected on each volume's boundary.
         fields: a tet file over the target's vertices and tets whose arrays are carried over.
         truth: (N_source,) target vertices or (N_source, 3) true positions (.npy): adds errors.
         method: a matcher of :data:`fusereg.correspondence.maps.MATCHERS`.
@@ -74,25 +93,33 @@ def match_volumes(
     from fusereg.pipeline import load_graph, run_graph
 
     out_dir = check_output_path(out_dir)
-    inputs = {"source": source, "target": target, "landmarks": landmarks}
-    inputs.update({k: v for k, v in (("fields", fields), ("truth", truth)) if v is not None})
+    inputs = {"source": source, "target": target}
+    inputs.update({k: v for k, v in (("landmarks", landmarks), ("fields", fields), ("truth", truth)) if v is not None})
     sets = [{"map": {"method": method}}, *overrides]
     graph = load_graph(GRAPH, config, sets)
     if target_landmarks is not None:
+        if landmarks is None:
+            from fusereg.errors import ConfigError
+
+            raise ConfigError("target landmarks given without the source's: give both files, or neither to detect them")
         inputs["landmarks"] = _both_landmarks(Path(source), landmarks, Path(target), target_landmarks, out_dir / "landmarks_both.json")
     if not render:
         graph = graph.subgraph([n for n in graph.nodes if n != "picture"])
     run = run_graph(graph, inputs, out_dir / "run", threads=threads)
-    corr = run.value("map")
-    files = {"map.npz": write_npz(out_dir / "map.npz", target_vertex=corr.target_index, distance=corr.distance)}
-    for name, node in (("source_mapped.vtu", "transferred"), ("source.vtu", "source_volume"), ("target.vtu", "target_volume")):
+    corr, verdict = run.value("map"), run.value("verdict")
+    ok = verdict["status"] == "ok"
+    files = {}
+    if ok:
+        files["map.npz"] = write_npz(out_dir / "map.npz", target_vertex=corr.target_index, distance=corr.distance)
+        files["source_mapped.vtu"] = _export_volume(run, "transferred", out_dir / "source_mapped.vtu")
+    for name, node in (("source.vtu", "source_volume"), ("target.vtu", "target_volume")):
         files[name] = _export_volume(run, node, out_dir / name)
     if render:
         files["correspondence.png"] = run.export("picture", out_dir / "correspondence.png")
-    summary = {"method": method, **run.value("metrics"), "seconds": round(run.seconds, 2), "nodes_computed": len(run.executed)}
+    summary = {"method": method, **verdict, **run.value("metrics"), "seconds": round(run.seconds, 2), "nodes_computed": len(run.executed)}
     files["summary.json"] = write_json(out_dir / "summary.json", summary)
     if (out_dir / "run" / "report.md").is_file():
-        files["report.md"] = _moved_report(out_dir / "run" / "report.md", out_dir / "report.md")
+        files["report.md"] = _moved_report(out_dir / "run" / "report.md", out_dir / "report.md", verdict)
     return VolumeMatch(out_dir, files, summary)
 
 
@@ -124,18 +151,25 @@ def _export_volume(run, node: str, path: Path) -> Path:
     return save_tetmesh(value, path)
 
 
-def _moved_report(src: Path, dst: Path) -> Path:
-    """The run's report one folder up, its links to the nodes' pictures pointed into run/."""
+def _moved_report(src: Path, dst: Path, verdict: dict) -> Path:
+    """The run's report one folder up, the verdict first, its links to the nodes' pictures
+    pointed into run/."""
     from fusereg.io import atomic_path
 
+    if verdict["status"] == "ok":
+        head = f"**Verdict: plausible** (orientation reversed in {verdict['flipped_share']:.0%} of the neighbourhoods).\n\n"
+    else:
+        head = "**Verdict: FAILED** (no map.npz or source_mapped.vtu written):\n\n" + "".join(f"- {r}\n" for r in verdict["reasons"]) + "\n"
     with atomic_path(dst) as tmp:
-        Path(tmp).write_text(src.read_text().replace("](nodes/", "](run/nodes/"))
+        Path(tmp).write_text(head + src.read_text().replace("](nodes/", "](run/nodes/"))
     return dst
 
 
 def summary_line(result: VolumeMatch) -> str:
     """One line for the terminal: counts, time, and the errors when known."""
     s = result.summary
+    if not result.ok:
+        return "match-volumes: FAILED: " + "; ".join(result.reasons) + f"\nno map written; see {result.out_dir / 'report.md'}"
     line = f"match-volumes: {s['source_vertices']} -> {s['target_vertices']} vertices ({s['method']}), {s['seconds']:.1f} s, coverage {s['coverage']:.2f}"
     if "eucl" in s:
         line += f"; error {s['eucl']:.4f} (interior {s['interior_eucl']:.4f}, boundary {s['boundary_eucl']:.4f})"

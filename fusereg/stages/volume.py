@@ -8,10 +8,13 @@ from __future__ import annotations
 
 import logging
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 
 from fusereg.correspondence.maps import Correspondence
+from fusereg.correspondence.verdict import VerdictConfig
+from fusereg.landmarks.detection import DetectorConfig
 from fusereg.landmarks.format import Landmarks
 from fusereg.viz import Picture
 from fusereg.volume.tetmesh import TetMesh, TetMeshFile
@@ -25,7 +28,7 @@ def load_volume(path: Path, *, tetrahedra: TetrahedralizeConfig = Tetrahedralize
     fill's settings; an open surface is refused, see :func:`fusereg.volume.tetrahedralize.check_closed`)."""
     from fusereg.volume import tetmesh, tetrahedralize
 
-    if Path(path).suffix.lower() in tetmesh.TET_SUFFIXES:
+    if _is_tet_file(path):
         return tetmesh.load_tetmesh(path)
     from fusereg.errors import ShapeError
     from fusereg.shapes import TriangleMesh, load_shape
@@ -39,12 +42,35 @@ def load_volume(path: Path, *, tetrahedra: TetrahedralizeConfig = Tetrahedralize
         raise ShapeError(f"{path}: {exc}") from None
 
 
-def load_volume_landmarks(path: Path, volume: TetMesh) -> Landmarks:
-    """Read a landmarks JSON for ``volume``: positions snap to its boundary surface, indices must
-    be boundary vertices (landmarks live on the surface)."""
-    from fusereg.landmarks import format as landmarks
+def load_volume_landmarks(
+    volume: TetMesh, path: Path | None = None, volume_file: Path | None = None, *, body: Literal["anny"] = "anny", detector: DetectorConfig = DetectorConfig()
+) -> Landmarks:
+    """The volume's landmarks, on its boundary (see :mod:`fusereg.volume.landmarks`): read from
+    the JSON file ``path`` (positions snap to the boundary, indices must be boundary vertices;
+    when ``volume_file`` is a surface the volume was filled from, indices count that surface's
+    vertices), or, without a file, detected on the boundary surface against ``body``'s template
+    (Anny's mean body, built once and cached)."""
+    from fusereg.volume import landmarks as vl
 
-    return landmarks.load_landmarks(path, volume.vertices, shape_name=volume.name, allowed=volume.boundary_vertices)
+    if path is not None:
+        surface = None
+        if volume_file is not None and not _is_tet_file(volume_file):
+            from fusereg.shapes import load_shape
+
+            surface = load_shape(volume_file, "mesh")
+        return vl.read_boundary_landmarks(path, volume, surface)
+    from fusereg.stages.body import body_template
+
+    template, template_landmarks = body_template(body=body)
+    found, detection = vl.detect_boundary_landmarks(volume, template, template_landmarks, detector)
+    log.info("%s: landmarks detected on the boundary (confidence %.2f)", volume.name, detection.confidence)
+    return found
+
+
+def _is_tet_file(path: Path) -> bool:
+    from fusereg.volume.tetmesh import TET_SUFFIXES
+
+    return Path(path).suffix.lower() in TET_SUFFIXES
 
 
 def _target_fields(target: TetMesh, fields: Path | None) -> tuple[dict, dict]:
@@ -95,6 +121,26 @@ def evaluate_volumes(source: TetMesh, target: TetMesh, correspondence: Correspon
     return {**out, **volume_errors(source, target, correspondence.target_index, truth)}
 
 
+def check_volume_map(
+    source: TetMesh,
+    target: TetMesh,
+    correspondence: Correspondence,
+    source_landmarks: Landmarks | None = None,
+    target_landmarks: Landmarks | None = None,
+    *,
+    verdict: VerdictConfig = VerdictConfig(),
+) -> dict:
+    """Whether the map is plausible, without truth (:func:`fusereg.correspondence.verdict.judge_volume_map`):
+    ``status`` ("ok" or "failed"), ``reasons``, the share of neighbourhoods turned inside out and
+    each landmark's error."""
+    from fusereg.correspondence.verdict import judge_volume_map
+
+    found = judge_volume_map(source, target, correspondence.target_index, source_landmarks, target_landmarks, verdict)
+    if not found.plausible:
+        log.warning("volume map implausible: %s", "; ".join(found.reasons))
+    return found.to_dict()
+
+
 def render_volume_correspondence(source: TetMesh, target: TetMesh, correspondence: Correspondence) -> Picture:
     """Both volumes cut by a plane through their middle, the target coloured by position and the
     source by the colours its map pulls back, each inside its faint surface."""
@@ -106,8 +152,9 @@ def render_volume_correspondence(source: TetMesh, target: TetMesh, correspondenc
 #: name -> (function, output names, version). Bump a version when a stage's results change meaning.
 STAGES = {
     "load_volume": (load_volume, ("volume",), 1),
-    "load_volume_landmarks": (load_volume_landmarks, ("landmarks",), 1),
+    "load_volume_landmarks": (load_volume_landmarks, ("landmarks",), 2),  # 2: detection; surface indices
     "transfer_fields": (transfer_fields, ("volume",), 1),
     "evaluate_volumes": (evaluate_volumes, ("metrics",), 1),
+    "check_volume_map": (check_volume_map, ("verdict",), 1),
     "render_volume_correspondence": (render_volume_correspondence, ("picture",), 1),
 }

@@ -51,10 +51,23 @@ def test_match_volumes_writes_the_map_the_fields_and_the_errors(boxes, tmp_path)
     assert mapped.cell_data["material"].shape[0] == len(a.tets)
     s = result.summary
     assert {"eucl", "interior_eucl", "boundary_eucl", "coverage"} <= set(s)
+    assert result.ok and s["status"] == "ok" and s["reasons"] == [], s
+    assert "Verdict: plausible" in (tmp_path / "out" / "report.md").read_text()
     # The map follows the box: far better than a map that ignores position (about 0.35 here).
     shuffled = np.random.default_rng(0).permutation(len(b.vertices))[: len(a.vertices)]
     chance = np.linalg.norm(b.vertices[shuffled] - a.vertices, axis=1).mean() / np.linalg.norm(SIZE)
     assert s["eucl"] < 0.3 * chance, (s["eucl"], chance)
+
+
+def test_an_independently_meshed_copy_is_matched_better_than_by_nearest_neighbour(boxes, tmp_path):
+    """box_b is box_a meshed again (other cells, other vertices): FUSE must beat nearest neighbour
+    on the same embedding (measured with these flows: 0.039 against 0.046)."""
+    root, _, _ = boxes
+    errors = {}
+    for method in ("fuse", "knn"):
+        run = match_volumes(root / "box_a.vtu", root / "box_b.vtu", root / "landmarks.json", tmp_path / method, truth=root / "truth.npy", method=method, overrides=TINY, render=False)
+        errors[method] = run.summary["eucl"]
+    assert errors["fuse"] < 0.95 * errors["knn"], errors
 
 
 def test_the_cli_refuses_an_open_surface_before_any_flow(boxes, tmp_path):
@@ -80,11 +93,54 @@ def test_landmarks_off_the_boundary_are_refused(boxes, tmp_path):
     table["landmarks"]["head_top"] = inner
     (tmp_path / "lm.json").write_text(json.dumps(table))
     with pytest.raises(LandmarkError, match="not on the shape's boundary"):
-        load_volume_landmarks(tmp_path / "lm.json", a)
+        load_volume_landmarks(a, tmp_path / "lm.json")
     # A position inside snaps to the boundary instead.
     top = int(a.boundary_vertices[np.argmax(a.vertices[a.boundary_vertices, 2])])
     table["landmarks"]["head_top"] = (a.vertices[top] - [0, 0, 0.01]).tolist()  # 1 cm under the top face
     (tmp_path / "lm.json").write_text(json.dumps(table))
-    lm = load_volume_landmarks(tmp_path / "lm.json", a)
+    lm = load_volume_landmarks(a, tmp_path / "lm.json")
     assert lm.indices[0] in set(a.boundary_vertices.tolist())
     assert np.linalg.norm(a.vertices[lm.indices[0]] - a.vertices[top]) < 0.02
+
+
+def test_swapped_hands_on_one_volume_fail_the_map_with_exit_code_3_and_no_map(boxes, tmp_path):
+    """The target's hands labelled the wrong way round: the map mirrors the box across its sides,
+    the embedding cannot tell, the verdict must."""
+    root, a, b = boxes
+    table = json.loads((root / "landmarks.json").read_text())
+    hands = table["shapes"]["box_b"]["landmarks"]
+    hands["right_hand"], hands["left_hand"] = hands["left_hand"], hands["right_hand"]
+    (tmp_path / "swapped.json").write_text(json.dumps(table))
+    result = match_volumes(root / "box_a.vtu", root / "box_b.vtu", tmp_path / "swapped.json", tmp_path / "out", overrides=TINY, render=False)
+    assert not result.ok
+    assert result.summary["flipped_share"] > 0.25 and "mislabelled" in result.reasons[0]
+    assert not (tmp_path / "out" / "map.npz").exists() and not (tmp_path / "out" / "source_mapped.vtu").exists()
+    assert "Verdict: FAILED" in (tmp_path / "out" / "report.md").read_text()
+    # The command line says so and exits 3 (the flows are cached by now).
+    cmd = [sys.executable, "-m", "fusereg.cli", "match-volumes", str(root / "box_a.vtu"), str(root / "box_b.vtu"), "--landmarks", str(tmp_path / "swapped.json"), "--out", str(tmp_path / "cli"), "--no-render"]
+    cmd += ["--set", "train.steps=300", "--set", "train.batch_size=256", "--set", "train.lr=0.005", "--set", "train.pool_size=5000", "--set", "train.ema=0.99"]
+    cmd += ["--set", "arch.width=32", "--set", "arch.depth=2", "--set", "arch.n_freqs=3", "--set", "arch.time_freqs=2"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert done.returncode == 3, done.stderr[-2000:]
+    assert "FAILED" in done.stderr and "inside out" in done.stderr
+    assert not (tmp_path / "cli" / "map.npz").exists()
+
+
+def test_landmarks_of_a_surface_input_count_the_surfaces_own_vertices(boxes, tmp_path):
+    """A volume filled from a surface has new vertices: a landmarks file written for the surface
+    (its vertex indices) is carried onto the volume's boundary by position."""
+    from fusereg.shapes import TriangleMesh
+    from fusereg.volume.landmarks import read_boundary_landmarks
+
+    _, a, _ = boxes
+    boundary, ids = a.boundary_mesh()
+    order = np.random.default_rng(0).permutation(len(boundary.vertices))  # the surface numbers its vertices its own way
+    rank = np.argsort(order)
+    surface = TriangleMesh(boundary.vertices[order], rank[boundary.faces], name="box_a")
+    spots = _landmarks(a)["landmarks"]
+    on_surface = {n: int(rank[np.searchsorted(ids, i)]) for n, i in spots.items()}
+    (tmp_path / "surface_lm.json").write_text(json.dumps({"landmarks": on_surface}))
+    lm = read_boundary_landmarks(tmp_path / "surface_lm.json", a, surface)
+    assert dict(zip(lm.names, lm.indices.tolist())) == spots
+    # Read as the volume's own indices, the same numbers would name other points (or none on the boundary).
+    assert any(on_surface[n] != spots[n] for n in spots)
