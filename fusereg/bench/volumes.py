@@ -695,4 +695,7 @@ def format_volume_table(result: dict) -> str:
         f"a pair end to end {s['pair_total_s']:.0f} s (tetrahedralization {s['tetrahedralize_s_median']:.0f} s, geodesics "
         f"{s['geodesics_s_median']:.1f} s, a flow {s['train_s_median']:.0f} s per shape){'; ' + ratios if ratios else ''}"
     )
+    verdicts = ", ".join(f"{m} {s[f'{m}_plausible_share']:.0%} (reversing at most {s[f'{m}_flipped_max']:.0%})" for m in methods if f"{m}_plausible_share" in s)
+    if verdicts:
+        lines.append(f"maps the verdict finds plausible: {verdicts}")
     return "\n".join(lines)

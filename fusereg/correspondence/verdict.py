@@ -6,9 +6,9 @@ determinant almost everywhere. A map whose landmarks were mislabelled on one sid
 swapped, or a mirrored labelling) turns large parts of the body inside out, and the embedding
 cannot tell: the GFE of a near-symmetric body barely changes when its sides are swapped, and a
 FUSE map always lands inside the target's distribution. Measured on the generated volume
-dataset (fusereg bench volumes --generate, 6 Anny bodies): right maps reverse 5-17 % of the
-neighbourhoods (FUSE and nearest neighbour), maps with one volume's hands swapped about 41 %,
-a mirror map nearly all. Second, each source landmark must land near the target's landmark of
+dataset (fusereg bench volumes --generate, 6 Anny bodies, 30 maps each): right maps reverse
+5-10 % of the neighbourhoods (FUSE; nearest neighbour on the embedding 9-18 %), maps with one
+volume's hands swapped 41-42 % (4 pairs, either matcher), a mirror map all of them. Second, each source landmark must land near the target's landmark of
 the same name (a flow that failed to carry them would not).
 
 :func:`judge_volume_map` returns a :class:`MapVerdict`; ``fusereg match-volumes`` writes it to
@@ -33,7 +33,7 @@ class VerdictConfig:
 
     Attributes:
         max_flipped: largest share of neighbourhoods whose orientation the map may reverse
-            (right maps: at most 0.17 measured; hands swapped: 0.41).
+            (right maps: at most 0.18 measured; hands swapped: 0.41).
         max_landmark_error: largest distance from a source landmark's match to the target's
             landmark of the same name, as a share of the target's largest extent.
         neighbours: vertices in each neighbourhood of the orientation test.

@@ -20,6 +20,7 @@ from fusereg.bench.volumes import (
     SUMMARY_KEYS,
     SkinnedBody,
     build_volume_dataset,
+    format_volume_table,
     harmonic_extension,
     load_volume_dataset,
     run_volume_benchmark,
@@ -185,6 +186,9 @@ def test_benchmark_summary(affine_dataset, tiny_fuse_config, tmp_path):
     assert 0 <= summary["oracle_eucl"] <= summary["knn_eucl"]
     assert [(r["source"], r["target"]) for r in result["pairs"]] == [("body_0", "body_1"), ("body_1", "body_0")]
     assert (tmp_path / "bench.json").is_file()
+    # The affine pair's maps are right: the verdict passes them, and the table says so.
+    assert summary["fuse_plausible_share"] == 1.0 and summary["knn_plausible_share"] == 1.0
+    assert "plausible: fuse 100%" in format_volume_table(result)
 
 
 @pytest.fixture
