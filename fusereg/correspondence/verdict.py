@@ -8,8 +8,9 @@ cannot tell: the GFE of a near-symmetric body barely changes when its sides are 
 FUSE map always lands inside the target's distribution. Measured on the generated volume
 dataset (fusereg bench volumes --generate, 6 Anny bodies, 30 maps each): right maps reverse
 5-10 % of the neighbourhoods (FUSE; nearest neighbour on the embedding 9-18 %), maps with one
-volume's hands swapped 41-42 % (4 pairs, either matcher), a mirror map all of them. Second, each source landmark must land near the target's landmark of
-the same name (a flow that failed to carry them would not).
+volume's hands swapped 40-45 % (4 pairs, either matcher), a mirror map all of them. Second,
+each source landmark must land near the target's landmark of the same name (a flow that failed
+to carry them would not).
 
 :func:`judge_volume_map` returns a :class:`MapVerdict`; ``fusereg match-volumes`` writes it to
 summary.json and report.md and exits with code 3 when it is not plausible.
@@ -33,7 +34,7 @@ class VerdictConfig:
 
     Attributes:
         max_flipped: largest share of neighbourhoods whose orientation the map may reverse
-            (right maps: at most 0.18 measured; hands swapped: 0.41).
+            (right maps: at most 0.18 measured; hands swapped: at least 0.40).
         max_landmark_error: largest distance from a source landmark's match to the target's
             landmark of the same name, as a share of the target's largest extent.
         neighbours: vertices in each neighbourhood of the orientation test.
