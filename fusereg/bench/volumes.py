@@ -629,7 +629,7 @@ def run_volume_benchmark(
                 errors = volume_errors(s.shape, t.shape, corr.target_index, truth, extent=norm)
                 row |= {f"{m}_{k}": errors[k] for k in ("eucl", "interior_eucl", "boundary_eucl", "median_eucl")}
                 row[f"{m}_s"] = corr.seconds
-                verdict = judge_volume_map(s.shape, t.shape, corr.target_index, s.landmarks, t.landmarks)
+                verdict = judge_volume_map(s.shape, t.shape, corr.target_index, s.landmarks, t.landmarks, extent=norm)
                 row[f"{m}_flipped"], row[f"{m}_plausible"] = verdict.flipped_share, verdict.plausible
             rows.append(row)
             bar.update()

@@ -107,9 +107,12 @@ def orientation_flips(source_points: np.ndarray, mapped_points: np.ndarray, neig
     return float((det < 0).mean())
 
 
-def judge_volume_map(source, target, target_index: np.ndarray, source_landmarks=None, target_landmarks=None, config: VerdictConfig = VerdictConfig()) -> MapVerdict:
+def judge_volume_map(
+    source, target, target_index: np.ndarray, source_landmarks=None, target_landmarks=None, config: VerdictConfig = VerdictConfig(), extent: float | None = None
+) -> MapVerdict:
     """Check the vertex map ``target_index`` (N_source,) from the volume ``source`` onto
-    ``target`` (module doc); the landmark check runs when both volumes' landmarks are given."""
+    ``target`` (module doc); the landmark check runs when both volumes' landmarks are given.
+    ``extent``: the target's largest pairwise distance, when the caller has it already."""
     from fusereg.correspondence.metrics import max_pairwise_distance
 
     mapped = target.vertices[np.asarray(target_index)]
@@ -123,7 +126,7 @@ def judge_volume_map(source, target, target_index: np.ndarray, source_landmarks=
         )
     errors = {}
     if source_landmarks is not None and target_landmarks is not None:
-        extent = max_pairwise_distance(target.vertices)
+        extent = extent or max_pairwise_distance(target.vertices)
         tgt = target_landmarks.reorder(source_landmarks.names)
         for name, s, t in zip(source_landmarks.names, source_landmarks.indices, tgt.indices):
             errors[name] = float(np.linalg.norm(mapped[s] - target.vertices[t]) / extent)
