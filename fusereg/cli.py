@@ -73,7 +73,7 @@ def cmd_bench_match(args) -> int:
 
     config = _fuse_config(args)
     dataset = load_dataset(args.dataset)
-    methods = tuple(m.strip() for m in args.methods.split(",") if m.strip())
+    methods = None if args.methods is None else tuple(m.strip() for m in args.methods.split(",") if m.strip())
     opts = BenchOptions(pairs=args.pairs, seed=args.seed, methods=methods, geodesic=not args.no_geodesic)
     t0 = time.perf_counter()
     result = run_match_benchmark(dataset, config, opts, _cache(args), show_progress=not args.quiet)
@@ -94,7 +94,8 @@ def cmd_bench_scans(args) -> int:
     cleanup = build_dataclass(CleanupConfig, data.pop("cleanup", None) or {}, "cleanup")
     config = FuseConfig.from_dict(data)
     profiles = tuple(p.strip() for p in args.profiles.split(",") if p.strip())
-    opts = ScanBenchOptions(profiles=profiles, seed=args.seed, max_shapes=args.shapes, large_scan=not args.no_large_scan, finetune_steps=args.finetune_steps)
+    methods = {} if args.methods is None else {"methods": tuple(m.strip() for m in args.methods.split(",") if m.strip())}
+    opts = ScanBenchOptions(profiles=profiles, seed=args.seed, max_shapes=args.shapes, large_scan=not args.no_large_scan, finetune_steps=args.finetune_steps, **methods)
     t0 = time.perf_counter()
     result = run_scan_benchmark(load_dataset(args.dataset), args.template, config, detector, cleanup, opts, show_progress=not args.quiet)
     result["wall_s"] = time.perf_counter() - t0
@@ -185,9 +186,17 @@ def cmd_bench_pipeline(args) -> int:
     return _emit(result, format_pipeline_table(result), args.out)
 
 
+def _refine_choices() -> tuple[str, ...]:
+    from fusereg.correspondence.refine import REFINE_CHOICES
+
+    return REFINE_CHOICES
+
+
 def cmd_match(args) -> int:
     from fusereg.jobs.match import match_files
 
+    if args.refine:
+        args.set = [*(args.set or ()), f"refine.method={args.refine}"]
     config = _fuse_config(args)
     summary = match_files(
         args.source,
@@ -453,6 +462,11 @@ def _declare_match(commands) -> None:
     p.add_argument("--target-landmarks", help="landmarks JSON of the target")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-render", action="store_true", help="skip the picture")
+    p.add_argument(
+        "--refine",
+        choices=_refine_choices(),
+        help="refinement of the FUSE map on the shapes' eigenfunctions (default zoomout_gfe: ZoomOut held by the embedding; none: the FUSE map as it is); same as --set refine.method=NAME",
+    )
     _add_common(p)
     p.set_defaults(func=cmd_match, outputs={"out": True})
 
@@ -557,7 +571,10 @@ def _declare_bench_match(commands) -> None:
     p.add_argument("--seed", type=int, default=0, help="seed of the pair subset")
     from fusereg.correspondence.maps import MATCHERS  # light: numpy only
 
-    p.add_argument("--methods", default=",".join(MATCHERS), help=f"comma-separated: {', '.join(MATCHERS)}")
+    p.add_argument(
+        "--methods",
+        help=f"comma-separated: a matcher ({', '.join(MATCHERS)}) or a matcher refined, <matcher>_<refiner> (e.g. fuse_zoomout, knn_zoomout_gfe); default: every method that fits the data, refined ones included",
+    )
     p.add_argument("--no-geodesic", action="store_true", help="skip geodesic errors (saves one heat solve per target point)")
     _add_common(p)
     p.set_defaults(func=cmd_bench_match, outputs={"out": False})
@@ -572,6 +589,7 @@ def _declare_bench_scans(commands) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-large-scan", action="store_true", help="skip timing one ~100k-point raw scan")
     p.add_argument("--finetune-steps", type=int, default=500, help="scan flows fine-tune the template's for N steps (0: train afresh)")
+    p.add_argument("--methods", help="comma-separated: fuse, knn, or either refined, <start>_<refiner> (e.g. fuse_zoomout_gfe); default: all of them")
     _add_settings(p)  # sections embedding, arch, train, ode, detector, cleanup
     p.add_argument("--out", help="results JSON")
     _add_common(p, engine=False)

@@ -13,6 +13,7 @@ import logging
 import time
 
 from fusereg.correspondence.maps import Embedded
+from fusereg.correspondence.refine import RefineSpec
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
 from fusereg.flow.cache import FlowCache, load_or_train_flow
 from fusereg.flow.config import ArchConfig, ODEConfig, TrainConfig
@@ -34,12 +35,14 @@ class FuseConfig:
         arch: the velocity network.
         train: flow-matching training.
         ode: integration used by the maps.
+        refine: the refinement after the map (``refine.method: none`` keeps the map as made).
     """
 
     embedding: EmbeddingSpec = dataclasses.field(default_factory=EmbeddingSpec)
     arch: ArchConfig = dataclasses.field(default_factory=ArchConfig)
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     ode: ODEConfig = dataclasses.field(default_factory=ODEConfig)
+    refine: RefineSpec = dataclasses.field(default_factory=RefineSpec)
 
     def to_dict(self) -> dict:
         return {
@@ -47,6 +50,7 @@ class FuseConfig:
             "arch": dataclasses.asdict(self.arch),
             "train": dataclasses.asdict(self.train),
             "ode": dataclasses.asdict(self.ode),
+            "refine": dataclasses.asdict(self.refine),
         }
 
     @classmethod
@@ -55,7 +59,7 @@ class FuseConfig:
         from fusereg.config import build_dataclass
         from fusereg.errors import ConfigError
 
-        sections = {"embedding": EmbeddingSpec, "arch": ArchConfig, "train": TrainConfig, "ode": ODEConfig}
+        sections = {"embedding": EmbeddingSpec, "arch": ArchConfig, "train": TrainConfig, "ode": ODEConfig, "refine": RefineSpec}
         if not isinstance(d, dict):
             raise ConfigError(f"config: expected a mapping with sections {sorted(sections)}, got {type(d).__name__}")
         unknown = sorted(set(d) - set(sections))

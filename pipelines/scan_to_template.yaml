@@ -48,7 +48,7 @@ nodes:
     inputs: {shape: template, gfe: template_gfe}
   correspondence:
     stage: template_correspondence
-    inputs: {scan_gfe: scan_gfe, template_gfe: template_gfe, template: template, scan_flow: scan_flow, template_flow: template_flow}
+    inputs: {scan_gfe: scan_gfe, template_gfe: template_gfe, template: template, scan_flow: scan_flow, template_flow: template_flow, scan: cleaned.scan}
   colored_scan:
     stage: color_by_template
     inputs: {scan: cleaned.scan, template: template, correspondence: correspondence}

@@ -65,7 +65,7 @@ def test_bench_match_prints_the_table(capsule_dataset, tmp_path, capsys):
     code = main([*args, "-q", *TINY])
     assert code == 0
     out = capsys.readouterr().out
-    assert out.splitlines()[0].split() == ["method", "eucl", "geod", "coverage", "dirichlet"]
+    assert out.splitlines()[0].split() == ["method", "eucl", "geod", "coverage", "dirichlet", "map_s"]
     assert out.splitlines()[1].startswith("knn")
     assert "pairs 1, shapes 2" in out
 
@@ -139,7 +139,8 @@ def test_match_writes_its_outputs(match_run):
     assert (d / "correspondence.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((d / "summary.json").read_text())
     assert summary["source"] == str(src) and summary["target"] == str(tgt)
-    assert summary["method"] == "fuse" and summary["n_source"] == summary["n_target"] == 578
+    assert summary["method"] == "fuse_zoomout_gfe" and summary["n_source"] == summary["n_target"] == 578
+    assert summary["refinement"]["method"] == "zoomout_gfe" and summary["timings_s"]["refine"] > 0
     assert summary["source_kind"] == summary["target_kind"] == "TriangleMesh"
     assert 0 < summary["coverage"] <= 1
     assert summary["flows_cached"] == {"source": False, "target": False}
@@ -183,7 +184,7 @@ def test_parser():
     with pytest.raises(SystemExit):
         parser.parse_args(["match", "a.ply", "b.ply", "--out", "x"])  # --landmarks is required
     args = parser.parse_args(["bench", "match", "--dataset", "d"])
-    assert args.methods == "fuse,fuse_anchor,knn,ot" and args.pairs == 0 and not args.no_cache
+    assert args.methods is None and args.pairs == 0 and not args.no_cache
 
 
 def _commands(parser, path=()):

@@ -139,7 +139,7 @@ def test_point_clouds_embed_too(ellipsoid, small_config):
 
 def test_fuse_config_default_sections():
     config = FuseConfig()
-    assert set(config.to_dict()) == {"embedding", "arch", "train", "ode"}
+    assert set(config.to_dict()) == {"embedding", "arch", "train", "ode", "refine"}
 
 
 def test_a_cached_flow_of_another_key_is_retrained(ellipsoid, small_config, tmp_path, caplog):

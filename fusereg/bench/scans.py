@@ -4,7 +4,9 @@ Every shape of a dataset (meshes sharing the template's connectivity, e.g. FAUST
 is scanned by :func:`fusereg.scan.scanner.scan_mesh` in each profile (seeded), then run through the
 scan stages exactly as ``pipelines/scan_to_template.yaml`` does: cleanup, automatic landmarks,
 geodesic embedding, the scan's flow (the template's is trained once), and the map onto the
-template's surface by FUSE and by nearest neighbour on the same embedding.
+template's surface by FUSE and by nearest neighbour on the same embedding, and each of them
+refined on the scan's and the template's eigenfunctions (methods ``<start>_<refiner>``, e.g.
+``fuse_zoomout_gfe``; :func:`fusereg.correspondence.template.refine_template_map`).
 
 Truth: a scan hit (triangle, barycentric) on shape k is the same (triangle, barycentric) on the
 template. The scan's flow fine-tunes the template's (``finetune_steps``). A cleaned point takes the truth of the raw hit nearest to it (cleanup moves points by
@@ -26,9 +28,10 @@ import time
 
 import numpy as np
 
-from fusereg.correspondence.maps import needs_flows
+from fusereg.correspondence.maps import TRANSPORTS, needs_flows
 from fusereg.correspondence.metrics import max_pairwise_distance
-from fusereg.correspondence.template import METHODS, match_to_template
+from fusereg.correspondence.refine import REFINERS, split_method
+from fusereg.correspondence.template import match_to_template, refine_template_map
 from fusereg.dataset import Dataset
 from fusereg.embedding import compute_gfe
 from fusereg.errors import ConfigError, FuseregError
@@ -44,6 +47,9 @@ log = logging.getLogger(__name__)
 
 _SIDES = ((1, 4), (4, 1), (2, 3), (3, 2))  # (landmark, its mirror) in HUMAN_LANDMARKS order
 
+#: The scan -> template methods: the transports (fuse, knn), then each refined by each refiner.
+METHODS = (*TRANSPORTS, *(f"{m}_{r}" for m in TRANSPORTS for r in REFINERS))
+
 
 @dataclasses.dataclass(frozen=True)
 class ScanBenchOptions:
@@ -52,7 +58,7 @@ class ScanBenchOptions:
     Attributes:
         profiles: scanner profiles (see fusereg.scan.scanner.PROFILES).
         seed: scan seed (shape i is scanned with seed + i).
-        methods: some of :data:`fusereg.correspondence.template.METHODS` ("fuse", "knn").
+        methods: some of :data:`METHODS` ("fuse", "knn", "fuse_zoomout_gfe", ...).
         max_shapes: use the first N shapes only (0: all).
         large_scan: also time one raw scan of about 100k points (floor and outliers on) from
             cleanup to correspondence.
@@ -89,7 +95,7 @@ def _landmark_report(found, truth: np.ndarray, points: np.ndarray) -> dict:
     return {"errors_m": err.tolist(), "within_5cm": (err <= 0.05).tolist(), "left_right_correct": bool(sides_ok)}
 
 
-def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, methods, scan_kw=None) -> dict:
+def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, methods, spectral, scan_kw=None) -> dict:
     """One virtual scan through the scan stages; the GFEs are built on both shapes' extremities."""
     from scipy.spatial import cKDTree
 
@@ -120,7 +126,7 @@ def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_in
     gfe = compute_gfe(cloud, found.extremities, config.embedding, solver)
     timings["embedding"] = time.perf_counter() - t0
     flow = None
-    if needs_flows(methods):
+    if needs_flows([split_method(m, TRANSPORTS)[0] for m in methods]):
         t0 = time.perf_counter()
         if opts.finetune_steps:
             tune = dataclasses.replace(config.train, steps=opts.finetune_steps, lr=opts.finetune_lr)
@@ -132,8 +138,15 @@ def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_in
     _, nearest_hit = cKDTree(scan.points).query(cloud.points)
     truth = scan.truth_points(template.vertices, template.faces)[nearest_hit]
     known = np.isfinite(truth[:, 0])
+    starts = {}
     for method in methods:
-        corr = match_to_template(gfe.values, tpl_gfe.values, template, flow, tpl_flow, method, config.ode)
+        start, ref = split_method(method, TRANSPORTS)
+        if start not in starts:
+            starts[start] = match_to_template(gfe.values, tpl_gfe.values, template, flow, tpl_flow, start, config.ode)
+        corr = starts[start]
+        if ref is not None:
+            spec = dataclasses.replace(config.refine, method=ref)
+            corr = refine_template_map(corr, cloud, template, gfe.values, tpl_gfe.values, spec, spectral)
         timings[f"map_{method}"] = corr.seconds
         err = np.linalg.norm(corr.points[known] - truth[known], axis=1)
         out[method] = {"eucl": float(err.mean() / diameter), "within_5cm": float(np.mean(err <= 0.05)), "mean_confidence": float(corr.confidence.mean())}
@@ -153,6 +166,7 @@ def run_scan_benchmark(
     show_progress: bool = True,
 ) -> dict:
     """Run the benchmark (module doc) and return per-scan records and a ``summary``."""
+    from fusereg.correspondence.spectral import SpectralCache
     from fusereg.flow.cache import load_or_train_flow
     from fusereg.shapes import TriangleMesh, load_shape
 
@@ -172,14 +186,16 @@ def run_scan_benchmark(
     tpl_solver = config.embedding.solver(template)
     tpl_info = template_landmarks(template, tpl_lm, tpl_solver, detector)
     tpl_gfe = compute_gfe(template, tpl_info.extremities, config.embedding, tpl_solver)
-    tpl_flow = load_or_train_flow(template, tpl_gfe, config.arch, config.train, show_progress=False)[0] if needs_flows(opts.methods) else None
+    starts = [split_method(m, TRANSPORTS)[0] for m in opts.methods]
+    tpl_flow = load_or_train_flow(template, tpl_gfe, config.arch, config.train, show_progress=False)[0] if needs_flows(starts) else None
+    spectral = SpectralCache() if any(split_method(m, TRANSPORTS)[1] for m in opts.methods) else None
     template_s = time.perf_counter() - t0
     diameter = max_pairwise_distance(template.points)
 
     records = []
     jobs = [(profile, i, shape, lm) for profile in opts.profiles for i, (shape, lm) in enumerate(shapes)]
     for profile, i, shape, lm in progress(jobs, desc="scans", disable=not show_progress):
-        rec = _one_scan(shape, lm, profile, opts.seed + i, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, opts.methods)
+        rec = _one_scan(shape, lm, profile, opts.seed + i, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, opts.methods, spectral)
         records.append(rec)
         log.info("%s %s: %s", profile, shape.name, rec.get("status"))
 
@@ -187,11 +203,15 @@ def run_scan_benchmark(
     if opts.large_scan:
         shape, lm = shapes[-1]
         large = _one_scan(
-            shape, lm, "body_scanner", opts.seed + 1000, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, opts.methods[:1],
+            shape, lm, "body_scanner", opts.seed + 1000, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, opts.methods[:1], spectral,
             scan_kw={"floor": True, "outliers": 0.05},
         )
     return {"dataset": str(dataset.root), "template": str(template_path), "template_s": template_s, "scans": records, "large_scan": large,
             "config": config.to_dict(), "summary": _summary(records, opts, large)}
+
+
+#: Summary key prefix of each scanner profile.
+_PROFILE_TAGS = (("scanner", "body_scanner"), ("depth", "depth_camera"))
 
 
 def _summary(records: list[dict], opts: ScanBenchOptions, large: dict | None) -> dict:
@@ -208,20 +228,19 @@ def _summary(records: list[dict], opts: ScanBenchOptions, large: dict | None) ->
             lm_hits += [False] * 5
             lr.append(False)
     totals = [r["timings_s"]["total"] for r in records if r["status"] == "ok"]
-    out = {
-        "scanner_fuse_eucl": mean_of("body_scanner", "fuse"),
-        "scanner_knn_eucl": mean_of("body_scanner", "knn"),
-        "depth_fuse_eucl": mean_of("depth_camera", "fuse"),
-        "depth_knn_eucl": mean_of("depth_camera", "knn"),
+    out = {f"{tag}_{m}_eucl": mean_of(profile, m) for tag, profile in _PROFILE_TAGS for m in opts.methods}
+    out |= {
         "landmarks_within_5cm": float(np.mean(lm_hits)) if lm_hits else None,
         "left_right_correct": float(np.mean(lr)) if lr else None,
         "scan_total_s": statistics.median(totals) if totals else None,
         "scans": len(records),
         "landmarks_failed": sum(r["status"] != "ok" for r in records),
     }
-    for profile in ("scanner", "depth"):
-        f, k = out[f"{profile}_fuse_eucl"], out[f"{profile}_knn_eucl"]
-        out[f"{profile}_fuse_over_knn"] = f / k if f is not None and k else None
+    for tag, _ in _PROFILE_TAGS:
+        for suffix in ("", *(f"_{r}" for r in REFINERS)):
+            f, k = out.get(f"{tag}_fuse{suffix}_eucl"), out.get(f"{tag}_knn{suffix}_eucl")
+            if f is not None and k:
+                out[f"{tag}_fuse{suffix}_over_knn{suffix}"] = f / k
     if large is not None and large.get("status") == "ok":
         out["large_scan_points"] = large["raw_points"]
         out["large_scan_total_s"] = large["timings_s"]["total"]
@@ -229,15 +248,20 @@ def _summary(records: list[dict], opts: ScanBenchOptions, large: dict | None) ->
 
 
 def format_scan_table(result: dict) -> str:
+    """Mean scan -> template error per profile and method, then FUSE / KNN per refinement."""
     s = result["summary"]
+    methods = [m for m in METHODS if any(f"{tag}_{m}_eucl" in s for tag, _ in _PROFILE_TAGS)]
+    profiles = [(tag, p) for tag, p in _PROFILE_TAGS if any(s.get(f"{tag}_{m}_eucl") is not None for m in methods)]
 
     def f(v, fmt="{:.4f}"):
         return "-" if v is None else fmt.format(v)
 
-    lines = [
-        "profile        FUSE      KNN       FUSE/KNN",
-        f"body_scanner   {f(s['scanner_fuse_eucl'])}    {f(s['scanner_knn_eucl'])}    {f(s['scanner_fuse_over_knn'], '{:.3f}')}",
-        f"depth_camera   {f(s['depth_fuse_eucl'])}    {f(s['depth_knn_eucl'])}    {f(s['depth_fuse_over_knn'], '{:.3f}')}",
+    width = max(8, *(len(m) + 2 for m in methods))
+    lines = [f"{'method':<{width}}" + "".join(f"{p:>14}" for _, p in profiles)]
+    lines += [f"{m:<{width}}" + "".join(f"{f(s.get(f'{tag}_{m}_eucl')):>14}" for tag, _ in profiles) for m in methods]
+    for key in sorted(k for k in s if "_over_knn" in k and s[k] is not None):
+        lines.append(f"{key.replace('_over_', ' / ')}: {s[key]:.3f}")
+    lines += [
         f"landmarks within 5 cm {f(s['landmarks_within_5cm'], '{:.3f}')}, left/right correct {f(s['left_right_correct'], '{:.3f}')}, "
         f"detection failed on {s['landmarks_failed']} of {s['scans']} scans",
         f"scan total (cleanup to correspondence, median) {f(s['scan_total_s'], '{:.1f}')} s",

@@ -54,11 +54,12 @@ from __future__ import annotations
 import dataclasses
 import time
 from collections.abc import Callable
+from typing import Literal
 
 import numpy as np
 
 from fusereg.correspondence.maps import Correspondence
-from fusereg.correspondence.spectral import SpectralBasis
+from fusereg.correspondence.spectral import DEFAULT_K, LAPLACIANS, SpectralBasis
 from fusereg.errors import ConfigError
 
 __all__ = [
@@ -74,6 +75,10 @@ __all__ = [
     "REFINERS",
     "refiner",
     "refine_correspondence",
+    "REFINE_CHOICES",
+    "RefineSpec",
+    "refine_between",
+    "split_method",
 ]
 
 
@@ -410,3 +415,90 @@ def refine_correspondence(
     fmap = functional_map(source_basis, target_basis, t, k)
     distance = np.linalg.norm(source_basis.evecs[:, :k] - target_basis.evecs[t, :k] @ fmap.T, axis=1)
     return Correspondence(t, distance, f"{corr.method}_{name}", corr.seconds + seconds)
+
+
+# --- refinement of a map between two shapes -----------------------------------------------------
+
+#: What a map node, ``fusereg match --refine`` and the scan template map accept: a refiner's name,
+#: or "none" (the map as the matcher made it).
+REFINE_CHOICES = ("none", *REFINERS)
+
+
+@dataclasses.dataclass(frozen=True)
+class RefineSpec:
+    """Which refinement follows a map, and on which bases (the ``refine`` settings section).
+
+    Attributes:
+        method: "none" or a refiner of :data:`REFINERS` (default ``zoomout_gfe``: the most accurate
+            on FAUST, and held on the embedding's side so that it cannot slide to the mirror map).
+        laplacian: the bases' Laplacian (:data:`fusereg.correspondence.spectral.LAPLACIANS`;
+            ``auto``: cotangent on meshes, point-cloud on clouds; ``robust`` for broken meshes).
+        weight: ``zoomout_gfe``'s relative embedding weight (see :class:`GFEZoomOutConfig`).
+    """
+
+    method: Literal[REFINE_CHOICES] = "zoomout_gfe"
+    laplacian: Literal[LAPLACIANS] = "auto"
+    weight: float = 1.0
+
+    def __post_init__(self):
+        if self.method not in REFINE_CHOICES:
+            raise ConfigError(f"refine.method = {self.method!r}; allowed: {', '.join(REFINE_CHOICES)}")
+        if self.laplacian not in LAPLACIANS:
+            raise ConfigError(f"refine.laplacian = {self.laplacian!r}; allowed: {', '.join(LAPLACIANS)}")
+        if not _is_number(self.weight) or not self.weight > 0:
+            raise ConfigError(f"refine.weight must be a finite number > 0, got {self.weight!r}")
+
+    @property
+    def enabled(self) -> bool:
+        return self.method != "none"
+
+    def refiner_config(self, name: str | None = None):
+        """The settings of refiner ``name`` (default: ``method``) under this spec; None for "none"."""
+        name = self.method if name is None else name
+        if name == "none":
+            return None
+        config_type = refiner(name, "refine.method").config_type
+        return config_type(weight=self.weight) if config_type is GFEZoomOutConfig else config_type()
+
+
+def split_method(name: str, matchers) -> tuple[str, str | None]:
+    """``"fuse_zoomout"`` -> ("fuse", "zoomout"); a plain matcher -> (name, None). ``matchers``:
+    the initial maps' names. ConfigError, with every allowed name, when it is neither."""
+    if name in matchers:
+        return name, None
+    for ref in sorted(REFINERS, key=len, reverse=True):  # zoomout_gfe before zoomout
+        initial = name[: -len(ref) - 1]
+        if name.endswith("_" + ref) and initial in matchers:
+            return initial, ref
+    allowed = [*matchers, *(f"{m}_{r}" for m in matchers for r in REFINERS)]
+    raise ConfigError(f"method {name!r}; allowed: {', '.join(allowed)}")
+
+
+def refine_between(
+    corr: Correspondence,
+    source,
+    target,
+    spec: RefineSpec = RefineSpec(),
+    *,
+    source_gfe: np.ndarray | None = None,
+    target_gfe: np.ndarray | None = None,
+    cache=None,
+) -> tuple[Correspondence, dict]:
+    """``corr`` (source -> target shapes, meshes or clouds) refined as ``spec`` says, the shapes'
+    bases taken from ``cache`` (a :class:`~fusereg.correspondence.spectral.SpectralCache`; None:
+    computed, not stored). Returns the refined map (``corr`` itself when ``spec.method`` is
+    "none") and facts for a summary: the refiner, the bases' seconds and whether they were cached."""
+    from fusereg.correspondence.spectral import load_or_compute_basis
+
+    if not spec.enabled:
+        return corr, {"method": "none"}
+    config = spec.refiner_config()
+    k = max(DEFAULT_K, config.k_final + 1)
+    bases, info = [], {"method": spec.method, "laplacian": spec.laplacian}
+    for role, shape in (("source", source), ("target", target)):
+        basis, cached, seconds = load_or_compute_basis(shape, k, cache, laplacian=spec.laplacian)
+        bases.append(basis)
+        info[f"basis_{role}_s"], info[f"basis_{role}_cached"] = seconds, cached
+    refined = refine_correspondence(corr, *bases, spec.method, source_gfe=source_gfe, target_gfe=target_gfe, config=config)
+    info["refine_s"] = refined.seconds - corr.seconds
+    return refined, info

@@ -11,6 +11,11 @@ template mesh.
 Confidence per point: ``exp(-(d / s)^2 / 2)`` with ``d`` the embedding distance from ``y`` to its
 landing and ``s = 2 x median(d)``; typical points score about 0.9, points that land far from
 any template embedding (outliers, parts the template lacks) near 0.
+
+:func:`refine_template_map` refines such a map on the scan's and the template's eigenfunctions
+(:mod:`fusereg.correspondence.refine`; the scan's point-cloud Laplacian, the template's cotangent
+one): each scan point then lands on its refined template vertex, its confidence from the spectral
+distance to it by the same formula, and the method is named ``<method>_<refiner>``.
 """
 
 from __future__ import annotations
@@ -26,7 +31,7 @@ from fusereg.flow.config import ODEConfig
 from fusereg.shapes import TriangleMesh, surface_points
 from fusereg.tolerances import DEGENERATE_GRAM, TINY
 
-__all__ = ["TemplateCorrespondence", "land_on_surface", "match_to_template", "METHODS"]
+__all__ = ["TemplateCorrespondence", "land_on_surface", "match_to_template", "refine_template_map", "METHODS"]
 
 #: The methods that carry scan points into the template's embedding space point by point.
 METHODS = tuple(TRANSPORTS)
@@ -44,7 +49,7 @@ class TemplateCorrespondence:
         distance: (N,) embedding distance from the transported point to its landing (lower is
             closer).
         confidence: (N,) in [0, 1], higher is surer (see module doc; 0 only by underflow, far off).
-        method: "fuse" or "knn".
+        method: "fuse" or "knn", with the refiner's name appended when refined (``fuse_zoomout_gfe``).
         seconds: wall time of the map and the landing.
     """
 
@@ -138,6 +143,49 @@ def match_to_template(
     corners = template.faces[triangle]
     gaps = np.linalg.norm(template.vertices[corners] - points[:, None, :], axis=2)
     vertex = corners[np.arange(len(corners)), np.argmin(gaps, axis=1)]
-    s = 2.0 * max(float(np.median(dist)), TINY)
-    confidence = np.exp(-0.5 * (dist / s) ** 2)
-    return TemplateCorrespondence(triangle, bary, points, vertex, dist, confidence, method, time.perf_counter() - t0)
+    return TemplateCorrespondence(triangle, bary, points, vertex, dist, _confidence(dist), method, time.perf_counter() - t0)
+
+
+def _confidence(distance: np.ndarray) -> np.ndarray:
+    s = 2.0 * max(float(np.median(distance)), TINY)
+    return np.exp(-0.5 * (distance / s) ** 2)
+
+
+def refine_template_map(
+    corr: TemplateCorrespondence,
+    scan,
+    template: TriangleMesh,
+    scan_gfe: np.ndarray,
+    template_gfe: np.ndarray,
+    spec=None,
+    cache=None,
+) -> TemplateCorrespondence:
+    """``corr`` refined as ``spec`` (a :class:`~fusereg.correspondence.refine.RefineSpec`) says,
+    from its nearest vertices: each scan point lands on its refined template vertex (module doc).
+    Bases come from ``cache`` (a :class:`~fusereg.correspondence.spectral.SpectralCache`; None:
+    computed, not stored). ``spec`` None or "none": ``corr`` as it is."""
+    from fusereg.correspondence.maps import Correspondence
+    from fusereg.correspondence.refine import refine_between
+
+    if spec is None or not spec.enabled:
+        return corr
+    t0 = time.perf_counter()
+    start = Correspondence(corr.vertex, corr.distance, corr.method, corr.seconds)
+    refined, _ = refine_between(start, scan, template, spec, source_gfe=scan_gfe, target_gfe=template_gfe, cache=cache)
+    vertex = refined.target_index
+    triangle, corner = _a_triangle_of(template.faces, vertex)
+    bary = np.zeros((len(vertex), 3))
+    bary[np.arange(len(vertex)), corner] = 1.0
+    seconds = corr.seconds + time.perf_counter() - t0
+    return TemplateCorrespondence(triangle, bary, template.vertices[vertex], vertex, refined.distance, _confidence(refined.distance), refined.method, seconds)
+
+
+def _a_triangle_of(faces: np.ndarray, vertex: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each vertex, one triangle that has it and the vertex's corner (0, 1, 2) in it."""
+    flat = faces.ravel()
+    first = np.full(int(flat.max()) + 1, -1, dtype=np.int64)
+    first[flat[::-1]] = np.arange(len(flat) - 1, -1, -1)  # the first occurrence wins
+    slot = first[vertex]
+    if np.any(slot < 0):
+        raise ConfigError("refined template vertices outside every triangle (the template has unreferenced vertices)")
+    return slot // 3, slot % 3

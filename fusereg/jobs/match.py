@@ -3,7 +3,9 @@
 :func:`match_shapes` runs FUSE on shapes already in memory; :func:`match_files` loads two files
 and their landmarks, calls it, and writes into one folder (every file atomically):
 
-    correspondence.npz   target_index (N_source,) int64, distance (N_source,) float64
+    correspondence.npz   target_index (N_source,) int64, distance (N_source,) float64 (the final
+                         map, refined unless ``refine.method: none``), initial_target_index (the
+                         FUSE map before refinement)
     source_colored.ply   the source painted with its matched target colours
     correspondence.png   source and target side by side (see fusereg.viz)
     summary.json         counts, timings, the resolved config and the versions
@@ -20,6 +22,8 @@ from pathlib import Path
 import numpy as np
 
 from fusereg.correspondence.maps import Correspondence, match
+from fusereg.correspondence.refine import refine_between
+from fusereg.correspondence.spectral import SpectralCache
 from fusereg.flow.cache import FlowCache
 from fusereg.fuse import FuseConfig, PreparedShape, embed_shape
 from fusereg.landmarks.format import Landmarks, load_landmarks
@@ -52,12 +56,16 @@ class MatchResult:
 
     Attributes:
         source, target: the shapes with their embeddings and flows (see :class:`PreparedShape`).
-        correspondence: the map source -> target.
+        correspondence: the map source -> target (refined unless the config says ``none``).
+        initial: the FUSE map before refinement (``correspondence`` itself when not refined).
+        refinement: what the refinement did (refiner, bases' seconds; ``{"method": "none"}``).
     """
 
     source: PreparedShape
     target: PreparedShape
     correspondence: Correspondence
+    initial: Correspondence | None = None
+    refinement: dict = dataclasses.field(default_factory=lambda: {"method": "none"})
 
 
 def match_shapes(
@@ -68,8 +76,11 @@ def match_shapes(
     config: FuseConfig = FuseConfig(),
     cache: FlowCache | None = None,
     show_progress: bool = True,
+    spectral_cache: SpectralCache | None = None,
 ) -> MatchResult:
-    """Embed both shapes (flows trained or taken from ``cache``) and map source -> target by FUSE.
+    """Embed both shapes (flows trained or taken from ``cache``), map source -> target by FUSE and
+    refine the map as ``config.refine`` says (eigenfunctions from ``spectral_cache``; None: the
+    default folder beside the flows when ``cache`` is given, else computed and not stored).
 
     The flows are those of the ``match_meshes`` graph and ``bench match`` for the same shapes and
     settings (one cache key, :func:`fusereg.flow.cache.flow_key`)."""
@@ -80,7 +91,12 @@ def match_shapes(
     src, tgt = prepared
     corr = match(src.embedded, tgt.embedded, config.ode)
     log.info("FUSE map %s -> %s in %.2fs", src.embedded.name, tgt.embedded.name, corr.seconds)
-    return MatchResult(src, tgt, corr)
+    if spectral_cache is None and cache is not None:
+        spectral_cache = SpectralCache()
+    refined, info = refine_between(corr, src.shape, tgt.shape, config.refine, source_gfe=src.gfe.values, target_gfe=tgt.gfe.values, cache=spectral_cache)
+    if config.refine.enabled:
+        log.info("refined by %s in %.2fs (bases %.1fs + %.1fs)", info["method"], info["refine_s"], info["basis_source_s"], info["basis_target_s"])
+    return MatchResult(src, tgt, refined, corr, info)
 
 
 def _landmarks(spec, shape, stem: str) -> Landmarks:
@@ -89,15 +105,16 @@ def _landmarks(spec, shape, stem: str) -> Landmarks:
     return load_landmarks(spec, shape.points, shape_name=stem)
 
 
-def _write_map(out_dir: Path, source, target, corr: Correspondence) -> dict[str, Path]:
-    """Write correspondence.npz and source_colored.ply into ``out_dir`` (created if missing);
-    their paths by output name."""
+def _write_map(out_dir: Path, source, target, corr: Correspondence, initial: Correspondence | None = None) -> dict[str, Path]:
+    """Write correspondence.npz (with ``initial``'s map when given) and source_colored.ply into
+    ``out_dir`` (created if missing); their paths by output name."""
     from fusereg.io import write_npz
     from fusereg.shapes import save_shape
     from fusereg.viz import pulled_back_colors
 
     out_dir.mkdir(parents=True, exist_ok=True)
-    outputs = {"correspondence": write_npz(out_dir / "correspondence.npz", target_index=corr.target_index, distance=corr.distance)}
+    extra = {} if initial is None else {"initial_target_index": initial.target_index}
+    outputs = {"correspondence": write_npz(out_dir / "correspondence.npz", target_index=corr.target_index, distance=corr.distance, **extra)}
     colors = pulled_back_colors(target.points, corr.target_index)
     outputs["source_colored"] = save_shape(source, out_dir / "source_colored.ply", colors=colors)
     return outputs
@@ -168,14 +185,14 @@ def match_files(
     corr = result.correspondence
 
     t0 = time.perf_counter()
-    outputs = _write_map(out_dir, source, target, corr)
+    outputs = _write_map(out_dir, source, target, corr, result.initial)
     write_s = time.perf_counter() - t0
 
     render_s = 0.0
     if render:
         t0 = time.perf_counter()
         order = config.embedding.landmarks
-        title = f"FUSE: {source_path.name} -> {target_path.name}"
+        title = f"{corr.method}: {source_path.name} -> {target_path.name}"
         outputs["picture"] = _picture(out_dir / "correspondence.png", source, target, corr, src_lm.reorder(order), tgt_lm.reorder(order), title)
         render_s = time.perf_counter() - t0
 
@@ -189,7 +206,9 @@ def match_files(
         "target_kind": type(target).__name__,
         "landmarks": list(config.embedding.landmarks),
         "coverage": coverage(corr.target_index, len(target.points)),
+        "initial_coverage": coverage(result.initial.target_index, len(target.points)),
         "mean_match_distance": float(np.mean(corr.distance)),
+        "refinement": result.refinement,
         "flows_cached": {"source": result.source.cached, "target": result.target.cached},
         "timings_s": {
             "load": load_s,
@@ -197,7 +216,9 @@ def match_files(
             "geodesics_target": result.target.geodesics_s,
             "train_source": result.source.train_s,
             "train_target": result.target.train_s,
-            "match": corr.seconds,
+            "match": result.initial.seconds,
+            "refine": result.refinement.get("refine_s", 0.0),
+            "bases": result.refinement.get("basis_source_s", 0.0) + result.refinement.get("basis_target_s", 0.0),
             "write": write_s,
             "render": render_s,
             "total": time.perf_counter() - t_start,

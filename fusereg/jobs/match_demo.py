@@ -3,12 +3,14 @@
 Two bodies of different phenotype (one masculine, one feminine, other traits random) and mild
 random poses share Anny's topology, so vertex i of one corresponds to vertex i of the other: the
 ground truth is the shared vertex index. FUSE and the nearest-neighbour baseline (KNN in the raw
-geodesic embedding) are scored by the mean Euclidean error (a fraction of the target's largest
-Euclidean extent, see :mod:`fusereg.correspondence.metrics`) and by coverage. Written into the output folder:
+geodesic embedding), and both refined as ``config.refine`` says (by default ``zoomout_gfe``), are
+scored by the mean Euclidean error (a fraction of the target's largest Euclidean extent, see
+:mod:`fusereg.correspondence.metrics`) and by coverage. Written into the output folder:
 
     source.ply, target.ply, landmarks.json   the bodies (``fusereg match`` can rerun on them)
-    correspondence.npz                       FUSE and KNN target indices, FUSE match distances
-    correspondence.png, error.png            the FUSE map and its error per source vertex
+    correspondence.npz                       the final (refined) map's target indices and
+                                             distances; the unrefined FUSE and KNN maps
+    correspondence.png, error.png            the final map and its error per source vertex
     summary.json, report.md                  metrics, timings, bodies, config and versions
 """
 
@@ -68,20 +70,21 @@ ground truth of source vertex i is target vertex i. Landmarks: {', '.join(summar
 
 ## Map
 
-![FUSE correspondence](correspondence.png)
+![correspondence](correspondence.png)
 
-Target coloured by position; source coloured by the colour of its FUSE match (the closer the two
-look alike, the better the map). Spheres: the landmarks.
+The final map ({summary['final_method']}). Target coloured by position; source coloured by the
+colour of its match (the closer the two look alike, the better the map). Spheres: the landmarks.
 
-![FUSE error](error.png)
+![error](error.png)
 
-FUSE error at each source vertex.
+Its error at each source vertex.
 
 ## Metrics
 
 Euclidean error: distance between the matched and the true target vertex, divided by the
 target's largest Euclidean extent ({summary['target_extent_m']:.3f} m); lower is better.
-Coverage: share of target vertices hit; higher is better.
+Coverage: share of target vertices hit; higher is better. A method ending in a refiner's name
+(`_zoomout_gfe`, ...) is the map refined on the shapes' Laplace-Beltrami eigenfunctions.
 
 | method | mean error | median error | coverage | map time (s) |
 |---|---|---|---|---|
@@ -136,8 +139,8 @@ def _score(correspondences, n_source: int, target_points: np.ndarray, extent: fl
 
 
 def _render(out_dir: Path, source, target, fuse, landmarks, seed: int, fuse_errors: np.ndarray) -> float:
-    """Draw correspondence.png (the FUSE map) and error.png (its errors, (N_source,), per source
-    vertex); returns the seconds it took."""
+    """Draw correspondence.png (the final map ``fuse``) and error.png (its errors, (N_source,),
+    per source vertex); returns the seconds it took."""
     from fusereg.viz import render_correspondence, render_error
 
     t0 = time.perf_counter()
@@ -152,11 +155,11 @@ def _render(out_dir: Path, source, target, fuse, landmarks, seed: int, fuse_erro
         out_dir / "correspondence.png",
         landmarks,
         landmarks,
-        title=f"FUSE on two Anny bodies (seed {seed})",
+        title=f"{fuse.method} on two Anny bodies (seed {seed})",
         **view,
     )
     mean_fuse = float(fuse_errors.mean())  # as in the metrics
-    title = f"FUSE error per source vertex (mean {mean_fuse:.4f} of the target's extent)"
+    title = f"{fuse.method} error per source vertex (mean {mean_fuse:.4f} of the target's extent)"
     render_error(source.points, source.faces, fuse_errors, out_dir / "error.png", title=title, **view)
     return time.perf_counter() - t0
 
@@ -177,6 +180,8 @@ def run_demo(out_dir: Path, config: FuseConfig = FuseConfig(), seed: int = 0, ca
     from fusereg.body import AnnyBody
     from fusereg.correspondence.maps import match_knn
     from fusereg.correspondence.metrics import max_pairwise_distance
+    from fusereg.correspondence.refine import refine_between
+    from fusereg.correspondence.spectral import SpectralCache
     from fusereg.io import atomic_path, write_json, write_npz
     from fusereg.jobs.match import match_shapes, software_versions
 
@@ -187,25 +192,35 @@ def run_demo(out_dir: Path, config: FuseConfig = FuseConfig(), seed: int = 0, ca
     source, target, landmarks, ((src_ph, src_pose), (tgt_ph, tgt_pose)) = _write_bodies(out_dir, body, seed)
     bodies_s = time.perf_counter() - t_start
 
-    result = match_shapes(source, landmarks, target, landmarks, config, cache, show_progress)
-    fuse = result.correspondence
+    spectral = SpectralCache() if cache is not None else None
+    result = match_shapes(source, landmarks, target, landmarks, config, cache, show_progress, spectral)
+    fuse, final = result.initial, result.correspondence
     knn = match_knn(result.source.embedded, result.target.embedded)
+    maps = [fuse, knn]
+    if config.refine.enabled:
+        src, tgt = result.source, result.target
+        knn_refined = refine_between(knn, src.shape, tgt.shape, config.refine, source_gfe=src.gfe.values, target_gfe=tgt.gfe.values, cache=spectral)[0]
+        maps += [final, knn_refined]
     extent = max_pairwise_distance(target.points)
-    metrics, errors = _score((fuse, knn), len(source.points), target.points, extent)
+    metrics, errors = _score(maps, len(source.points), target.points, extent)
 
     write_npz(
         out_dir / "correspondence.npz",
-        target_index=fuse.target_index,
-        distance=fuse.distance,
+        target_index=final.target_index,
+        distance=final.distance,
+        fuse_target_index=fuse.target_index,
         knn_target_index=knn.target_index,
     )
-    render_s = _render(out_dir, source, target, fuse, landmarks, seed, errors["fuse"])
+    render_s = _render(out_dir, source, target, final, landmarks, seed, errors[final.method])
 
+    refined = {f"{m}_mean_error": metrics[c.method]["mean_euclidean_error"] for m, c in zip(("refined_fuse", "refined_knn"), maps[2:])}
     summary = {
         "fuse_mean_error": metrics["fuse"]["mean_euclidean_error"],
         "knn_mean_error": metrics["knn"]["mean_euclidean_error"],
+        **refined,
         "fuse_coverage": metrics["fuse"]["coverage"],
         "knn_coverage": metrics["knn"]["coverage"],
+        "final_method": final.method,
         "report": str(out_dir / "report.md"),
         "seed": seed,
         "n_vertices": len(source.points),

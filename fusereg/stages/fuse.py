@@ -9,6 +9,7 @@ from typing import Literal
 import numpy as np
 
 from fusereg.correspondence.maps import MATCHERS, Correspondence, Embedded, matcher
+from fusereg.correspondence.refine import RefineSpec
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.flow.config import ArchConfig, ODEConfig, TrainConfig
@@ -78,14 +79,30 @@ def match(
     target_gfe: GeodesicEmbedding,
     source_flow: ShapeFlow | None = None,
     target_flow: ShapeFlow | None = None,
+    source: Surface | None = None,
+    target: Surface | None = None,
     *,
     method: Method = "fuse",
     ode: ODEConfig = ODEConfig(),
+    refine: RefineSpec = RefineSpec(method="none"),
+    cache: bool = True,
 ) -> Correspondence:
-    """Map every source point to a target point by a matcher of :data:`fusereg.correspondence.maps.MATCHERS`."""
-    source = Embedded(source_gfe.values, source_flow, "source")
-    target = Embedded(target_gfe.values, target_flow, "target")
-    return matcher(method, "match.method")(source, target, ode)
+    """Map every source point to a target point by a matcher of :data:`fusereg.correspondence.maps.MATCHERS`,
+    then refine the map as ``refine`` says (:data:`fusereg.correspondence.refine.REFINE_CHOICES`;
+    the shapes are then needed, for their eigenfunctions, kept in the user's spectral cache
+    beside the flows when ``cache``). The map is named ``<method>_<refiner>`` when refined."""
+    from fusereg.correspondence.refine import refine_between
+
+    initial = matcher(method, "match.method")(Embedded(source_gfe.values, source_flow, "source"), Embedded(target_gfe.values, target_flow, "target"), ode)
+    if not refine.enabled:
+        return initial
+    if source is None or target is None:
+        raise ConfigError(f"match: refine.method = {refine.method!r} needs the source and target shapes (wire the node's source and target inputs), or refine.method = none")
+    from fusereg.correspondence.spectral import SpectralCache
+
+    refined, info = refine_between(initial, source, target, refine, source_gfe=source_gfe.values, target_gfe=target_gfe.values, cache=SpectralCache() if cache else None)
+    log.info("map %s refined by %s in %.2fs", method, refine.method, info["refine_s"])
+    return refined
 
 
 def _truth(source: Surface, target: Surface, truth_file: Path | None, mode: str) -> np.ndarray | None:
@@ -215,7 +232,7 @@ STAGES = {
     "load_landmarks": (load_landmarks, ("landmarks",), 1),
     "geodesic_embedding": (geodesic_embedding, ("gfe",), 1),
     "train_flow": (train_flow, ("flow",), 2),
-    "match": (match, ("correspondence",), 1),
+    "match": (match, ("correspondence",), 2),  # 2: optional refinement
     "evaluate": (evaluate, ("metrics",), 1),
     "render_correspondence": (render_correspondence, ("picture",), 2),  # 2: body-oriented view
     "render_error_map": (render_error_map, ("picture",), 1),

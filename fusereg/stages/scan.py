@@ -9,8 +9,10 @@ from typing import Literal
 import numpy as np
 
 from fusereg.correspondence.maps import TRANSPORTS
+from fusereg.correspondence.refine import RefineSpec
 from fusereg.correspondence.template import TemplateCorrespondence
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding
+from fusereg.errors import ConfigError
 from fusereg.flow.config import ODEConfig
 from fusereg.flow.shape_flow import ShapeFlow
 from fusereg.landmarks.detection import DetectorConfig
@@ -89,14 +91,26 @@ def template_correspondence(
     template: TriangleMesh,
     scan_flow: ShapeFlow | None = None,
     template_flow: ShapeFlow | None = None,
+    scan: Surface | None = None,
     *,
     method: TemplateMethod = "fuse",
     ode: ODEConfig = ODEConfig(),
+    refine: RefineSpec = RefineSpec(method="none"),
+    cache: bool = True,
 ) -> TemplateCorrespondence:
-    """Every scan point's template surface point (triangle, barycentric), nearest vertex and confidence."""
-    from fusereg.correspondence.template import match_to_template
+    """Every scan point's template surface point (triangle, barycentric), nearest vertex and
+    confidence; refined as ``refine`` says on the scan's and the template's eigenfunctions (the
+    scan input is then needed; the bases are kept in the user's spectral cache when ``cache``)."""
+    from fusereg.correspondence.template import match_to_template, refine_template_map
 
-    return match_to_template(scan_gfe.values, template_gfe.values, template, scan_flow, template_flow, method, ode)
+    corr = match_to_template(scan_gfe.values, template_gfe.values, template, scan_flow, template_flow, method, ode)
+    if not refine.enabled:
+        return corr
+    if scan is None:
+        raise ConfigError(f"template_correspondence: refine.method = {refine.method!r} needs the scan (wire the node's scan input), or refine.method = none")
+    from fusereg.correspondence.spectral import SpectralCache
+
+    return refine_template_map(corr, scan, template, scan_gfe.values, template_gfe.values, refine, SpectralCache() if cache else None)
 
 
 def color_by_template(scan: Surface, template: TriangleMesh, correspondence: TemplateCorrespondence) -> ColoredShape:
@@ -152,7 +166,7 @@ STAGES = {
     "load_scan": (load_scan, ("scan", "report"), 3),  # 2: meshes stay meshes; 3: NaN points dropped
     "clean_scan": (clean_scan, ("scan", "report"), 3),  # 3: points dropped on reading
     "detect_landmarks": (detect_landmarks, ("landmarks", "scan_embedding", "template_embedding", "report"), 3),  # 3: labelling over hypotheses
-    "template_correspondence": (template_correspondence, ("correspondence",), 1),
+    "template_correspondence": (template_correspondence, ("correspondence",), 2),  # 2: optional refinement
     "color_by_template": (color_by_template, ("colored",), 1),
     "render_template_correspondence": (render_template_correspondence, ("picture",), 1),
     "summarize_template_correspondence": (summarize_template_correspondence, ("summary",), 1),

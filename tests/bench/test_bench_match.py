@@ -96,13 +96,13 @@ def test_second_run_reuses_the_cached_flows(result, capsule_dataset, bench_confi
 def test_format_table(result):
     text = format_table(result)
     lines = text.splitlines()
-    assert lines[0].split() == ["method", "eucl", "geod", "coverage", "dirichlet"]
+    assert lines[0].split() == ["method", "eucl", "geod", "coverage", "dirichlet", "map_s"]
     for m, line in zip(METHODS, lines[1:]):
         cells = line.split()
         assert cells[0] == m
         assert float(cells[1]) == pytest.approx(result["summary"][f"{m}_eucl"], abs=1e-4)
     assert "pairs 3, shapes 3 (0 flows cached)" in text
-    assert "FUSE / KNN Euclidean error" in text
+    assert "fuse / knn Euclidean error" in text and "fuse_zoomout_gfe / knn_zoomout_gfe Euclidean error" in text
 
 
 def test_pair_subset_methods_and_no_geodesics(capsule_dataset, bench_config, bench_cache):

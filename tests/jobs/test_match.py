@@ -1,11 +1,13 @@
 """fusereg.jobs.match: FUSE between shapes in memory and between files, across representations."""
 
+import dataclasses
 import json
 
 import numpy as np
 import pytest
 
 from fusereg.correspondence.metrics import euclidean_errors
+from fusereg.correspondence.refine import RefineSpec
 from fusereg.flow.cache import FlowCache
 from fusereg.jobs.match import MatchResult, match_files, match_shapes, software_versions
 
@@ -15,12 +17,21 @@ def test_match_shapes(make_capsule, capsule_landmarks, tiny_fuse_config, tmp_pat
     cache = FlowCache(tmp_path)
     result = match_shapes(src, capsule_landmarks, tgt, capsule_landmarks, tiny_fuse_config, cache, show_progress=False)
     assert isinstance(result, MatchResult)
-    assert result.correspondence.method == "fuse" and result.correspondence.target_index.shape == (578,)
+    # By default the FUSE map is refined (ZoomOut held by the embedding), and better for it.
+    assert result.initial.method == "fuse" and result.correspondence.method == "fuse_zoomout_gfe"
+    assert result.correspondence.target_index.shape == (578,)
     assert result.source.shape is src and result.target.shape is tgt
-    assert euclidean_errors(result.correspondence.target_index, np.arange(578), tgt.points).mean() < 0.1
+    refined = euclidean_errors(result.correspondence.target_index, np.arange(578), tgt.points).mean()
+    initial = euclidean_errors(result.initial.target_index, np.arange(578), tgt.points).mean()
+    assert refined < 0.1 and refined < initial
+    assert result.refinement["method"] == "zoomout_gfe" and result.refinement["refine_s"] > 0
     again = match_shapes(src, capsule_landmarks, tgt, capsule_landmarks, tiny_fuse_config, cache, show_progress=False)
-    assert again.source.cached and again.target.cached
+    assert again.source.cached and again.target.cached and again.refinement["basis_source_cached"]
     np.testing.assert_array_equal(again.correspondence.target_index, result.correspondence.target_index)
+    plain = dataclasses.replace(tiny_fuse_config, refine=RefineSpec(method="none"))
+    unrefined = match_shapes(src, capsule_landmarks, tgt, capsule_landmarks, plain, cache, show_progress=False)
+    assert unrefined.correspondence is unrefined.initial and unrefined.correspondence.method == "fuse"
+    np.testing.assert_array_equal(unrefined.correspondence.target_index, result.initial.target_index)
 
 
 def test_match_a_point_cloud_file_to_a_mesh_file(ellipsoid, tiny_fuse_config, tmp_path):

@@ -7,6 +7,7 @@ from pathlib import Path
 import pytest
 import yaml
 
+from fusereg.correspondence.refine import RefineSpec
 from fusereg.embedding import EmbeddingSpec
 from fusereg.errors import ConfigError
 from fusereg.flow import ArchConfig, ODEConfig, TrainConfig
@@ -404,7 +405,7 @@ def test_typed_set_mappings_equal_set_strings():
         ("train.steps", "--set 'train.steps': expected NODE.PARAM=VALUE or PARAM=VALUE"),
         ("=3", "--set '=3': expected NODE.PARAM=VALUE or PARAM=VALUE"),
         ("map=knn", "--set 'map=knn': 'map' is a node; name its parameter (NODE.PARAM=VALUE)"),
-        ("map.methd=knn", "--set: map.methd: stage 'match' has no parameter 'methd'; allowed: ['method', 'ode']"),
+        ("map.methd=knn", "--set: map.methd: stage 'match' has no parameter 'methd'; allowed: ['method', 'ode', 'refine', 'cache']"),
         ("train.steps=[1", "--set 'train.steps=[1': cannot parse the value"),
     ],
 )
@@ -429,7 +430,7 @@ def test_config_for_an_unknown_node_or_a_parameter_the_node_lacks():
         match_graph(config={"nodes": {"target_flw": {"train": {"steps": 1}}}})
     with pytest.raises(ConfigError) as exc:
         match_graph(config={"nodes": {"map": {"train": {"steps": 1}}}})
-    assert str(exc.value) == "config: map.train: stage 'match' has no parameter 'train'; allowed: ['method', 'ode']"
+    assert str(exc.value) == "config: map.train: stage 'match' has no parameter 'train'; allowed: ['method', 'ode', 'refine', 'cache']"
 
 
 def test_an_empty_section_sets_nothing():
@@ -476,11 +477,13 @@ def test_match_meshes_graph():
         "target_gfe": Ref("target_gfe", "gfe"),
         "source_flow": Ref("source_flow", "flow"),
         "target_flow": Ref("target_flow", "flow"),
+        "source": Ref("source_shape", "shape"),
+        "target": Ref("target_shape", "shape"),
     }
     assert g.nodes["source_shape"].inputs == {"path": Ref(None, "source")}
     assert g.nodes["error_map"].inputs["truth_file"] == Ref(None, "truth")
     assert g.nodes["error_map"].inputs["landmarks"] == Ref("source_landmarks", "landmarks")
-    assert g.nodes["map"].params == {"method": "fuse", "ode": ODEConfig()}
+    assert g.nodes["map"].params == {"method": "fuse", "ode": ODEConfig(), "refine": RefineSpec(method="zoomout_gfe"), "cache": True}
 
 
 def test_depends_on_follows_the_wiring():

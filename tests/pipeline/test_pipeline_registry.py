@@ -7,6 +7,7 @@ import pytest
 
 from fusereg import stages as builtin
 from fusereg.correspondence.maps import Correspondence
+from fusereg.correspondence.refine import RefineSpec
 from fusereg.embedding import GeodesicEmbedding
 from fusereg.errors import ConfigError
 from fusereg.flow import ODEConfig, TrainConfig
@@ -207,8 +208,10 @@ def test_builtin_ports():
         ("target_gfe", "gfe", False),
         ("source_flow", "flow", True),
         ("target_flow", "flow", True),
+        ("source", "shape", True),
+        ("target", "shape", True),
     ]
-    assert [(p.name, p.default) for p in m.params] == [("method", "fuse"), ("ode", ODEConfig())]
+    assert [(p.name, p.default) for p in m.params] == [("method", "fuse"), ("ode", ODEConfig()), ("refine", RefineSpec(method="none")), ("cache", True)]
     assert [(p.name, p.kind) for p in get_stage("load_shape").inputs] == [("path", "file")]
     assert [(p.name, p.kind, p.optional) for p in get_stage("evaluate").inputs] == [
         ("correspondence", "correspondence", False),
