@@ -135,6 +135,32 @@ def test_ground_truth_files_and_unknown_points(capsule_dataset, bench_config, be
     assert wrong["pairs"][0]["knn_eucl"] > 3 * out["pairs"][0]["knn_eucl"]
 
 
+def test_refined_methods_beat_their_start_and_are_reported_against_refined_knn(result):
+    s = result["summary"]
+    assert {"fuse_zoomout", "fuse_zoomout_gfe", "knn_zoomout", "knn_zoomout_gfe", "ot_zoomout"} <= set(result["options"]["methods"])
+    for start in ("fuse", "knn"):
+        for ref in ("zoomout", "zoomout_gfe"):
+            assert s[f"{start}_{ref}_eucl"] < s[f"{start}_eucl"]
+            assert s[f"{start}_{ref}_map_s"] > s[f"{start}_map_s"]  # the start's time plus the refinement's
+    assert s["fuse_zoomout_over_knn_zoomout"] == pytest.approx(s["fuse_zoomout_eucl"] / s["knn_zoomout_eucl"])
+    # Bases are per shape, cached beside the flows (another test may have computed these).
+    computed = [info["basis_s"] for info in result["shapes"].values() if info["basis_s"] > 0]
+    assert s["bases_cached"] + len(computed) == 3
+    assert s["basis_s_per_shape"] == (pytest.approx(float(np.median(computed))) if computed else None)
+
+
+def test_default_methods_are_those_that_fit_the_data():
+    from fusereg.bench.match import resolve_methods
+    from fusereg.correspondence.maps import OT_MAX_POINTS
+
+    assert resolve_methods(None, 100) == METHODS
+    big = resolve_methods(None, OT_MAX_POINTS + 1)
+    assert "ot" not in big and "ot_zoomout" not in big and "fuse_zoomout_gfe" in big
+    with pytest.raises(ValueError, match="dense OT limit"):
+        resolve_methods(("fuse", "ot_zoomout"), OT_MAX_POINTS + 1)
+    assert resolve_methods(("knn", "knn", "fuse_zoomout"), 100) == ("knn", "fuse_zoomout")
+
+
 def test_unknown_methods(capsule_dataset, bench_config):
-    with pytest.raises(ValueError, match=r"unknown methods \['fmap'\]; allowed: fuse, fuse_anchor, knn, ot"):
+    with pytest.raises(ValueError, match=r"unknown methods \['fmap'\]; allowed: fuse, fuse_anchor, knn, ot, fuse_zoomout, "):
         run_match_benchmark(load_dataset(capsule_dataset), bench_config, BenchOptions(methods=("knn", "fmap")), show_progress=False)

@@ -288,3 +288,51 @@ def test_a_basis_without_neighbors_searches_every_point(capsules):
     start = np.arange(b.n)
     src = capsules["source_basis"]
     assert np.array_equal(zoomout(src, bare, start, config=SMALL), zoomout(src, b, start, config=dataclasses.replace(SMALL, neighbors=0)))
+
+
+# --- refinement between shapes, by spec ----------------------------------------------------------
+
+
+def test_refine_spec_is_validated_and_names_its_refiner_settings():
+    from fusereg.correspondence.refine import REFINE_CHOICES, RefineSpec
+
+    assert RefineSpec().method == "zoomout_gfe" and RefineSpec().enabled
+    assert not RefineSpec(method="none").enabled and RefineSpec(method="none").refiner_config() is None
+    assert RefineSpec(weight=2.0).refiner_config() == GFEZoomOutConfig(weight=2.0)
+    assert RefineSpec(weight=2.0).refiner_config("zoomout") == ZoomOutConfig()
+    assert REFINE_CHOICES == ("none", *REFINERS)
+    for kw, words in (({"method": "nam"}, "allowed: none, zoomout, zoomout_gfe"), ({"laplacian": "fem"}, "allowed: auto"), ({"weight": 0.0}, "> 0")):
+        with pytest.raises(ConfigError, match=words):
+            RefineSpec(**kw)
+
+
+def test_method_names_split_into_the_initial_map_and_the_refiner():
+    from fusereg.correspondence.refine import split_method
+
+    matchers = ("fuse", "fuse_anchor", "knn")
+    assert split_method("knn", matchers) == ("knn", None)
+    assert split_method("fuse_zoomout", matchers) == ("fuse", "zoomout")
+    assert split_method("fuse_zoomout_gfe", matchers) == ("fuse", "zoomout_gfe")
+    assert split_method("fuse_anchor_zoomout_gfe", matchers) == ("fuse_anchor", "zoomout_gfe")
+    with pytest.raises(ConfigError) as exc:
+        split_method("fuse_icp", matchers)
+    assert "fuse_icp" in str(exc.value) and "knn_zoomout_gfe" in str(exc.value)
+
+
+def test_refine_between_shapes_uses_the_cache_and_returns_the_same_map(capsules, tmp_path):
+    from fusereg.correspondence.refine import RefineSpec, refine_between
+    from fusereg.correspondence.spectral import SpectralCache
+
+    src, tgt = capsules["source"], capsules["target"]
+    start = Correspondence(cKDTree(tgt.points).query(src.points)[1], np.zeros(len(src.points)), "knn", 0.5)
+    cache = SpectralCache(tmp_path)
+    kw = {"source_gfe": capsules["source_gfe"], "target_gfe": capsules["target_gfe"], "cache": cache}
+    first, info = refine_between(start, src, tgt, RefineSpec(), **kw)
+    again, info_again = refine_between(start, src, tgt, RefineSpec(), **kw)
+    assert first.method == "knn_zoomout_gfe" and first.seconds > start.seconds
+    assert not info["basis_source_cached"] and info_again["basis_source_cached"] and info_again["basis_target_cached"]
+    assert info_again["basis_source_s"] == 0.0 and len(list(tmp_path.iterdir())) == 2
+    np.testing.assert_array_equal(first.target_index, again.target_index)
+    np.testing.assert_array_equal(first.distance, again.distance)
+    same, none_info = refine_between(start, src, tgt, RefineSpec(method="none"), **kw)
+    assert same is start and none_info == {"method": "none"}

@@ -209,3 +209,26 @@ def test_dimension_mismatch(mesh, coords, gfe):
 def test_template_embedding_must_cover_the_template(mesh, coords):
     with pytest.raises(ConfigError, match=f"{len(coords) - 1} rows.*{len(coords)} vertices"):
         match_to_template(coords, coords[:-1], mesh, method="knn")
+
+
+def test_a_refined_template_map_lands_on_vertices_and_beats_the_unrefined_one(make_capsule, capsule_landmarks):
+    """One capsule (a mesh scan) onto another (vertex i <-> vertex i): refined on their
+    eigenfunctions, each point lands on a template vertex, closer to the truth."""
+    from fusereg.correspondence.refine import RefineSpec
+    from fusereg.correspondence.template import refine_template_map
+
+    scan, template = make_capsule(0), make_capsule(1)
+    scan_gfe, tpl_gfe = compute_gfe(scan, capsule_landmarks).values, compute_gfe(template, capsule_landmarks).values
+    start = match_to_template(scan_gfe, tpl_gfe, template, method="knn")
+    refined = refine_template_map(start, scan, template, scan_gfe, tpl_gfe, RefineSpec(method="zoomout_gfe"))
+    assert refined.method == "knn_zoomout_gfe" and refined.seconds >= start.seconds
+    np.testing.assert_array_equal(template.faces[refined.triangle, np.argmax(refined.barycentric, axis=1)], refined.vertex)
+    assert np.all(refined.barycentric.max(axis=1) == 1.0)
+    np.testing.assert_array_equal(refined.points, template.vertices[refined.vertex])
+    assert np.all((refined.confidence > 0) & (refined.confidence <= 1))
+
+    def error(corr):
+        return np.linalg.norm(corr.points - template.vertices, axis=1).mean()
+
+    assert error(refined) < error(start)
+    assert refine_template_map(start, scan, template, scan_gfe, tpl_gfe, RefineSpec(method="none")) is start

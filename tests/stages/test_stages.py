@@ -173,6 +173,18 @@ def test_fuse_self_match_is_close_to_the_identity(shapes, gfes, flows):
     assert metrics["euclidean_mean"] < 0.01 and metrics["share_within"] > 0.95
 
 
+def test_a_refined_map_needs_the_shapes_and_is_named_for_its_refiner(shapes, gfes):
+    from fusereg.correspondence.refine import RefineSpec
+
+    with pytest.raises(ConfigError, match="needs the source and target shapes"):
+        stages.match(gfes[0], gfes[1], method="knn", refine=RefineSpec(method="zoomout"))
+    plain = stages.match(gfes[0], gfes[1], method="knn")
+    refined = stages.match(gfes[0], gfes[1], source=shapes[0], target=shapes[1], method="knn", refine=RefineSpec(method="zoomout_gfe"))
+    assert refined.method == "knn_zoomout_gfe" and refined.target_index.shape == plain.target_index.shape
+    errors = [stages.evaluate(c, shapes[0], shapes[1])["euclidean_mean"] for c in (plain, refined)]
+    assert errors[1] < errors[0]  # same connectivity: the truth is the shared index
+
+
 def test_unknown_method(gfes):
     with pytest.raises(ConfigError) as exc:
         stages.match(gfes[0], gfes[1], method="nearest")
