@@ -168,7 +168,8 @@ def _score_pairs(
                 corr = initial[start]
                 if ref is not None:
                     settings = config.refine.refiner_config(ref)
-                    corr = refine_correspondence(corr, bases[a], bases[b], ref, source_gfe=src.gfe.values, target_gfe=tgt.gfe.values, config=settings)
+                    gfe = {"source_gfe": src.gfe.values, "target_gfe": tgt.gfe.values}
+                    corr = refine_correspondence(corr, bases[a], bases[b], ref, **gfe, source_points=src.shape.points, target_points=y, config=settings)
                 pred = corr.target_index
                 row[f"{method}_eucl"] = float(euclidean_errors(pred[known], gt[known], y, eucl_norm).mean())
                 if table is not None:

@@ -66,6 +66,7 @@ __all__ = [
     "DEFAULT_SCHEDULE",
     "ZoomOutConfig",
     "GFEZoomOutConfig",
+    "ShellsConfig",
     "zoomout",
     "zoomout_gfe",
     "functional_map",
@@ -170,6 +171,47 @@ class GFEZoomOutConfig(ZoomOutConfig):
         if ks[-1] == ks[0]:
             return [float(end)] * len(ks)
         return [float(self.weight + (end - self.weight) * (k - ks[0]) / (ks[-1] - ks[0])) for k in ks]
+
+
+@dataclasses.dataclass(frozen=True)
+class ShellsConfig(ZoomOutConfig):
+    """ZoomOut's schedule (``ks``, ``global_until``, ``neighbors``: see :class:`ZoomOutConfig`),
+    then the shell steps of :func:`fusereg.correspondence.shells.smooth_shells`.
+
+    Attributes:
+        weight: relative weight of the embeddings in the ZoomOut steps (> 0; as
+            :class:`GFEZoomOutConfig`), when embeddings are given.
+        shell_k: spectral size of the shells (1 ... ``ks[-1]``); None: ``ks[-1]``.
+        shell_iters: shell steps after ZoomOut (>= 0; 0: plain ZoomOut). Each moves the map
+            less; 12 is near the fixed point.
+        shell_neighbors: candidates of a shell step (>= 1; at most the basis' neighbours).
+        gfe_weight: relative weight of the embeddings in the shell steps (>= 0; 1: the same
+            root-mean-square row norm as the shell coordinates), when embeddings are given.
+    """
+
+    weight: float = 1.0
+    shell_k: int | None = None
+    shell_iters: int = 12
+    shell_neighbors: int = 64
+    gfe_weight: float = 0.1
+
+    def __post_init__(self):
+        super().__post_init__()
+        if not _is_number(self.weight) or not self.weight > 0:
+            raise ConfigError(f"weight must be a finite number > 0, got {self.weight!r}")
+        if self.shell_k is not None and (not _is_int(self.shell_k) or not 1 <= self.shell_k <= self.k_final):
+            raise ConfigError(f"shell_k must be an integer in [1, {self.k_final}] (ks ends at {self.k_final}) or None, got {self.shell_k!r}")
+        if not _is_int(self.shell_iters) or self.shell_iters < 0:
+            raise ConfigError(f"shell_iters must be an integer >= 0, got {self.shell_iters!r}")
+        if not _is_int(self.shell_neighbors) or self.shell_neighbors < 1:
+            raise ConfigError(f"shell_neighbors must be an integer >= 1, got {self.shell_neighbors!r}")
+        if not _is_number(self.gfe_weight) or self.gfe_weight < 0:
+            raise ConfigError(f"gfe_weight must be a finite number >= 0, got {self.gfe_weight!r}")
+
+    @property
+    def shell_size(self) -> int:
+        """The spectral size of the shell steps."""
+        return self.k_final if self.shell_k is None else self.shell_k
 
 
 # --- the steps ----------------------------------------------------------------------------------
@@ -365,24 +407,36 @@ class Refiner:
         function: the refiner.
         config_type: the frozen dataclass of its settings (``config_type()`` are the defaults).
         uses_gfe: whether it needs the shapes' embeddings.
+        uses_points: whether it needs the shapes' 3D points (``source_points=``,
+            ``target_points=``, forwarded only to such a refiner).
     """
 
     name: str
     function: Callable[..., np.ndarray]
     config_type: type
     uses_gfe: bool = False
+    uses_points: bool = False
 
-    def __call__(self, source_basis, target_basis, target_index, *, source_gfe=None, target_gfe=None, config=None) -> np.ndarray:
+    def __call__(self, source_basis, target_basis, target_index, *, source_gfe=None, target_gfe=None, source_points=None, target_points=None, config=None) -> np.ndarray:
         config = self.config_type() if config is None else config
         if not isinstance(config, self.config_type):
             raise ConfigError(f"refiner {self.name!r}: config must be a {self.config_type.__name__}, got {type(config).__name__}")
-        return self.function(source_basis, target_basis, target_index, source_gfe=source_gfe, target_gfe=target_gfe, config=config)
+        points = {"source_points": source_points, "target_points": target_points} if self.uses_points else {}
+        return self.function(source_basis, target_basis, target_index, source_gfe=source_gfe, target_gfe=target_gfe, config=config, **points)
+
+
+def _smooth_shells(*args, **kwargs) -> np.ndarray:
+    # Imported when used: shells builds on this module.
+    from fusereg.correspondence.shells import smooth_shells
+
+    return smooth_shells(*args, **kwargs)
 
 
 #: name -> refiner: every place that refines a map (CLI, graphs, benchmarks) takes it from here.
 REFINERS: dict[str, Refiner] = {
     "zoomout": Refiner("zoomout", zoomout, ZoomOutConfig),
     "zoomout_gfe": Refiner("zoomout_gfe", zoomout_gfe, GFEZoomOutConfig, uses_gfe=True),
+    "shells": Refiner("shells", _smooth_shells, ShellsConfig, uses_gfe=True, uses_points=True),
 }
 
 
@@ -401,15 +455,17 @@ def refine_correspondence(
     *,
     source_gfe: np.ndarray | None = None,
     target_gfe: np.ndarray | None = None,
+    source_points: np.ndarray | None = None,
+    target_points: np.ndarray | None = None,
     config=None,
 ) -> Correspondence:
-    """``corr`` refined by the refiner ``name``: a new Correspondence with method
+    """``corr`` refined by the refiner ``name`` (the shapes' 3D points are needed by ``shells``): a new Correspondence with method
     ``"<corr.method>_<name>"``, ``seconds`` its own map time plus the refinement's (bases are
     given, so not their computation), and ``distance`` the spectral distance of each source row
     to its match at the full spectral size (lower is a closer match)."""
     ref = refiner(name)
     t0 = time.perf_counter()
-    t = ref(source_basis, target_basis, corr.target_index, source_gfe=source_gfe, target_gfe=target_gfe, config=config)
+    t = ref(source_basis, target_basis, corr.target_index, source_gfe=source_gfe, target_gfe=target_gfe, source_points=source_points, target_points=target_points, config=config)
     seconds = time.perf_counter() - t0
     k = (config or ref.config_type()).k_final
     fmap = functional_map(source_basis, target_basis, t, k)
@@ -433,7 +489,8 @@ class RefineSpec:
             on FAUST, and held on the embedding's side so that it cannot slide to the mirror map).
         laplacian: the bases' Laplacian (:data:`fusereg.correspondence.spectral.LAPLACIANS`;
             ``auto``: cotangent on meshes, point-cloud on clouds; ``robust`` for broken meshes).
-        weight: ``zoomout_gfe``'s relative embedding weight (see :class:`GFEZoomOutConfig`).
+        weight: the relative embedding weight of ``zoomout_gfe`` and ``shells``' ZoomOut steps
+            (see :class:`GFEZoomOutConfig`).
     """
 
     method: Literal[REFINE_CHOICES] = "zoomout_gfe"
@@ -458,7 +515,8 @@ class RefineSpec:
         if name == "none":
             return None
         config_type = refiner(name, "refine.method").config_type
-        return config_type(weight=self.weight) if config_type is GFEZoomOutConfig else config_type()
+        has_weight = "weight" in {f.name for f in dataclasses.fields(config_type)}
+        return config_type(weight=self.weight) if has_weight else config_type()
 
 
 def split_method(name: str, matchers) -> tuple[str, str | None]:
@@ -499,6 +557,8 @@ def refine_between(
         basis, cached, seconds = load_or_compute_basis(shape, k, cache, laplacian=spec.laplacian)
         bases.append(basis)
         info[f"basis_{role}_s"], info[f"basis_{role}_cached"] = seconds, cached
-    refined = refine_correspondence(corr, *bases, spec.method, source_gfe=source_gfe, target_gfe=target_gfe, config=config)
+    refined = refine_correspondence(
+        corr, *bases, spec.method, source_gfe=source_gfe, target_gfe=target_gfe, source_points=source.points, target_points=target.points, config=config
+    )
     info["refine_s"] = refined.seconds - corr.seconds
     return refined, info

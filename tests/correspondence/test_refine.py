@@ -64,8 +64,9 @@ def test_refining_a_shape_to_itself_keeps_the_identity(capsules, name):
     basis, gfe = capsules["source_basis"], capsules["source_gfe"]
     identity = np.arange(basis.n)
     for config in (SMALL, dataclasses.replace(SMALL, neighbors=0), dataclasses.replace(SMALL, global_until=0)):
-        cfg = config if name == "zoomout" else GFEZoomOutConfig(ks=config.ks, global_until=config.global_until, neighbors=config.neighbors)
-        out = refiner(name)(basis, basis, identity, source_gfe=gfe, target_gfe=gfe, config=cfg)
+        cfg = refiner(name).config_type(ks=config.ks, global_until=config.global_until, neighbors=config.neighbors)
+        points = capsules["source"].points  # used by the refiners that need them (shells)
+        out = refiner(name)(basis, basis, identity, source_gfe=gfe, target_gfe=gfe, source_points=points, target_points=points, config=cfg)
         assert out.dtype == np.int64 and np.array_equal(out, identity)
 
 
@@ -214,15 +215,19 @@ def test_refine_correspondence_names_the_method_and_adds_the_time(capsules):
 def test_unknown_refiners_are_refused_with_the_allowed_names():
     with pytest.raises(ConfigError) as exc:
         refiner("nam")
-    assert str(exc.value) == "refine = 'nam'; allowed: zoomout, zoomout_gfe"
-    with pytest.raises(ConfigError, match="allowed: zoomout, zoomout_gfe"):
+    assert str(exc.value) == "refine = 'nam'; allowed: zoomout, zoomout_gfe, shells"
+    with pytest.raises(ConfigError, match="allowed: zoomout, zoomout_gfe, shells"):
         refine_correspondence(Correspondence(np.zeros(3, dtype=np.int64), np.zeros(3), "knn", 0.0), None, None, "icp")
 
 
 def test_the_registry_knows_each_refiner_and_its_config():
-    assert set(REFINERS) == {"zoomout", "zoomout_gfe"}
+    from fusereg.correspondence.refine import ShellsConfig
+
+    assert set(REFINERS) == {"zoomout", "zoomout_gfe", "shells"}
     assert REFINERS["zoomout"].config_type is ZoomOutConfig and not REFINERS["zoomout"].uses_gfe
     assert REFINERS["zoomout_gfe"].config_type is GFEZoomOutConfig and REFINERS["zoomout_gfe"].uses_gfe
+    assert REFINERS["shells"].config_type is ShellsConfig and REFINERS["shells"].uses_points
+    assert not REFINERS["zoomout_gfe"].uses_points
     assert ZoomOutConfig().ks == DEFAULT_SCHEDULE and ZoomOutConfig().k_final == 200
 
 
@@ -301,7 +306,7 @@ def test_refine_spec_is_validated_and_names_its_refiner_settings():
     assert RefineSpec(weight=2.0).refiner_config() == GFEZoomOutConfig(weight=2.0)
     assert RefineSpec(weight=2.0).refiner_config("zoomout") == ZoomOutConfig()
     assert REFINE_CHOICES == ("none", *REFINERS)
-    for kw, words in (({"method": "nam"}, "allowed: none, zoomout, zoomout_gfe"), ({"laplacian": "fem"}, "allowed: auto"), ({"weight": 0.0}, "> 0")):
+    for kw, words in (({"method": "nam"}, "allowed: none, zoomout, zoomout_gfe, shells"), ({"laplacian": "fem"}, "allowed: auto"), ({"weight": 0.0}, "> 0")):
         with pytest.raises(ConfigError, match=words):
             RefineSpec(**kw)
 
@@ -336,3 +341,23 @@ def test_refine_between_shapes_uses_the_cache_and_returns_the_same_map(capsules,
     np.testing.assert_array_equal(first.distance, again.distance)
     same, none_info = refine_between(start, src, tgt, RefineSpec(method="none"), **kw)
     assert same is start and none_info == {"method": "none"}
+
+
+def test_shells_through_the_registry_needs_the_points_and_beats_zoomout_from_a_noisy_map(capsules):
+    from fusereg.correspondence.refine import ShellsConfig
+
+    src, tgt = capsules["source"], capsules["target"]
+    rng = np.random.default_rng(0)
+    start = cKDTree(tgt.points).query(src.points + rng.normal(0, 0.05, src.points.shape))[1]
+    corr = Correspondence(start, np.zeros(len(start)), "noisy", 0.0)
+    kw = {"source_gfe": capsules["source_gfe"], "target_gfe": capsules["target_gfe"]}
+    with pytest.raises(ConfigError, match="needs the shapes' 3D points"):
+        refine_correspondence(corr, capsules["source_basis"], capsules["target_basis"], "shells", **kw, config=ShellsConfig(ks=SMALL.ks))
+    shells = refine_correspondence(
+        corr, capsules["source_basis"], capsules["target_basis"], "shells", **kw, source_points=src.points, target_points=tgt.points, config=ShellsConfig(ks=SMALL.ks)
+    )
+    plain = refine_correspondence(corr, capsules["source_basis"], capsules["target_basis"], "zoomout_gfe", **kw, config=GFEZoomOutConfig(ks=SMALL.ks))
+    assert shells.method == "noisy_shells"
+    truth = np.arange(len(src.points))
+    assert _mean_distance(tgt, shells.target_index, truth) <= _mean_distance(tgt, plain.target_index, truth)
+    assert _mean_distance(tgt, shells.target_index, truth) < _mean_distance(tgt, start, truth)
