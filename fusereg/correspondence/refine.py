@@ -554,6 +554,9 @@ def refine_between(
     k = max(DEFAULT_K, config.k_final + 1)
     bases, info = [], {"method": spec.method, "laplacian": spec.laplacian}
     for role, shape in (("source", source), ("target", target)):
+        if len(shape.points) <= k:
+            name = getattr(shape, "name", role)
+            raise ConfigError(f"{name}: {len(shape.points)} points are too few for refinement on {k} eigenfunctions; refine.method = none (--refine none) skips it")
         basis, cached, seconds = load_or_compute_basis(shape, k, cache, laplacian=spec.laplacian)
         bases.append(basis)
         info[f"basis_{role}_s"], info[f"basis_{role}_cached"] = seconds, cached

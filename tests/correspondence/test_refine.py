@@ -341,6 +341,11 @@ def test_refine_between_shapes_uses_the_cache_and_returns_the_same_map(capsules,
     np.testing.assert_array_equal(first.distance, again.distance)
     same, none_info = refine_between(start, src, tgt, RefineSpec(method="none"), **kw)
     assert same is start and none_info == {"method": "none"}
+    from fusereg.shapes import PointCloud
+
+    tiny = PointCloud(src.points[:150], name="tiny")
+    with pytest.raises(ConfigError, match=r"tiny: 150 points are too few .* \(--refine none\)"):
+        refine_between(Correspondence(start.target_index[:150], np.zeros(150), "knn", 0.0), tiny, tgt, RefineSpec(), cache=cache)
 
 
 def test_shells_through_the_registry_needs_the_points_and_beats_zoomout_from_a_noisy_map(capsules):
