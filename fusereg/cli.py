@@ -465,7 +465,7 @@ def _declare_match(commands) -> None:
     p.add_argument(
         "--refine",
         choices=_refine_choices(),
-        help="refinement of the FUSE map on the shapes' eigenfunctions (default zoomout_gfe: ZoomOut held by the embedding; none: the FUSE map as it is); same as --set refine.method=NAME",
+        help="refinement of the FUSE map on the shapes' eigenfunctions (default shells: ZoomOut held by the embedding, then smooth-shell steps; zoomout_gfe: without them, 0.4 s faster; none: the FUSE map as it is); same as --set refine.method=NAME",
     )
     _add_common(p)
     p.set_defaults(func=cmd_match, outputs={"out": True})

@@ -1,7 +1,7 @@
 # Match two shapes with FUSE: load -> landmarks -> geodesic embeddings -> one flow per shape ->
-# composed map, refined on the shapes' eigenfunctions (ZoomOut held by the embedding) -> metrics
-# and pictures. ``--set map.refine.method=none`` keeps the FUSE map as it is, ``=zoomout`` refines
-# it by plain ZoomOut.
+# composed map, refined on the shapes' eigenfunctions (ZoomOut held by the embedding, then
+# smooth-shell steps) -> metrics and pictures. ``--set map.refine.method=none`` keeps the FUSE map
+# as it is, ``=zoomout_gfe`` skips the shell steps, ``=zoomout`` refines by plain ZoomOut.
 #
 #   fusereg run pipelines/match_meshes.yaml --input source=A.ply --input target=B.ply \
 #       --input landmarks=landmarks.json --out out/match [--config sample_configs/preview.yaml]
@@ -44,7 +44,7 @@ nodes:
   map:
     stage: match
     inputs: {source_gfe: source_gfe, target_gfe: target_gfe, source_flow: source_flow, target_flow: target_flow, source: source_shape, target: target_shape}
-    params: {method: fuse, refine: {method: zoomout_gfe}}
+    params: {method: fuse, refine: {method: shells}}
   metrics:
     stage: evaluate
     inputs: {correspondence: map, source: source_shape, target: target_shape, truth_file: inputs.truth}

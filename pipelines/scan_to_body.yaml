@@ -50,7 +50,7 @@ nodes:
   correspondence:
     stage: template_correspondence
     inputs: {scan_gfe: scan_gfe, template_gfe: template_gfe, template: template.template, scan_flow: scan_flow, template_flow: template_flow, scan: cleaned.scan}
-    params: {refine: {method: zoomout_gfe}}
+    params: {refine: {method: shells}}
   body_fit:
     stage: fit_body
     inputs: {scan: cleaned.scan, correspondence: correspondence, model_file: inputs.body_model, scan_landmarks: scan_landmarks.scan_embedding, template_landmarks: scan_landmarks.template_embedding}

@@ -49,7 +49,7 @@ nodes:
   correspondence:
     stage: template_correspondence
     inputs: {scan_gfe: scan_gfe, template_gfe: template_gfe, template: template, scan_flow: scan_flow, template_flow: template_flow, scan: cleaned.scan}
-    params: {refine: {method: zoomout_gfe}}
+    params: {refine: {method: shells}}
   colored_scan:
     stage: color_by_template
     inputs: {scan: cleaned.scan, template: template, correspondence: correspondence}

@@ -139,8 +139,8 @@ def test_match_writes_its_outputs(match_run):
     assert (d / "correspondence.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     summary = json.loads((d / "summary.json").read_text())
     assert summary["source"] == str(src) and summary["target"] == str(tgt)
-    assert summary["method"] == "fuse_zoomout_gfe" and summary["n_source"] == summary["n_target"] == 578
-    assert summary["refinement"]["method"] == "zoomout_gfe" and summary["timings_s"]["refine"] > 0
+    assert summary["method"] == "fuse_shells" and summary["n_source"] == summary["n_target"] == 578
+    assert summary["refinement"]["method"] == "shells" and summary["timings_s"]["refine"] > 0
     assert summary["source_kind"] == summary["target_kind"] == "TriangleMesh"
     assert 0 < summary["coverage"] <= 1
     assert summary["flows_cached"] == {"source": False, "target": False}

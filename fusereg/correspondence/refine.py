@@ -485,15 +485,16 @@ class RefineSpec:
     """Which refinement follows a map, and on which bases (the ``refine`` settings section).
 
     Attributes:
-        method: "none" or a refiner of :data:`REFINERS` (default ``zoomout_gfe``: the most accurate
-            on FAUST, and held on the embedding's side so that it cannot slide to the mirror map).
+        method: "none" or a refiner of :data:`REFINERS` (default ``shells``: the most accurate on
+            FAUST and on scans, its ZoomOut held on the embedding's side so that it cannot slide
+            to the mirror map; ``zoomout_gfe`` is the same without the shell steps, 0.4 s faster).
         laplacian: the bases' Laplacian (:data:`fusereg.correspondence.spectral.LAPLACIANS`;
             ``auto``: cotangent on meshes, point-cloud on clouds; ``robust`` for broken meshes).
         weight: the relative embedding weight of ``zoomout_gfe`` and ``shells``' ZoomOut steps
             (see :class:`GFEZoomOutConfig`).
     """
 
-    method: Literal[REFINE_CHOICES] = "zoomout_gfe"
+    method: Literal[REFINE_CHOICES] = "shells"
     laplacian: Literal[LAPLACIANS] = "auto"
     weight: float = 1.0
 

@@ -3,7 +3,7 @@
 Two bodies of different phenotype (one masculine, one feminine, other traits random) and mild
 random poses share Anny's topology, so vertex i of one corresponds to vertex i of the other: the
 ground truth is the shared vertex index. FUSE and the nearest-neighbour baseline (KNN in the raw
-geodesic embedding), and both refined as ``config.refine`` says (by default ``zoomout_gfe``), are
+geodesic embedding), and both refined as ``config.refine`` says (by default ``shells``), are
 scored by the mean Euclidean error (a fraction of the target's largest Euclidean extent, see
 :mod:`fusereg.correspondence.metrics`) and by coverage. Written into the output folder:
 
@@ -84,7 +84,7 @@ Its error at each source vertex.
 Euclidean error: distance between the matched and the true target vertex, divided by the
 target's largest Euclidean extent ({summary['target_extent_m']:.3f} m); lower is better.
 Coverage: share of target vertices hit; higher is better. A method ending in a refiner's name
-(`_zoomout_gfe`, ...) is the map refined on the shapes' Laplace-Beltrami eigenfunctions.
+(`_shells`, `_zoomout_gfe`, ...) is the map refined on the shapes' Laplace-Beltrami eigenfunctions.
 
 | method | mean error | median error | coverage | map time (s) |
 |---|---|---|---|---|

@@ -301,9 +301,12 @@ def test_a_basis_without_neighbors_searches_every_point(capsules):
 def test_refine_spec_is_validated_and_names_its_refiner_settings():
     from fusereg.correspondence.refine import REFINE_CHOICES, RefineSpec
 
-    assert RefineSpec().method == "zoomout_gfe" and RefineSpec().enabled
+    assert RefineSpec().method == "shells" and RefineSpec().enabled
     assert not RefineSpec(method="none").enabled and RefineSpec(method="none").refiner_config() is None
-    assert RefineSpec(weight=2.0).refiner_config() == GFEZoomOutConfig(weight=2.0)
+    from fusereg.correspondence.refine import ShellsConfig
+
+    assert RefineSpec(weight=2.0).refiner_config() == ShellsConfig(weight=2.0)
+    assert RefineSpec(weight=2.0).refiner_config("zoomout_gfe") == GFEZoomOutConfig(weight=2.0)
     assert RefineSpec(weight=2.0).refiner_config("zoomout") == ZoomOutConfig()
     assert REFINE_CHOICES == ("none", *REFINERS)
     for kw, words in (({"method": "nam"}, "allowed: none, zoomout, zoomout_gfe, shells"), ({"laplacian": "fem"}, "allowed: auto"), ({"weight": 0.0}, "> 0")):
@@ -334,7 +337,7 @@ def test_refine_between_shapes_uses_the_cache_and_returns_the_same_map(capsules,
     kw = {"source_gfe": capsules["source_gfe"], "target_gfe": capsules["target_gfe"], "cache": cache}
     first, info = refine_between(start, src, tgt, RefineSpec(), **kw)
     again, info_again = refine_between(start, src, tgt, RefineSpec(), **kw)
-    assert first.method == "knn_zoomout_gfe" and first.seconds > start.seconds
+    assert first.method == "knn_shells" and first.seconds > start.seconds
     assert not info["basis_source_cached"] and info_again["basis_source_cached"] and info_again["basis_target_cached"]
     assert info_again["basis_source_s"] == 0.0 and len(list(tmp_path.iterdir())) == 2
     np.testing.assert_array_equal(first.target_index, again.target_index)

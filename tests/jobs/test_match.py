@@ -17,14 +17,14 @@ def test_match_shapes(make_capsule, capsule_landmarks, tiny_fuse_config, tmp_pat
     cache = FlowCache(tmp_path)
     result = match_shapes(src, capsule_landmarks, tgt, capsule_landmarks, tiny_fuse_config, cache, show_progress=False)
     assert isinstance(result, MatchResult)
-    # By default the FUSE map is refined (ZoomOut held by the embedding), and better for it.
-    assert result.initial.method == "fuse" and result.correspondence.method == "fuse_zoomout_gfe"
+    # By default the FUSE map is refined (ZoomOut held by the embedding, then shell steps), and better for it.
+    assert result.initial.method == "fuse" and result.correspondence.method == "fuse_shells"
     assert result.correspondence.target_index.shape == (578,)
     assert result.source.shape is src and result.target.shape is tgt
     refined = euclidean_errors(result.correspondence.target_index, np.arange(578), tgt.points).mean()
     initial = euclidean_errors(result.initial.target_index, np.arange(578), tgt.points).mean()
     assert refined < 0.1 and refined < initial
-    assert result.refinement["method"] == "zoomout_gfe" and result.refinement["refine_s"] > 0
+    assert result.refinement["method"] == "shells" and result.refinement["refine_s"] > 0
     again = match_shapes(src, capsule_landmarks, tgt, capsule_landmarks, tiny_fuse_config, cache, show_progress=False)
     assert again.source.cached and again.target.cached and again.refinement["basis_source_cached"]
     np.testing.assert_array_equal(again.correspondence.target_index, result.correspondence.target_index)

@@ -31,7 +31,7 @@ def test_demo_writes_its_report(anny_body, tmp_path, capsys):
         assert z["target_index"].shape == z["knn_target_index"].shape == (anny_body.n_vertices,)
     report = (out / "report.md").read_text()
     assert "![correspondence](correspondence.png)" in report and "| fuse |" in report and "| knn |" in report
-    assert "| fuse_zoomout_gfe |" in report and "| knn_zoomout_gfe |" in report
+    assert "| fuse_shells |" in report and "| knn_shells |" in report
     printed = capsys.readouterr().out
     assert "fuse_mean_error:" in printed
     # as the report says, `fusereg match` on the written files finds the flows the demo cached

@@ -174,7 +174,7 @@ def test_the_correspondence_comes_from_the_fit_and_beats_fuse(anny_body, truth, 
     expected = _true_template_points(anny_body, truth, cleaned.points)
     fit = registered.run.value("body_fit")
     with np.load(out / "correspondence.npz") as final, np.load(out / "correspondence_fuse.npz") as fuse:
-        assert str(final["method"]) == "fit" and str(fuse["method"]) == "fuse_zoomout_gfe"  # the graph refines FUSE's map
+        assert str(final["method"]) == "fit" and str(fuse["method"]) == "fuse_shells"  # the graph refines FUSE's map
         err = {k: 1000 * np.linalg.norm(m["points"] - expected, axis=1) for k, m in (("fit", final), ("fuse", fuse))}
         np.testing.assert_allclose(final["distance"], fit.surface_distance, atol=1e-6)  # each point's distance to the fitted body
     # With these fast settings (seed 1: refined FUSE 16 mm, the fit 7 mm mean; unrefined, seeds 1, 2:

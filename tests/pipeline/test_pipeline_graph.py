@@ -483,7 +483,7 @@ def test_match_meshes_graph():
     assert g.nodes["source_shape"].inputs == {"path": Ref(None, "source")}
     assert g.nodes["error_map"].inputs["truth_file"] == Ref(None, "truth")
     assert g.nodes["error_map"].inputs["landmarks"] == Ref("source_landmarks", "landmarks")
-    assert g.nodes["map"].params == {"method": "fuse", "ode": ODEConfig(), "refine": RefineSpec(method="zoomout_gfe"), "cache": True}
+    assert g.nodes["map"].params == {"method": "fuse", "ode": ODEConfig(), "refine": RefineSpec(method="shells"), "cache": True}
 
 
 def test_depends_on_follows_the_wiring():

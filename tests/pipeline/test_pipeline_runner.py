@@ -63,7 +63,7 @@ def test_first_run_computes_every_node_and_writes_manifests(tmp_path, inputs):
     run = json.loads((tmp_path / "run.json").read_text())
     assert run["executed"] == result.executed and "versions" in run
     metrics = json.loads(result.output("metrics").read_text())
-    assert metrics["method"] == "fuse_zoomout_gfe" and 0 < metrics["coverage"] <= 1  # the graph refines its map
+    assert metrics["method"] == "fuse_shells" and 0 < metrics["coverage"] <= 1  # the graph refines its map
     assert metrics["euclidean_mean"] < 0.2  # same connectivity: truth is the shared index
 
 
