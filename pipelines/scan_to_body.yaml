@@ -50,7 +50,10 @@ nodes:
   correspondence:
     stage: template_correspondence
     inputs: {scan_gfe: scan_gfe, template_gfe: template_gfe, template: template.template, scan_flow: scan_flow, template_flow: template_flow, scan: cleaned.scan}
-    params: {refine: {method: shells}}
+    # Refinement on the eigenfunctions (--set correspondence.refine.method=shells) is off here:
+    # it halves the scan -> template error on body-scanner scans, but turned the fit of a hard
+    # pose (one leg raised) into a silent failure (28 mm off, "ok"); see README, Refined maps.
+    params: {refine: {method: none}}
   body_fit:
     stage: fit_body
     inputs: {scan: cleaned.scan, correspondence: correspondence, model_file: inputs.body_model, scan_landmarks: scan_landmarks.scan_embedding, template_landmarks: scan_landmarks.template_embedding}

@@ -11,8 +11,8 @@ changed setting recomputes only what depends on it) and gathers its results into
     correspondence.npz           the correspondence the fit gives: each cleaned scan point's template
                                  triangle, barycentric, template point, nearest template vertex,
                                  distance to the fitted body (m) and confidence
-    correspondence_fuse.npz      the FUSE map that started the fit, refined on the eigenfunctions unless
-                                 ``correspondence.refine.method=none`` (same fields; distance in
+    correspondence_fuse.npz      the FUSE map that started the fit (refined on the eigenfunctions with
+                                 ``correspondence.refine.method=shells``; same fields; distance in
                                  embedding or spectral units)
     landmarks.json               the template's landmarks read off the fitted body, as positions in the
                                  scan file's own frame and units (pass it back with --landmarks)

@@ -174,11 +174,11 @@ def test_the_correspondence_comes_from_the_fit_and_beats_fuse(anny_body, truth, 
     expected = _true_template_points(anny_body, truth, cleaned.points)
     fit = registered.run.value("body_fit")
     with np.load(out / "correspondence.npz") as final, np.load(out / "correspondence_fuse.npz") as fuse:
-        assert str(final["method"]) == "fit" and str(fuse["method"]) == "fuse_shells"  # the graph refines FUSE's map
+        assert str(final["method"]) == "fit" and str(fuse["method"]) == "fuse"
         err = {k: 1000 * np.linalg.norm(m["points"] - expected, axis=1) for k, m in (("fit", final), ("fuse", fuse))}
         np.testing.assert_allclose(final["distance"], fit.surface_distance, atol=1e-6)  # each point's distance to the fitted body
-    # With these fast settings (seed 1: refined FUSE 16 mm, the fit 7 mm mean; unrefined, seeds 1, 2:
-    # FUSE 45-50 mm, the fit 16-19 mm): README's figure is the full setting's.
+    # With these fast settings (seeds 1, 2: FUSE 45-50 mm, the fit 16-19 mm mean; with the map
+    # refined by zoomout_gfe, seed 1: 16 and 7 mm): README's figure is the full setting's.
     assert np.mean(err["fit"]) < 30.0 and np.mean(err["fit"]) < 0.6 * np.mean(err["fuse"])
 
 
