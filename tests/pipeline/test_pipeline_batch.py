@@ -45,6 +45,16 @@ def _outputs(run_dir: Path) -> dict:
     return {"target_index": corr["target_index"].tolist(), "metrics": metrics}
 
 
+def _assert_same(got: dict, expected: dict) -> None:
+    """The same map exactly, and the same metrics to rounding: Dask's workers run BLAS on one
+    thread, this process on several, and a refined map's spectral distances are sums whose order
+    follows the thread count (the last bits differ; the matches do not)."""
+    assert got["target_index"] == expected["target_index"]
+    assert got["metrics"].keys() == expected["metrics"].keys()
+    for key, value in expected["metrics"].items():
+        assert got["metrics"][key] == (pytest.approx(value, rel=1e-9) if isinstance(value, float) else value), key
+
+
 @pytest.fixture(scope="module")
 def sequential(tmp_path_factory, scans):
     """The reference: eight plain runs, one after the other, in this process (1 torch thread)."""
@@ -88,7 +98,7 @@ def test_dask_local_cluster_matches_sequential_runs(tmp_path, scans, sequential)
         result = run_batch(_graph(), sources, tmp_path, fixed=fixed, scheduler=cluster.scheduler_address)
     assert len(result.items) == 8 and not result.failed
     for item in result.items:
-        assert _outputs(item.out_dir) == sequential[item.input.stem]
+        _assert_same(_outputs(item.out_dir), sequential[item.input.stem])
 
 
 def test_one_failing_input_does_not_stop_the_others(tmp_path, scans):
