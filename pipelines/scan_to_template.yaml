@@ -51,7 +51,7 @@ nodes:
     inputs: {scan_gfe: scan_gfe, template_gfe: template_gfe, template: template, scan_flow: scan_flow, template_flow: template_flow, scan: cleaned.scan}
     # Refinement on the eigenfunctions (--set correspondence.refine.method=shells) is off here:
     # it halves the scan -> template error on body-scanner scans, but turned the fit of a hard
-    # pose (one leg raised) into a silent failure (28 mm off, "ok"); see README, Refined maps.
+    # pose (one leg raised) into a silent failure (28 mm off, "ok"); see README, Scans to a template.
     params: {refine: {method: none}}
   colored_scan:
     stage: color_by_template
