@@ -320,6 +320,16 @@ def _check_inputs(source: SpectralBasis, target: SpectralBasis, target_index, co
     return t.astype(np.int64)
 
 
+def _check_gfe(source_gfe, target_gfe, source: SpectralBasis, target: SpectralBasis) -> tuple[np.ndarray, np.ndarray]:
+    """The (source, target) embeddings as float64, checked against the bases' sizes."""
+    gs, gt = np.asarray(source_gfe, dtype=np.float64), np.asarray(target_gfe, dtype=np.float64)
+    if gs.ndim != 2 or gt.ndim != 2 or gs.shape[0] != source.n or gt.shape[0] != target.n or gs.shape[1] != gt.shape[1]:
+        raise ConfigError(f"embeddings: expected ({source.n}, L) and ({target.n}, L), got {gs.shape} and {gt.shape}")
+    if not _rms_row_norm(gt) > 0:
+        raise ConfigError("target_gfe is all zeros; it cannot hold the map")
+    return gs, gt
+
+
 def _local_table(target: SpectralBasis, config: ZoomOutConfig) -> np.ndarray | None:
     """(N_t, c) candidate table of the local steps, or None (every step global)."""
     if config.neighbors == 0 or target.neighbors is None:
@@ -388,13 +398,8 @@ def zoomout_gfe(
     t = _check_inputs(source_basis, target_basis, target_index, config)
     if source_gfe is None or target_gfe is None:
         raise ConfigError("zoomout_gfe needs the source's and the target's embeddings (source_gfe, target_gfe)")
-    gs, gt = np.asarray(source_gfe, dtype=np.float64), np.asarray(target_gfe, dtype=np.float64)
-    if gs.ndim != 2 or gt.ndim != 2 or gs.shape[0] != source_basis.n or gt.shape[0] != target_basis.n or gs.shape[1] != gt.shape[1]:
-        raise ConfigError(f"embeddings: expected ({source_basis.n}, L) and ({target_basis.n}, L), got {gs.shape} and {gt.shape}")
-    g_norm = _rms_row_norm(gt)
-    if not g_norm > 0:
-        raise ConfigError("target_gfe is all zeros; it cannot hold the map")
-    return _zoomout(source_basis, target_basis, t, config, (gs, gt, g_norm), config.weights())
+    gs, gt = _check_gfe(source_gfe, target_gfe, source_basis, target_basis)
+    return _zoomout(source_basis, target_basis, t, config, (gs, gt, _rms_row_norm(gt)), config.weights())
 
 
 @dataclasses.dataclass(frozen=True)

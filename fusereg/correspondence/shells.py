@@ -71,7 +71,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fusereg.correspondence.refine import ShellsConfig, _check_inputs, _rms_row_norm, _zoomout, nearest_rows
+from fusereg.correspondence.refine import ShellsConfig, _check_gfe, _check_inputs, _rms_row_norm, _zoomout, nearest_rows
 from fusereg.correspondence.spectral import SpectralBasis
 from fusereg.errors import ConfigError
 
@@ -88,18 +88,6 @@ def _check_points(points, basis: SpectralBasis, what: str) -> np.ndarray:
     if p.shape != (basis.n, 3) or not np.all(np.isfinite(p)):
         raise ConfigError(f"{what}_points: expected ({basis.n}, 3) finite coordinates (one per basis point), got {p.shape}")
     return p
-
-
-def _check_gfe(source_gfe, target_gfe, source: SpectralBasis, target: SpectralBasis):
-    """(source, target) embeddings as float64, or None when either is missing."""
-    if source_gfe is None or target_gfe is None:
-        return None
-    gs, gt = np.asarray(source_gfe, dtype=np.float64), np.asarray(target_gfe, dtype=np.float64)
-    if gs.ndim != 2 or gt.ndim != 2 or gs.shape[0] != source.n or gt.shape[0] != target.n or gs.shape[1] != gt.shape[1]:
-        raise ConfigError(f"embeddings: expected ({source.n}, L) and ({target.n}, L), got {gs.shape} and {gt.shape}")
-    if not _rms_row_norm(gt) > 0:
-        raise ConfigError("target_gfe is all zeros; it cannot hold the map")
-    return gs, gt
 
 
 # --- the steps ----------------------------------------------------------------------------------
@@ -166,7 +154,7 @@ def smooth_shells(
     t = _check_inputs(source_basis, target_basis, target_index, config)
     _check_points(source_points, source_basis, "source")
     xt = _check_points(target_points, target_basis, "target")
-    gfe = _check_gfe(source_gfe, target_gfe, source_basis, target_basis)
+    gfe = None if source_gfe is None or target_gfe is None else _check_gfe(source_gfe, target_gfe, source_basis, target_basis)
     if gfe is None:
         t = _zoomout(source_basis, target_basis, t, config)
     else:  # zoomout_gfe's loop, at a constant weight
