@@ -95,7 +95,15 @@ def cmd_bench_scans(args) -> int:
     config = FuseConfig.from_dict(data)
     profiles = tuple(p.strip() for p in args.profiles.split(",") if p.strip())
     methods = {} if args.methods is None else {"methods": tuple(m.strip() for m in args.methods.split(",") if m.strip())}
-    opts = ScanBenchOptions(profiles=profiles, seed=args.seed, max_shapes=args.shapes, large_scan=not args.no_large_scan, finetune_steps=args.finetune_steps, **methods)
+    opts = ScanBenchOptions(
+        profiles=profiles,
+        seed=args.seed,
+        max_shapes=args.shapes,
+        large_scan=not args.no_large_scan,
+        finetune_steps=args.finetune_steps,
+        angles=_floats(args.angles, "--angles"),
+        **methods,
+    )
     t0 = time.perf_counter()
     result = run_scan_benchmark(load_dataset(args.dataset), args.template, config, detector, cleanup, opts, show_progress=not args.quiet)
     result["wall_s"] = time.perf_counter() - t0
@@ -128,6 +136,16 @@ def _asdict(obj) -> dict:
     return dataclasses.asdict(obj)
 
 
+def _floats(text: str, option: str) -> tuple[float, ...]:
+    """Comma-separated numbers of an option, or a ConfigError naming it."""
+    from fusereg.errors import ConfigError
+
+    try:
+        return tuple(float(v) for v in text.split(",") if v.strip())
+    except ValueError:
+        raise ConfigError(f"{option}: expected comma-separated numbers, got {text!r}") from None
+
+
 def cmd_bench_body(args) -> int:
     from fusereg.bench.body import BodyBenchOptions, format_body_table, run_body_benchmark
 
@@ -143,6 +161,7 @@ def cmd_bench_body(args) -> int:
         max_faust=args.shapes,
         faust_inputs=faust,
         seed=args.seed,
+        angles=_floats(args.angles, "--angles"),
     )
     t0 = time.perf_counter()
     result = run_body_benchmark(args.dataset, opts, args.work, tuple(args.set or ()))
@@ -321,6 +340,13 @@ def cmd_register(args) -> int:
         f"{s['median']:.1f} median; landmarks {lm.get('source', '?')} (confidence {lm.get('confidence', 1.0):.2f}, "
         f"{len(reg.summary.get('attempts', [])) or 1} labelling(s) fitted)"
     )
+    if reg.summary.get("one_view"):
+        unseen = reg.summary.get("unseen_share") or 0.0
+        print(
+            f"register: note: one view: {unseen:.0%} of the fitted body has no scan point within 3 cm; there the body is the model's guess "
+            "(checked: the side the camera saw; blue in residuals.png)",
+            file=sys.stderr,
+        )
     print(f"results: {reg.out_dir}   report: {reg.out_dir / 'report.md'}")
     return 0
 
@@ -585,6 +611,7 @@ def _declare_bench_scans(commands) -> None:
     p.add_argument("--dataset", required=True, help="meshes with the template's connectivity and landmarks.json (e.g. ../shared/data/faust)")
     p.add_argument("--template", required=True, help="the template mesh (its landmarks come from the dataset's landmarks.json)")
     p.add_argument("--profiles", default="body_scanner,depth_camera", help="comma-separated scanner profiles")
+    p.add_argument("--angles", default="0,45,90", help="camera azimuths (degrees from the body's front) of one-view profiles (default 0,45,90)")
     p.add_argument("--shapes", type=int, default=0, help="only the first N shapes (default: all)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--no-large-scan", action="store_true", help="skip timing one ~100k-point raw scan")
@@ -598,9 +625,10 @@ def _declare_bench_scans(commands) -> None:
 
 def _declare_bench_body(commands) -> None:
     p = commands.add_parser("body", help="fusereg register on virtual scans of known bodies (Anny, FAUST): fit and re-posing errors")
-    p.add_argument("--dataset", help="folder of FAUST-like meshes to scan too (body-scanner profile)")
+    p.add_argument("--dataset", help="folder of FAUST-like meshes to scan too (body scanner, and the depth camera when --profiles has it)")
     p.add_argument("--anny", type=int, default=5, help="number of seeded Anny bodies (default 5)")
     p.add_argument("--profiles", default="body_scanner,depth_camera", help="profiles of the Anny scans")
+    p.add_argument("--angles", default="0,45,90", help="camera azimuths (degrees from the body's front) of one-view profiles (default 0,45,90)")
     p.add_argument("--shapes", type=int, default=0, help="use the first N dataset shapes (default all)")
     p.add_argument("--faust", default="scan", help="dataset shapes as: scan (virtual body-scanner scans), mesh (the meshes), or scan,mesh")
     p.add_argument("--poses", default="random", choices=("random", "hard"), help="hard: also Anny bodies in hard poses (hands on hips, arms crossed, sitting, lying, ...)")

@@ -49,6 +49,10 @@ class Picture:
         return Path(path)
 
 
+_GUESS = np.array([0.15, 0.4, 1.0])  # a fitted surface no scan point supports
+_SUPPORTED = np.array([0.8, 0.8, 0.8])
+
+
 def picture_of(render, *args, **kwargs) -> Picture:
     """Call a ``render_*`` function of this module into a temporary PNG and return the image."""
     with tempfile.TemporaryDirectory(prefix="fusereg-render-") as tmp:
@@ -253,6 +257,7 @@ def render_error(
     *,
     up=None,
     front=None,
+    guess: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None,
 ) -> Path:
     """PNG heat map of a per-point value (e.g. a map's error at each source point), front and back.
 
@@ -264,10 +269,15 @@ def render_error(
         clim: colour range (default: 0 to the 99th percentile, so a few outliers do not wash
             out the rest).
         up, front: optional (3,) view directions, as in :func:`render_correspondence`.
+        guess: optional (vertices (V, 3), faces, unseen (V,) bool) of a fitted surface in the
+            points' frame, drawn translucent behind them: grey where the points support it,
+            blue where they do not (the fit's guess).
     """
     import pyvista as pv
 
-    pts = _centered(points)
+    points = np.asarray(points, dtype=np.float64)
+    centre = 0.5 * (points.min(axis=0) + points.max(axis=0))
+    pts = points - centre
     errors = np.asarray(errors, dtype=np.float64).ravel()
     if len(errors) != len(pts):
         raise ValueError(f"errors has {len(errors)} entries, the shape has {len(pts)} points")
@@ -292,6 +302,10 @@ def render_error(
             show_scalar_bar=col == 1,
             scalar_bar_args={"title": label, "color": "black", "vertical": True, "fmt": "%.3f"},
         )
+        if guess is not None:
+            vertices, mesh_faces, unseen = guess
+            rgb = np.where(np.asarray(unseen, bool)[:, None], _GUESS, _SUPPORTED)
+            _add_shape(plotter, np.asarray(vertices, dtype=np.float64) - centre, mesh_faces, np.zeros(3), colors=rgb, opacity=0.4)
         _finish_panel(plotter, col, look, up, title)
     return _screenshot(plotter, path)
 

@@ -93,6 +93,17 @@ def test_render_error_png(ellipsoid_mesh, tmp_path):
     assert waist > top + 80, (top, waist)
 
 
+def test_render_error_shows_the_unsupported_part_of_a_fit_in_blue(ellipsoid_mesh, tmp_path):
+    # One side's points over the whole fitted surface: the other side drawn blue (the guess).
+    pts, faces = ellipsoid_mesh
+    half = pts[:, 0] > 0
+    unseen = pts[:, 0] < -0.05
+    plain = np.asarray(Image.open(render_error(pts[half], None, np.ones(half.sum()), tmp_path / "a.png")))
+    shown = np.asarray(Image.open(render_error(pts[half], None, np.ones(half.sum()), tmp_path / "b.png", guess=(pts, faces, unseen))))
+    blue = lambda img: ((img[..., 2].astype(int) - img[..., 0].astype(int)) > 25).mean()
+    assert blue(shown) > blue(plain) + 0.005
+
+
 def test_render_argument_errors(ellipsoid_mesh, tmp_path):
     pts, faces = ellipsoid_mesh
     n = len(pts)

@@ -12,9 +12,15 @@ Cases, each run through :func:`fusereg.jobs.register.register_scan` exactly as a
   hands clasped, arms up, legs crossed, sitting, squatting, one leg, lying), scanned by the
   body scanner and given as the meshes themselves (as a user with a clean mesh would).
 - ``faust``: the shapes of a dataset folder (FAUST registrations) scanned in the body-scanner
-  profile, and (``faust_inputs`` with "mesh") registered as the meshes themselves. Figure: mean
-  distance from the scan's body points (floor and outliers excluded by the scan's truth), or the
-  mesh's vertices, to the fitted surface.
+  profile (and the depth camera's, when ``profiles`` has it), and (``faust_inputs`` with "mesh")
+  registered as the meshes themselves. Figure: mean distance from the scan's body points (floor
+  and outliers excluded by the scan's truth), or the mesh's vertices, to the fitted surface.
+
+A one-view profile (the depth camera) is scanned from each of ``angles``: the camera's azimuth
+from the body's front (0: facing it, 45, 90: its left side). Such a case also has
+``v2v_visible_mm``: the vertex error over the vertices of the triangles the camera hit (the side
+the scan saw), and every case the fit's ``unseen_share`` (the share of fitted vertices with no
+scan point within 3 cm: where the body is the model's guess).
 
 Every case has a ``status`` ("ok" or "failed": the registration's own verdict, or "error"
 when it raised) and a ``success`` by the issue's targets: ok, scan to fit <= 10 mm and, on Anny
@@ -29,6 +35,10 @@ the tallest Anny bodies, near 2 m with arms forward, do not fit the 2.5 m frame)
 Summary (body-scanner cases): ``anny_v2v_mm``, ``anny_repose_mm`` (skinning),
 ``anny_repose_offsets_mm``, ``faust_scan_to_fit_mm`` (means over ok cases), ``fit_s`` and
 ``register_total_s_median`` (medians), ``succeeded`` (share of all cases), ``silent_failures``.
+The same keys for the depth camera at each angle, prefixed ``depth<angle>_`` (``depth0_anny_v2v_mm``,
+``depth45_succeeded``, ...; the vertex errors are medians over ok cases, as the single-view
+targets are), with ``depth<angle>_anny_v2v_visible_mm``, ``..._unseen_share`` and
+``..._silent_failures``.
 """
 
 from __future__ import annotations
@@ -53,6 +63,8 @@ log = logging.getLogger(__name__)
 #: Success limits (the issue's targets): scan to fitted surface, and Anny's vertex error (mm).
 SUCCESS_SCAN_MM = 10.0
 SUCCESS_V2V_MM = 15.0
+#: One view: the far side is the model's guess (the single-view issue's target, mm).
+SUCCESS_V2V_ONE_VIEW_MM = 20.0
 #: An "ok" fit farther than this from the true Anny body (mean vertex error, mm) is a silent
 #: failure: a wrong result, not an imprecise one (wrong labellings fit 100-500 mm off, right
 #: ones 1-16 mm, in the calibration and the hard poses).
@@ -93,6 +105,7 @@ class BodyBenchOptions:
         seed: first Anny seed; also the scan seed offset.
         distance: camera distance of every scan (m).
         pose: target pose of the re-posing.
+        angles: camera azimuths (degrees from the body's front) of the one-view profiles.
     """
 
     anny_bodies: int = 5
@@ -105,6 +118,7 @@ class BodyBenchOptions:
     seed: int = 0
     distance: float = SCAN_DISTANCE
     pose: str = "T"
+    angles: tuple[float, ...] = (0.0, 45.0, 90.0)
 
     def __post_init__(self):
         from fusereg.scan.scanner import PROFILES
@@ -119,12 +133,41 @@ class BodyBenchOptions:
             raise ConfigError(f"inputs {bad}; allowed: scan, mesh")
         if self.anny_bodies < 0 or self.hard_bodies < 0 or self.max_faust < 0 or not self.distance > 0:
             raise ConfigError("anny_bodies, hard_bodies and max_faust must be >= 0 and distance > 0")
+        if not self.angles or not all(np.isfinite(a) for a in self.angles):
+            raise ConfigError(f"angles must be one or more finite azimuths in degrees, got {self.angles!r}")
 
 
-def _scan(mesh, profile: str, seed: int, distance: float):
+def one_view(profile: str) -> bool:
+    """Whether a scanner profile sees the body from one camera (scanned at each of the angles)."""
+    from fusereg.scan.scanner import PROFILES
+
+    return profile in PROFILES and PROFILES[profile].n_views == 1
+
+
+def _label(profile: str, angle: float | None) -> str:
+    """A case's profile label: ``depth_camera@45`` for a one-view profile at 45 degrees."""
+    return profile if angle is None else f"{profile}@{angle:g}"
+
+
+def _scan(mesh, profile: str, seed: int, distance: float, angle: float | None = None):
     from fusereg.scan.scanner import PROFILES, scan_mesh
 
-    return scan_mesh(mesh, dataclasses.replace(PROFILES[profile], distance=distance), seed=seed)
+    changes = {"distance": distance} if angle is None else {"distance": distance, "azimuths_deg": (float(angle),)}
+    return scan_mesh(mesh, dataclasses.replace(PROFILES[profile], **changes), seed=seed)
+
+
+def _seen_vertices(scan, faces: np.ndarray, n_vertices: int) -> np.ndarray:
+    """(V,) bool: the corners of the triangles the scan hit (the side the camera saw)."""
+    seen = np.zeros(n_vertices, bool)
+    seen[faces[scan.triangle[scan.triangle >= 0]].ravel()] = True
+    return seen
+
+
+def _unseen_share(fit, points: np.ndarray, gap: float = 0.03) -> float:
+    """Share of the fitted vertices with no scan point within ``gap`` m."""
+    from scipy.spatial import cKDTree
+
+    return float(np.mean(cKDTree(points).query(fit.vertices)[0] > gap))
 
 
 def _register(path: Path, work: Path, name: str, pose: str, overrides: tuple[str, ...]):
@@ -162,9 +205,10 @@ def run_body_benchmark(
         tmp = tempfile.TemporaryDirectory(prefix="fusereg-bench-body-")
         work_dir = tmp.name
     work = Path(work_dir)
-    plan = [("anny", s, p) for s in range(opts.seed, opts.seed + opts.anny_bodies) for p in opts.profiles]
+    views = [(p, a) for p in opts.profiles for a in (opts.angles if one_view(p) else (None,))]
+    plan = [("anny", s, p, a) for s in range(opts.seed, opts.seed + opts.anny_bodies) for p, a in views]
     if opts.poses == "hard":
-        plan += [("hard", opts.seed + 1000 + i, "body_scanner" if how == "scan" else "mesh") for how in opts.hard_inputs for i in range(opts.hard_bodies)]
+        plan += [("hard", opts.seed + 1000 + i, "body_scanner" if how == "scan" else "mesh", None) for how in opts.hard_inputs for i in range(opts.hard_bodies)]
     faust, faust_lm = [], []
     if dataset_dir is not None:
         from fusereg.dataset import load_dataset
@@ -176,11 +220,16 @@ def run_body_benchmark(
             mesh, lm = data.load(n)
             faust.append(mesh)
             faust_lm.append(mesh.vertices[lm.reorder(HUMAN_LANDMARKS).indices])
-        plan += [("faust", k, "body_scanner" if how == "scan" else "mesh") for how in opts.faust_inputs for k in range(len(faust))]
+        faust_views = [("mesh", None)] if "mesh" in opts.faust_inputs else []
+        if "scan" in opts.faust_inputs:
+            faust_views += [("body_scanner", None)] + [v for v in views if v[1] is not None]
+        plan += [("faust", k, p, a) for p, a in faust_views for k in range(len(faust))]
     cases = []
-    for kind, k, profile in progress(plan, desc="body bench"):
+    for kind, k, profile, angle in progress(plan, desc="body bench"):
         t0 = time.perf_counter()
-        rec = {"kind": kind, "profile": profile}
+        rec = {"kind": kind, "profile": _label(profile, angle)}
+        if angle is not None:
+            rec["angle"] = float(angle)
         try:
             if kind in ("anny", "hard"):
                 if kind == "anny":
@@ -191,27 +240,36 @@ def run_body_benchmark(
                     pose_name, truth = hard_body(k, body=body)
                     rec["name"], rec["pose"] = f"hard_{k}_{pose_name}", pose_name
                 mesh = body.forward(truth).mesh(rec["name"])
+                case = f"{rec['name']}_{rec['profile']}".replace("@", "_")
                 if profile == "mesh":
-                    path = save_shape(mesh, work / f"{rec['name']}_{profile}" / "body.ply")
+                    path, points, seen = save_shape(mesh, work / case / "body.ply"), mesh.vertices, None
                 else:
-                    path = save_scan(_scan(mesh, profile, k, opts.distance), work / f"{rec['name']}_{profile}" / "scan.ply")
-                info, fit, reposed = _register(path, work, f"{rec['name']}_{profile}", opts.pose, overrides)
+                    scan = _scan(mesh, profile, k, opts.distance, angle)
+                    path, points = save_scan(scan, work / case / "scan.ply"), scan.points[scan.is_body]
+                    seen = _seen_vertices(scan, mesh.faces, len(mesh.vertices)) if angle is not None else None
+                info, fit, reposed = _register(path, work, case, opts.pose, overrides)
                 rec.update(info)
                 if fit is not None:
                     rec.update(truth_errors(body, truth, fit.vertices, reposed, body.pose(opts.pose)))
+                    rec["unseen_share"] = _unseen_share(fit, points)
+                    if seen is not None:
+                        true_vertices = body.forward(truth).vertices
+                        rec["v2v_visible_mm"] = float(1000 * np.linalg.norm(fit.vertices[seen] - true_vertices[seen], axis=1).mean())
                     rec["truth_wrong"] = rec["v2v_mm"] > SILENT_V2V_MM
             else:
                 mesh = faust[k]
                 rec["name"] = mesh.name
+                case = rec["profile"].replace("@", "_")
                 if profile == "mesh":
                     path, points = data.paths[data.names.index(mesh.name)], mesh.vertices
                 else:
-                    scan = _scan(mesh, profile, opts.seed + k, opts.distance)
-                    path, points = save_scan(scan, work / f"faust_{mesh.name}" / "scan.ply"), scan.points[scan.is_body]
-                info, fit, _ = _register(path, work, f"faust_{mesh.name}_{profile}", opts.pose, overrides)
+                    scan = _scan(mesh, profile, opts.seed + k, opts.distance, angle)
+                    path, points = save_scan(scan, work / f"faust_{mesh.name}" / case / "scan.ply"), scan.points[scan.is_body]
+                info, fit, _ = _register(path, work, f"faust_{mesh.name}_{case}", opts.pose, overrides)
                 rec.update(info)
                 if fit is not None:
                     rec["scan_to_fit_mm"] = float(1000 * closest_surface(fit.vertices, fit.faces, points)[2].mean())
+                    rec["unseen_share"] = _unseen_share(fit, points)
                     rec["truth_wrong"] = not landmarks_agree(fit.vertices[body.landmarks().indices], faust_lm[k])
         except (FuseregError, NodeBug) as exc:
             # A bug in one case is recorded (with its traceback in the log), not the end of a long bench.
@@ -223,7 +281,7 @@ def run_body_benchmark(
             rec["status"] == "ok"
             and scan_mm is not None
             and scan_mm <= SUCCESS_SCAN_MM
-            and rec.get("v2v_mm", 0.0) <= SUCCESS_V2V_MM
+            and rec.get("v2v_mm", 0.0) <= (SUCCESS_V2V_ONE_VIEW_MM if angle is not None else SUCCESS_V2V_MM)
             and not rec.get("truth_wrong")
         )
         rec["silent_failure"] = bool(rec["status"] == "ok" and rec.get("truth_wrong"))
@@ -236,6 +294,11 @@ def run_body_benchmark(
 def _mean(values) -> float | None:
     values = [v for v in values if v is not None]
     return float(np.mean(values)) if values else None
+
+
+def _median(values) -> float | None:
+    values = [v for v in values if v is not None]
+    return float(np.median(values)) if values else None
 
 
 def _summary(cases: list[dict]) -> dict:
@@ -259,9 +322,6 @@ def _summary(cases: list[dict]) -> dict:
         "hard_v2v_mm": _mean(of("hard", "body_scanner", "v2v_mm")),
         "hard_mesh_v2v_mm": _mean(of("hard", "mesh", "v2v_mm")),
         "fit_s": statistics.median(fits) if fits else None,
-        "depth_anny_v2v_mm": _mean(of("anny", "depth_camera", "v2v_mm")),
-        "depth_anny_repose_mm": _mean(of("anny", "depth_camera", "repose_lbs_mm")),
-        "depth_anny_repose_offsets_mm": _mean(of("anny", "depth_camera", "repose_offsets_mm")),
         "register_total_s_median": statistics.median(totals) if totals else None,
         "cases": len(cases),
         "ok": len(ok),
@@ -274,17 +334,32 @@ def _summary(cases: list[dict]) -> dict:
         "succeeded_faust": share(c for c in cases if c["kind"] == "faust"),
         "silent_failures": sum(c["silent_failure"] for c in cases),
     }
+    for label in sorted({c["profile"] for c in cases if "angle" in c}, key=lambda l: float(l.split("@")[1])):
+        p = f"depth{label.split('@')[1]}_" if label.startswith("depth_camera@") else f"{label}_"
+        sel = [c for c in cases if c["profile"] == label]
+        out.update(
+            {
+                p + "anny_v2v_mm": _median(of("anny", label, "v2v_mm")),
+                p + "anny_v2v_visible_mm": _median(of("anny", label, "v2v_visible_mm")),
+                p + "anny_repose_mm": _mean(of("anny", label, "repose_lbs_mm")),
+                p + "anny_repose_offsets_mm": _mean(of("anny", label, "repose_offsets_mm")),
+                p + "faust_scan_to_fit_mm": _mean(of("faust", label, "scan_to_fit_mm")),
+                p + "unseen_share": _mean([c.get("unseen_share") for c in ok if c["profile"] == label]),
+                p + "succeeded": share(sel),
+                p + "silent_failures": sum(c["silent_failure"] for c in sel),
+            }
+        )
     return out
 
 
 def format_body_table(result: dict) -> str:
     """The cases and the summary as text."""
-    lines = [f"{'case':28s} {'profile':13s} {'status':7s} {'v2v':>6s} {'rep lbs':>7s} {'scan-fit':>8s} {'fit s':>6s}  ok?"]
+    lines = [f"{'case':28s} {'profile':16s} {'status':7s} {'v2v':>6s} {'rep lbs':>7s} {'scan-fit':>8s} {'fit s':>6s}  ok?"]
     fmt = lambda v, w=7: f"{v:{w}.1f}" if isinstance(v, float) else f"{'-':>{w}s}"
     for c in result["cases"]:
         flag = "yes" if c["success"] else ("SILENT" if c["silent_failure"] else "no")
         scan_mm = c.get("scan_to_fit_mm", c.get("scan_to_fit_mm_cleaned"))
-        line = f"{c.get('name', '?'):28s} {c['profile']:13s} {c['status']:7s} {fmt(c.get('v2v_mm'), 6)} {fmt(c.get('repose_lbs_mm'))} {fmt(scan_mm, 8)} {fmt(c.get('fit_s'), 6)}  {flag}"
+        line = f"{c.get('name', '?'):28s} {c['profile']:16s} {c['status']:7s} {fmt(c.get('v2v_mm'), 6)} {fmt(c.get('repose_lbs_mm'))} {fmt(scan_mm, 8)} {fmt(c.get('fit_s'), 6)}  {flag}"
         if c["status"] != "ok" and c.get("reasons"):
             line += f"  ({c['reasons'][0][:80]})"
         lines.append(line)

@@ -17,6 +17,11 @@ one (the scanned shape's landmark vertex); left/right is right when each detecte
 is nearer its own side's true landmark than the other side's. A scan whose landmarks cannot be
 detected counts as wrong for both landmark figures and is left out of the error means (the count
 is reported).
+
+A one-view profile (the depth camera) scans each shape from each of ``angles``: the camera's
+azimuth from the body's front (0: facing it, 45, 90: its left side). Summary keys: ``scanner_<method>_eucl``
+for the body scanner and ``depth<angle>_<method>_eucl`` (``depth0_fuse_eucl``, ``depth45_knn_eucl``,
+...) for the depth camera, with ``<tag>_fuse_over_knn`` ratios and ``<tag>_landmarks_failed``.
 """
 
 from __future__ import annotations
@@ -66,6 +71,7 @@ class ScanBenchOptions:
             ``finetune_lr`` (as ``pipelines/scan_to_template.yaml`` does); 0 trains it afresh with
             the config's training settings.
         finetune_lr: learning rate of the fine-tuning.
+        angles: camera azimuths (degrees from the body's front) of the one-view profiles.
     """
 
     profiles: tuple[str, ...] = ("body_scanner", "depth_camera")
@@ -75,6 +81,7 @@ class ScanBenchOptions:
     large_scan: bool = True
     finetune_steps: int = 500
     finetune_lr: float = 1e-3
+    angles: tuple[float, ...] = (0.0, 45.0, 90.0)
 
     def __post_init__(self):
         from fusereg.scan.scanner import PROFILES
@@ -86,6 +93,20 @@ class ScanBenchOptions:
             raise ConfigError(f"methods {list(self.methods)}; allowed: {', '.join(METHODS)}")
         if self.finetune_steps < 0 or not self.finetune_lr > 0:
             raise ConfigError("finetune_steps must be >= 0 and finetune_lr > 0")
+        if not self.angles or not all(np.isfinite(a) for a in self.angles):
+            raise ConfigError(f"angles must be one or more finite azimuths in degrees, got {self.angles!r}")
+
+    def views(self) -> list[tuple[str, float | None]]:
+        """(profile, camera azimuth or None) of every scan of a shape."""
+        from fusereg.scan.scanner import PROFILES
+
+        return [(p, a) for p in self.profiles for a in (self.angles if PROFILES[p].n_views == 1 else (None,))]
+
+
+def profile_tag(profile: str, angle: float | None) -> str:
+    """Summary key prefix of a profile seen from ``angle``: scanner, depth0, depth45, ..."""
+    base = {"body_scanner": "scanner", "depth_camera": "depth"}.get(profile, profile)
+    return base if angle is None else f"{base}{angle:g}"
 
 
 def _landmark_report(found, truth: np.ndarray, points: np.ndarray) -> dict:
@@ -95,19 +116,22 @@ def _landmark_report(found, truth: np.ndarray, points: np.ndarray) -> dict:
     return {"errors_m": err.tolist(), "within_5cm": (err <= 0.05).tolist(), "left_right_correct": bool(sides_ok)}
 
 
-def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, methods, spectral, scan_kw=None) -> dict:
+def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, methods, spectral, scan_kw=None, angle=None) -> dict:
     """One virtual scan through the scan stages; the GFEs are built on both shapes' extremities."""
     from scipy.spatial import cKDTree
 
     from fusereg.flow.cache import load_or_train_flow
-    from fusereg.scan.scanner import scan_mesh
+    from fusereg.scan.scanner import PROFILES, scan_mesh
 
     timings = {}
-    scan = scan_mesh(shape, profile, seed=seed, **(scan_kw or {}))
+    seen_as = PROFILES[profile] if angle is None else dataclasses.replace(PROFILES[profile], azimuths_deg=(float(angle),))
+    scan = scan_mesh(shape, seen_as, seed=seed, **(scan_kw or {}))
     t0 = time.perf_counter()
     cloud, report = clean_point_cloud(scan.to_point_cloud(shape.name), cleanup)
     timings["cleanup"] = time.perf_counter() - t0
-    out = {"shape": shape.name, "profile": profile, "seed": seed, "raw_points": len(scan.points), "points": len(cloud.points)}
+    out = {"shape": shape.name, "profile": profile, "tag": profile_tag(profile, angle), "seed": seed, "raw_points": len(scan.points), "points": len(cloud.points)}
+    if angle is not None:
+        out["angle"] = float(angle)
 
     t0 = time.perf_counter()
     solver = config.embedding.solver(cloud)
@@ -193,11 +217,13 @@ def run_scan_benchmark(
     diameter = max_pairwise_distance(template.points)
 
     records = []
-    jobs = [(profile, i, shape, lm) for profile in opts.profiles for i, (shape, lm) in enumerate(shapes)]
-    for profile, i, shape, lm in progress(jobs, desc="scans", disable=not show_progress):
-        rec = _one_scan(shape, lm, profile, opts.seed + i, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, opts.methods, spectral)
+    jobs = [(profile, angle, i, shape, lm) for profile, angle in opts.views() for i, (shape, lm) in enumerate(shapes)]
+    for profile, angle, i, shape, lm in progress(jobs, desc="scans", disable=not show_progress):
+        rec = _one_scan(
+            shape, lm, profile, opts.seed + i, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, opts.methods, spectral, angle=angle
+        )
         records.append(rec)
-        log.info("%s %s: %s", profile, shape.name, rec.get("status"))
+        log.info("%s %s: %s", rec["tag"], shape.name, rec.get("status"))
 
     large = None
     if opts.large_scan:
@@ -210,13 +236,11 @@ def run_scan_benchmark(
             "config": config.to_dict(), "summary": _summary(records, opts, large)}
 
 
-#: Summary key prefix of each scanner profile.
-_PROFILE_TAGS = (("scanner", "body_scanner"), ("depth", "depth_camera"))
-
-
 def _summary(records: list[dict], opts: ScanBenchOptions, large: dict | None) -> dict:
-    def mean_of(profile, method):
-        vals = [r[method]["eucl"] for r in records if r["profile"] == profile and r["status"] == "ok" and method in r]
+    tags = [profile_tag(p, a) for p, a in opts.views()]
+
+    def mean_of(tag, method):
+        vals = [r[method]["eucl"] for r in records if r["tag"] == tag and r["status"] == "ok" and method in r]
         return float(np.mean(vals)) if vals else None
 
     lm_hits, lr = [], []
@@ -228,7 +252,8 @@ def _summary(records: list[dict], opts: ScanBenchOptions, large: dict | None) ->
             lm_hits += [False] * 5
             lr.append(False)
     totals = [r["timings_s"]["total"] for r in records if r["status"] == "ok"]
-    out = {f"{tag}_{m}_eucl": mean_of(profile, m) for tag, profile in _PROFILE_TAGS for m in opts.methods}
+    out = {f"{tag}_{m}_eucl": mean_of(tag, m) for tag in tags for m in opts.methods}
+    out |= {f"{tag}_landmarks_failed": sum(r["status"] != "ok" for r in records if r["tag"] == tag) for tag in tags}
     out |= {
         "landmarks_within_5cm": float(np.mean(lm_hits)) if lm_hits else None,
         "left_right_correct": float(np.mean(lr)) if lr else None,
@@ -236,7 +261,7 @@ def _summary(records: list[dict], opts: ScanBenchOptions, large: dict | None) ->
         "scans": len(records),
         "landmarks_failed": sum(r["status"] != "ok" for r in records),
     }
-    for tag, _ in _PROFILE_TAGS:
+    for tag in tags:
         for suffix in ("", *(f"_{r}" for r in REFINERS)):
             f, k = out.get(f"{tag}_fuse{suffix}_eucl"), out.get(f"{tag}_knn{suffix}_eucl")
             if f is not None and k:
@@ -250,15 +275,16 @@ def _summary(records: list[dict], opts: ScanBenchOptions, large: dict | None) ->
 def format_scan_table(result: dict) -> str:
     """Mean scan -> template error per profile and method, then FUSE / KNN per refinement."""
     s = result["summary"]
-    methods = [m for m in METHODS if any(f"{tag}_{m}_eucl" in s for tag, _ in _PROFILE_TAGS)]
-    profiles = [(tag, p) for tag, p in _PROFILE_TAGS if any(s.get(f"{tag}_{m}_eucl") is not None for m in methods)]
+    tags = list(dict.fromkeys(k[: -len("_landmarks_failed")] for k in s if k.endswith("_landmarks_failed")))
+    methods = [m for m in METHODS if any(f"{tag}_{m}_eucl" in s for tag in tags)]
+    profiles = [tag for tag in tags if any(s.get(f"{tag}_{m}_eucl") is not None for m in methods)]
 
     def f(v, fmt="{:.4f}"):
         return "-" if v is None else fmt.format(v)
 
     width = max(8, *(len(m) + 2 for m in methods))
-    lines = [f"{'method':<{width}}" + "".join(f"{p:>14}" for _, p in profiles)]
-    lines += [f"{m:<{width}}" + "".join(f"{f(s.get(f'{tag}_{m}_eucl')):>14}" for tag, _ in profiles) for m in methods]
+    lines = [f"{'method':<{width}}" + "".join(f"{p:>14}" for p in profiles)]
+    lines += [f"{m:<{width}}" + "".join(f"{f(s.get(f'{tag}_{m}_eucl')):>14}" for tag in profiles) for m in methods]
     for key in sorted(k for k in s if "_over_knn" in k and s[k] is not None):
         lines.append(f"{key.replace('_over_', ' / ')}: {s[key]:.3f}")
     lines += [

@@ -62,6 +62,7 @@ from fusereg.body.model import BodyParams, ParametricBody
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.geometry.alignment import umeyama
 from fusereg.geometry.differential import face_normals
+from fusereg.geometry.visibility import visible_vertices
 from fusereg.shapes import TriangleMesh, surface_points
 
 __all__ = ["FitConfig", "BodyFit", "fit_body", "closest_surface"]
@@ -285,6 +286,7 @@ def fit_body(
     normals: np.ndarray | None = None,
     boundary: np.ndarray | None = None,
     landmarks: tuple[np.ndarray, np.ndarray] | None = None,
+    view: np.ndarray | None = None,
 ) -> BodyFit:
     """Fit ``body`` to scan ``points`` given their template surface points (module doc).
 
@@ -303,6 +305,10 @@ def fit_body(
             of the model -> scan term, which would otherwise pull it in to the rim.
         landmarks: optional (model vertex indices (L,), scan positions (L, 3)) pairs for the
             landmark term (``config.landmark_weight``).
+        view: for a scan seen from one side, the unit direction towards its camera
+            (:func:`fusereg.geometry.visibility.one_view_direction`): the model -> scan term then
+            holds only the model vertices visible along it in each refine round, since the far
+            side has no scan points to be near (it pulled the back towards the front's rim).
     """
     import torch
     from scipy.spatial import cKDTree
@@ -425,7 +431,9 @@ def fit_body(
                 terms = _Terms(torch.as_tensor(near_tri), torch.as_tensor(near_bary, dtype=dt), config.refine_sigma, along)
                 if config.model_to_scan > 0:
                     nearest = scan_tree.query(v)[1]
-                    seen = np.ones(len(v)) if boundary is None else ~boundary[nearest]  # (fit_body's doc)
+                    seen = np.ones(len(v), bool) if boundary is None else ~boundary[nearest]  # (fit_body's doc)
+                    if view is not None:
+                        seen &= visible_vertices(v, body.faces, view)
                     terms = dataclasses.replace(
                         terms,
                         scan_points=x_t[nearest],

@@ -17,9 +17,15 @@ disagrees must never be handed over as a registration. :func:`assess_fit` measur
 - ``one_side_share``: the share of the scan's outward normals within 90 degrees of their mean.
   A scan taken all around a body has its normals everywhere (0.47-0.61 on the body-scanner
   scans and meshes of the benchmarks); one seen from one side (a depth camera) has them all
-  facing the camera (1.0). The far side of such a fit touches no scan point, so no test can
-  check it: on the benchmark's depth-camera scans, fits within 6 mm of the scan were 109 mm
-  from the true body. Until single-view registration is built, such a scan fails;
+  facing the camera (1.0). Above ``one_view_share`` the scan is judged as **one view**
+  (:mod:`fusereg.geometry.visibility`): the far side of its fit touches no scan point, so the
+  tests look at the side the camera saw, the fitted vertices visible along the normals' mean
+  direction. ``uncovered_share`` counts those only, and ``free_space_share`` is the share of
+  them with no scan point within ``free_space_gap``: body the camera would have seen where it
+  saw nothing (an arm raised into empty space because a labelling took a hand for the head
+  passed every other test at 5.8 mm from the scan, 108 mm from the true body). What no test
+  can see is reported: ``unseen_share``, the share of all fitted vertices with no scan point
+  within ``far`` (the model's guess, about half the body for one view);
 - ``penetration``: for the legs, and for the arms, the share of one limb's vertices more than
   ``penetration_depth`` inside the other (below its surface along its normal). A labelling with
   only the feet (or hands) swapped fits a body whose legs (arms) pass through each other, and
@@ -38,8 +44,7 @@ import dataclasses
 import numpy as np
 
 from fusereg.errors import ConfigError
-from fusereg.geometry.differential import unit
-from fusereg.tolerances import DIRECTION
+from fusereg.geometry.visibility import ONE_VIEW_SHARE, facing_share, visible_vertices
 
 __all__ = ["PlausibilityConfig", "Verdict", "BodyRegions", "assess_fit", "body_regions", "penetration", "one_side_share"]
 
@@ -58,8 +63,11 @@ class PlausibilityConfig:
         min_part_points: an extremity region with fewer scan points is not judged (unseen).
         penetration_depth: how deep (m) a limb's vertex must lie inside the other limb to count.
         max_penetration: largest share of a limb's vertices that deep inside its pair.
-        max_one_side_share: largest share of the scan's normals facing one way (1 accepts a
-            scan seen from one side, whose fit cannot be checked: at your own risk).
+        one_view_share: a scan with a larger share of its normals facing one way is judged as
+            one view (module doc).
+        free_space_gap: a visible fitted vertex (one view) with no scan point this close is
+            where the camera saw nothing (m; holes of the scan are smaller).
+        max_free_space_share: largest share of such vertices among the visible ones.
     """
 
     max_mean_distance: float = 0.015
@@ -71,13 +79,15 @@ class PlausibilityConfig:
     min_part_points: int = 20
     penetration_depth: float = 0.03
     max_penetration: float = 0.003
-    max_one_side_share: float = 0.85
+    one_view_share: float = ONE_VIEW_SHARE
+    free_space_gap: float = 0.08
+    max_free_space_share: float = 0.02
 
     def __post_init__(self):
-        for name in ("max_mean_distance", "far", "max_part_distance", "part_radius", "penetration_depth"):
+        for name in ("max_mean_distance", "far", "max_part_distance", "part_radius", "penetration_depth", "free_space_gap"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"checks.{name} must be > 0 (metres), got {getattr(self, name)}")
-        for name in ("max_far_share", "max_uncovered_share", "max_penetration", "max_one_side_share"):
+        for name in ("max_far_share", "max_uncovered_share", "max_penetration", "one_view_share", "max_free_space_share"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"checks.{name} must lie in [0, 1], got {getattr(self, name)}")
         if self.min_part_points < 1:
@@ -92,8 +102,8 @@ class Verdict:
         status: "ok" or "failed".
         reasons: why it failed, one sentence each (empty when ok).
         figures: the measured values (see module doc), lengths in mm.
-        scan_unusable: a test failed on the scan itself (seen from one side only), so no other
-            labelling or fit can pass: a registration need not try them.
+        scan_unusable: a test failed on the scan itself, so no other labelling or fit can
+            pass: a registration need not try them (no test does so now; kept for the summary).
     """
 
     status: str
@@ -182,8 +192,8 @@ def assess_fit(
         regions: the body's :class:`BodyRegions` (:func:`body_regions` of its template).
         boundary: optional (P,) bool, the scan points on a hole's rim.
         config: the limits.
-        normals: optional (P, 3) outward normals of the scan (``one_side_share``; not judged
-            without them).
+        normals: optional (P, 3) outward normals of the scan (``one_side_share``: without them
+            the scan is judged as seen all round).
     """
     from scipy.spatial import cKDTree
 
@@ -193,6 +203,9 @@ def assess_fit(
     _, nearest_vertex = cKDTree(vertices).query(points)
     gap, nearest_point = cKDTree(points).query(vertices)
     seen = np.ones(len(vertices), bool) if boundary is None else ~np.asarray(boundary, bool)[nearest_point]
+    facing, view = facing_share(normals) if normals is not None else (None, None)
+    one_view = facing is not None and view is not None and facing > config.one_view_share
+    visible = visible_vertices(vertices, faces, view) if one_view else np.ones(len(vertices), bool)
     parts = {}
     for name, mask in regions.extremities.items():
         sel = mask[nearest_vertex]
@@ -201,10 +214,16 @@ def assess_fit(
         "mean_distance_mm": mm(dist.mean()),
         "far_share": round(float(np.mean(dist > config.far)), 4),
         "part_distance_mm": parts,
-        "uncovered_share": round(float(np.mean((gap > config.far) & seen)), 4),
-        "one_side_share": None if normals is None else round(one_side_share(normals), 4),
+        "uncovered_share": round(float(np.mean((gap > config.far) & seen & visible) / max(visible.mean(), 1e-9)), 4),
+        "one_side_share": None if facing is None else round(facing, 4),
+        "one_view": bool(one_view),
+        "unseen_share": round(float(np.mean(gap > config.far)), 4),
         "penetration": {},
     }
+    if one_view:
+        figures["view"] = [round(float(c), 4) for c in view]
+        figures["visible_share"] = round(float(visible.mean()), 4)
+        figures["free_space_share"] = round(float(np.mean(gap[visible] > config.free_space_gap)) if visible.any() else 0.0, 4)
     limbs = regions.limbs
     for pair, (r, l) in (("legs", ("right_foot", "left_foot")), ("arms", ("right_hand", "left_hand"))):
         if r in limbs and l in limbs:
@@ -229,8 +248,14 @@ def assess_fit(
             f"the fit misses the scan around {listed} (limit {1000 * config.max_part_distance:.0f} mm; a wrong labelling or a body facing the wrong way)"
         )
     if figures["uncovered_share"] > config.max_uncovered_share:
+        side = "of the fitted body's side facing the camera " if one_view else "of the fitted body "
         reasons.append(
-            f"{figures['uncovered_share']:.0%} of the fitted body is more than {1000 * config.far:.0f} mm from any scan point (limit {config.max_uncovered_share:.0%})"
+            f"{figures['uncovered_share']:.0%} {side}is more than {1000 * config.far:.0f} mm from any scan point (limit {config.max_uncovered_share:.0%})"
+        )
+    if one_view and figures["free_space_share"] > config.max_free_space_share:
+        reasons.append(
+            f"{figures['free_space_share']:.0%} of the fitted body's side facing the camera lies where the camera saw nothing (no scan point within "
+            f"{1000 * config.free_space_gap:.0f} mm; limit {config.max_free_space_share:.0%}): a limb placed in empty space, a wrong labelling"
         )
     crossed = {k: v for k, v in figures["penetration"].items() if v > config.max_penetration}
     if crossed:
@@ -239,21 +264,9 @@ def assess_fit(
             f"the fitted body's limbs pass through each other ({listed} of a limb more than {1000 * config.penetration_depth:.0f} mm inside the other; "
             f"limit {config.max_penetration:.1%}: a labelling with one pair's sides swapped)"
         )
-    one_sided = figures["one_side_share"] is not None and figures["one_side_share"] > config.max_one_side_share
-    if one_sided:
-        reasons.append(
-            f"the scan sees the body from one side only ({figures['one_side_share']:.0%} of its normals face one way; limit "
-            f"{config.max_one_side_share:.0%}): the far side of the fit touches no scan point and cannot be checked "
-            "(single-view registration is not supported yet; checks.max_one_side_share=1 accepts it unchecked)"
-        )
-    return Verdict("failed" if reasons else "ok", tuple(reasons), figures, one_sided)
+    return Verdict("failed" if reasons else "ok", tuple(reasons), figures)
 
 
 def one_side_share(normals: np.ndarray) -> float:
     """The share of ``normals`` (N, 3) within 90 degrees of their mean direction (module doc)."""
-    n = np.asarray(normals, dtype=np.float64)
-    n = unit(n)
-    mean = n.mean(axis=0)
-    if not np.linalg.norm(mean) > DIRECTION:
-        return 0.5
-    return float(np.mean(n @ (mean / np.linalg.norm(mean)) > 0))
+    return facing_share(normals)[0]

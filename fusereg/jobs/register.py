@@ -375,6 +375,14 @@ def write_report(path: Path, summary: dict, run: RunResult | None, extra: str = 
     if status != "ok":
         lines += ["This registration is not to be used: no result files were written. The pictures show its best attempt.", ""]
     lines += _input_lines(summary.get("input"))
+    if summary.get("one_view"):
+        unseen = summary.get("unseen_share")
+        share = f"{unseen:.0%} of the fitted body" if isinstance(unseen, float) else "the far side"
+        lines += [
+            f"**One view**: the scan sees the body from one side. {share[0].upper() + share[1:]} has no scan point within 3 cm: "
+            "there the body is the model's guess from its shape and pose priors (blue in residuals.png), and the checks judge the side the camera saw.",
+            "",
+        ]
     lm = summary.get("landmarks")
     if lm:
         parts = ", ".join(f"{k} {v:.2f}" for k, v in lm.get("parts", {}).items())
@@ -397,6 +405,7 @@ def write_report(path: Path, summary: dict, run: RunResult | None, extra: str = 
 | scan to fitted surface, mean / median / 95th percentile (mm) | {s["mean"]:.1f} / {s["median"]:.1f} / {s["p95"]:.1f} |
 | share of scan points more than 3 cm from the fit | {c.get("far_share", float("nan")):.3f} |
 | share of the fitted body more than 3 cm from the scan (seen parts) | {c.get("uncovered_share", float("nan")):.3f} |
+| share of the fitted body with no scan point within 3 cm (the model's guess) | {c.get("unseen_share", float("nan")):.3f} |
 | around each extremity, scan to fit (mm) | {parts} |
 | scan point to its FUSE body point, mean / median (mm) | {r["mean"]:.1f} / {r["median"]:.1f} |
 | fit time (s) | {summary["fit_seconds"]:.1f} |

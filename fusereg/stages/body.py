@@ -60,24 +60,27 @@ def fit_body(
 ) -> BodyFit:
     """Fit the body model to the scan by MSE on its template correspondences (see fusereg.body.fit).
 
-    The scan's outward normals give the refine rounds' point-to-plane distances, and its hole
-    rims (:func:`fusereg.body.fit.scan_boundary`; on a mesh, the vertices of edges with one
+    The scan's outward normals give the refine rounds' point-to-plane distances and, for a scan
+    seen from one side, the camera's direction (only the model's side facing it must be near
+    scan points); its hole rims (:func:`fusereg.body.fit.scan_boundary`; on a mesh, the vertices of edges with one
     triangle) the body parts the scanner did not see. With ``fit.landmark_weight`` > 0, the
     scan's landmarks (indices into its points) pull the template's (model vertices) of the same
     names: the graph gives the extremities both embeddings are built on, whose definitions agree.
     """
     from fusereg.body import fit as body_fit
     from fusereg.geometry.differential import outward_normals
+    from fusereg.geometry.visibility import one_view_direction
 
     model = _body(body, model_file, gender)
     c = correspondence
     normals = outward_normals(scan)
+    view = one_view_direction(normals)
     boundary = _rims(scan, normals) if fit.model_to_scan > 0 else None
     pairs = None
     if fit.landmark_weight > 0 and scan_landmarks is not None and template_landmarks is not None:
         names = [n for n in template_landmarks.names if n in scan_landmarks.names]
         pairs = (template_landmarks.reorder(names).indices, scan.points[scan_landmarks.reorder(names).indices])
-    return body_fit.fit_body(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary, landmarks=pairs)
+    return body_fit.fit_body(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary, landmarks=pairs, view=view)
 
 
 def _rims(scan: Surface, normals: np.ndarray | None = None) -> np.ndarray:
@@ -186,13 +189,19 @@ def render_body_fit(scan: Surface, fit: BodyFit, scan_landmarks: Landmarks | Non
     return viz.picture_of(viz.render_overlay, fit.vertices, fit.faces, scan.points, title=title, up=up, front=front)
 
 
-def render_fit_residuals(scan: Surface, fit: BodyFit, scan_landmarks: Landmarks | None = None) -> Picture:
-    """Heat map on the scan: each point's distance to the fitted surface, in mm."""
+def render_fit_residuals(scan: Surface, fit: BodyFit, scan_landmarks: Landmarks | None = None, *, unseen_gap: float = 0.03) -> Picture:
+    """Heat map on the scan: each point's distance to the fitted surface, in mm, over the fitted
+    body drawn translucent, blue where no scan point lies within ``unseen_gap`` m (the model's
+    guess: the far side of a one-view scan, holes)."""
+    from scipy.spatial import cKDTree
+
     from fusereg import viz
 
     up, front = viz.body_view(scan.points, scan_landmarks)
     values = 1000 * fit.surface_distance
-    return viz.picture_of(viz.render_error, scan.points, None, values, title=f"scan to fitted surface (mm): {scan.name}", label="mm", up=up, front=front)
+    unseen = cKDTree(scan.points).query(fit.vertices)[0] > unseen_gap
+    title = f"scan to fitted surface (mm): {scan.name}; blue: no scan point within {1000 * unseen_gap:.0f} mm ({unseen.mean():.0%} of the body)"
+    return viz.picture_of(viz.render_error, scan.points, None, values, title=title, label="mm", up=up, front=front, guess=(fit.vertices, fit.faces, unseen))
 
 
 def render_reposed(reposed: ColoredShape, template: TriangleMesh, template_landmarks: Landmarks | None = None) -> Picture:
@@ -224,6 +233,10 @@ def summarize_body_fit(
     if verdict is not None:
         out.update(status=verdict["status"], reasons=verdict["reasons"], checks=verdict["figures"], check_score=verdict["score"])
         out["scan_unusable"] = bool(verdict.get("scan_unusable", False))
+        figures = verdict["figures"]
+        # One view: the far side is the model's guess, and says so (fusereg.body.plausibility).
+        out["one_view"] = bool(figures.get("one_view", False))
+        out["unseen_share"] = figures.get("unseen_share")
     if landmarks_report is not None:
         keys = ("source", "confidence", "parts", "chosen", "alternatives", "up", "front")
         out["landmarks"] = {k: landmarks_report[k] for k in keys if k in landmarks_report}
@@ -252,13 +265,13 @@ def fit_distances(fit: BodyFit) -> np.ndarray:
 STAGES = {
     "body_template": (body_template, ("template", "landmarks"), 1),
     # fit_body: 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads; 4: landmark term; 5: keeps the closest surface points
-    "fit_body": (fit_body, ("fit",), 5),
+    "fit_body": (fit_body, ("fit",), 6),  # 6: one view: the model -> scan term on the visible side
     "repose_scan": (repose_scan, ("reposed",), 2),
     "render_body_fit": (render_body_fit, ("picture",), 1),
-    "render_fit_residuals": (render_fit_residuals, ("picture",), 1),
+    "render_fit_residuals": (render_fit_residuals, ("picture",), 2),  # 2: the unseen part of the fit
     "render_reposed": (render_reposed, ("picture",), 1),
-    "summarize_body_fit": (summarize_body_fit, ("summary",), 3),  # 2: status, reasons, landmark margins; 3: scan_unusable
-    "assess_registration": (assess_registration, ("verdict",), 3),  # 2: limbs passing through each other; 3: one-sided scans
+    "summarize_body_fit": (summarize_body_fit, ("summary",), 4),  # 2: status, reasons, landmark margins; 3: scan_unusable; 4: one_view
+    "assess_registration": (assess_registration, ("verdict",), 4),  # 2: limbs passing through each other; 3: one-sided scans; 4: judged as one view
     "fit_correspondence": (fit_correspondence, ("correspondence",), 1),
     "fitted_landmarks": (fitted_landmarks, ("landmarks",), 1),
     "fit_distances": (fit_distances, ("distances",), 1),

@@ -44,9 +44,25 @@ def test_body_summary_counts_successes_and_silent_failures():
     assert s["hard_mesh_v2v_mm"] == 8.0 and s["faust_mesh_to_fit_mm"] == 5.0 and s["register_total_s_median"] == 35.0
 
 
+def test_body_summary_reports_each_camera_angle_with_the_body_scanner_keys():
+    def case(angle, v2v, ok=True, silent=False):
+        rec = {"kind": "anny", "profile": f"depth_camera@{angle:g}", "angle": angle, "status": "ok" if ok else "failed", "case_s": 50.0}
+        rec.update(success=ok and v2v <= 20 and not silent, silent_failure=silent)
+        if ok:
+            rec.update(v2v_mm=v2v, v2v_visible_mm=v2v / 2, repose_lbs_mm=3.0, repose_offsets_mm=2.0, unseen_share=0.4, fit_s=20.0)
+        return rec
+
+    s = _summary([case(0.0, 10.0), case(0.0, 14.0), case(0.0, 90.0, silent=True), case(45.0, 12.0), case(45.0, 0.0, ok=False)])
+    assert s["depth0_anny_v2v_mm"] == 14.0 and s["depth0_anny_v2v_visible_mm"] == 7.0  # medians
+    assert s["depth0_succeeded"] == pytest.approx(2 / 3) and s["depth0_silent_failures"] == 1
+    assert s["depth45_succeeded"] == 0.5 and s["depth45_anny_v2v_mm"] == 12.0 and s["depth45_unseen_share"] == 0.4
+    assert s["depth45_faust_scan_to_fit_mm"] is None and "depth90_succeeded" not in s
+
+
 @pytest.mark.parametrize(
     "options",
     [
+        lambda: BodyBenchOptions(angles=()),
         lambda: BodyBenchOptions(poses="weird"),
         lambda: BodyBenchOptions(hard_inputs=("cloud",)),
         lambda: PairsBenchOptions(profile="lidar"),

@@ -15,8 +15,11 @@ from fusereg.fuse import FuseConfig
 SUMMARY_KEYS = (
     "scanner_fuse_eucl",
     "scanner_knn_eucl",
-    "depth_fuse_eucl",
-    "depth_knn_eucl",
+    "depth0_fuse_eucl",
+    "depth0_knn_eucl",
+    "depth90_fuse_eucl",
+    "depth90_fuse_over_knn",
+    "depth90_landmarks_failed",
     "landmarks_within_5cm",
     "left_right_correct",
     "scan_total_s",
@@ -26,7 +29,7 @@ SUMMARY_KEYS = (
 @pytest.fixture(scope="module")
 def small_result(faust_dir):
     config = FuseConfig(arch=ArchConfig(width=32, depth=2, n_freqs=3, time_freqs=2), train=TrainConfig(steps=150, batch_size=256, pool_size=5000))
-    opts = ScanBenchOptions(max_shapes=2, large_scan=False, finetune_steps=50)
+    opts = ScanBenchOptions(max_shapes=2, large_scan=False, finetune_steps=50, angles=(0.0, 90.0))
     return run_scan_benchmark(load_dataset(faust_dir), faust_dir / "tr_reg_000.off", config, opts=opts, show_progress=False)
 
 
@@ -34,7 +37,8 @@ def test_summary_has_every_figure(small_result):
     s = small_result["summary"]
     for key in SUMMARY_KEYS:
         assert key in s
-    assert s["scans"] == 4  # 2 shapes x 2 profiles
+    assert s["scans"] == 6  # 2 shapes x (the body scanner, the depth camera from the front and the side)
+    assert {r["tag"] for r in small_result["scans"]} == {"scanner", "depth0", "depth90"}
     ok = [r for r in small_result["scans"] if r["status"] == "ok"]
     assert ok, "no scan got through landmark detection"
     for r in ok:
@@ -42,7 +46,8 @@ def test_summary_has_every_figure(small_result):
         assert len(r["landmarks"]["errors_m"]) == 5
         assert r["timings_s"]["total"] > 0
     json.dumps(small_result)  # the results file is plain JSON
-    assert "body_scanner" in format_scan_table(small_result)
+    table = format_scan_table(small_result)
+    assert "scanner" in table and "depth90" in table
 
 
 def test_the_template_scanned_maps_close_to_itself(small_result):
@@ -58,6 +63,8 @@ def test_options_are_checked():
         ScanBenchOptions(profiles=("lidar",))
     with pytest.raises(ConfigError, match="methods"):
         ScanBenchOptions(methods=("ot",))
+    with pytest.raises(ConfigError, match="angles"):
+        ScanBenchOptions(angles=())
 
 
 def test_meshes_of_another_connectivity_are_refused(tmp_path, faust_dir, capsule_dataset):

@@ -282,3 +282,29 @@ def test_orient_stage_turns_the_limbs_the_way_their_points_lie(anny_body):
                 assert angle(start, want) > 60  # the thighs are far from the rest pose
             assert angle(got, want) < 20, f"{bone}.{side}: {angle(got, want):.0f} degrees off"
     assert fit.losses["orient"] < fit.losses.get("global", np.inf)
+
+
+def test_a_one_view_fit_holds_only_the_side_the_camera_saw_to_the_scan(anny_body, known):
+    # The front of the body only, as a depth camera sees it. Without the view, the model -> scan
+    # term pulls every back vertex whose nearest scan point is no rim towards the front; with
+    # it, only the vertices facing the camera are held to the scan, and the back keeps its shape.
+    from fusereg.body.fit import scan_boundary
+    from fusereg.geometry.differential import outward_normals
+    from fusereg.geometry.visibility import one_view_direction
+    from fusereg.shapes import PointCloud
+
+    front = np.cross(anny_body.up, anny_body.left)
+    all_normals = outward_normals(PointCloud(known["points"]))
+    keep = all_normals @ front > 0.3
+    points, tri, bary, normals = known["points"][keep], known["triangle"][keep], known["barycentric"][keep], all_normals[keep]
+    view = one_view_direction(normals)
+    assert view is not None and view @ front > 0.8
+    config = FitConfig(refine_rounds=8)
+    boundary = scan_boundary(points, normals)
+    back = known["vertices"] @ front < np.median(known["vertices"] @ front)
+    mm = {}
+    for seen in (None, view):
+        fit = fit_body(anny_body, points, tri, bary, config=config, progress=False, normals=normals, boundary=boundary, view=seen)
+        mm[seen is not None] = _v2v_mm(fit.vertices[back], known["vertices"][back])
+    # Measured: the back 40.7 mm off without the view, 23.5 mm with it.
+    assert mm[True] < 0.8 * mm[False], mm

@@ -94,22 +94,39 @@ def test_a_body_part_with_no_scan_fails_unless_unseen(body):
     assert unseen.figures["uncovered_share"] < verdict.figures["uncovered_share"] / 4
 
 
-def test_a_scan_seen_from_one_side_fails_as_unusable(body):
-    # A depth camera sees the front: its outward normals all face it, and the far side of any fit
-    # is unchecked. An all-round scan has its normals everywhere.
-    mesh, _, regions = body
-    rng = np.random.default_rng(0)
+def _front(mesh, seed=0):
+    """What a camera on -y sees of the ellipsoid: points and their outward normals."""
+    rng = np.random.default_rng(seed)
     s = mesh.sample(6000, rng)
     normals = s.points / np.array([0.3, 0.2, 0.85]) ** 2  # the ellipsoid's outward normals
-    everywhere = _judge_with_normals(mesh, regions, s.points, normals)
-    assert everywhere.ok and 0.4 < everywhere.figures["one_side_share"] < 0.65 and not everywhere.scan_unusable
-    front = normals[:, 1] < 0  # what a camera on -y sees
-    one_side = _judge_with_normals(mesh, regions, s.points[front], normals[front], PlausibilityConfig(max_uncovered_share=1.0))
-    assert one_side.figures["one_side_share"] > 0.95 and one_side.scan_unusable and not one_side.ok
-    assert any("sees the body from one side only" in r for r in one_side.reasons)
-    accepted = _judge_with_normals(mesh, regions, s.points[front], normals[front], PlausibilityConfig(max_uncovered_share=1.0, max_one_side_share=1.0))
-    assert not accepted.scan_unusable and not any("one side" in r for r in accepted.reasons)
+    return s.points, normals, normals[:, 1] < 0
+
+
+def test_a_scan_seen_from_one_side_is_judged_on_the_side_the_camera_saw(body):
+    # A depth camera sees the front: its outward normals all face it. The far side of the fit has
+    # no scan points and is reported unseen, not failed; the side facing the camera is checked.
+    mesh, _, regions = body
+    points, normals, front = _front(mesh)
+    everywhere = _judge_with_normals(mesh, regions, points, normals)
+    assert everywhere.ok and 0.4 < everywhere.figures["one_side_share"] < 0.65 and not everywhere.figures["one_view"]
+    assert everywhere.figures["unseen_share"] < 0.01
+    one_view = _judge_with_normals(mesh, regions, points[front], normals[front])
+    f = one_view.figures
+    assert one_view.ok, one_view.reasons
+    assert f["one_side_share"] > 0.95 and f["one_view"] and f["view"][1] < -0.9  # towards the camera
+    assert 0.3 < f["visible_share"] < 0.6 and f["free_space_share"] == 0.0 and f["uncovered_share"] < 0.01
+    assert 0.35 < f["unseen_share"] < 0.65  # the far side: the model's guess
     assert one_side_share(np.zeros((3, 3))) == 0.5  # no direction: not one-sided
+
+
+def test_a_one_view_fit_with_body_where_the_camera_saw_nothing_fails(body):
+    # A wrong labelling raised an arm into empty space: every scan point still lies on the fit.
+    mesh, _, regions = body
+    points, normals, front = _front(mesh)
+    keep = front & (points[:, 0] > -0.12)  # the scan lacks the fit's side at x < -0.12
+    verdict = _judge_with_normals(mesh, regions, points[keep], normals[keep], PlausibilityConfig(max_uncovered_share=1.0))
+    assert verdict.figures["mean_distance_mm"] < 3 and verdict.figures["free_space_share"] > 0.05
+    assert not verdict.ok and any("where the camera saw nothing" in r for r in verdict.reasons)
 
 
 def _judge_with_normals(mesh, regions, points, normals, config=None) -> Verdict:
@@ -164,7 +181,9 @@ def test_limbs_through_each_other_fail_the_fit(body):
         ("min_part_points", 0),
         ("penetration_depth", 0.0),
         ("max_penetration", 2.0),
-        ("max_one_side_share", 1.5),
+        ("one_view_share", 1.5),
+        ("free_space_gap", 0.0),
+        ("max_free_space_share", -0.5),
     ],
 )
 def test_limits_are_validated(key, value):
