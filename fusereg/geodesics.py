@@ -117,7 +117,10 @@ def filtered_local_triangulation(points: np.ndarray, normals: np.ndarray, max_an
     nearest main-piece points whose normals agree with theirs (an island follows through its
     joined points); points that still have no way in (patches of flipped normals) keep their
     whole fans. When that still leaves pieces, the unfiltered fans are used (with a warning):
-    a gap in the geodesics is worse than a shortcut.
+    a gap in the geodesics is worse than a shortcut. Pieces even those leave apart (a one-view
+    scan's head beyond the shadow under its chin, a forearm beyond its occlusion gap, several cm
+    across) are joined across their narrowest gaps (:func:`join_pieces`): on separate pieces
+    the heat method's distances are finite but meaningless, each piece's offset arbitrary.
     """
     import potpourri3d as pp3d
     from scipy.spatial import cKDTree
@@ -152,7 +155,36 @@ def filtered_local_triangulation(points: np.ndarray, normals: np.ndarray, max_an
         faces = tri
     else:
         log.debug("%s: normal filter dropped %.1f%% of local triangles", name, 100 * (1 - ok.mean()))
-    return np.unique(np.sort(faces, axis=1), axis=0)
+    return join_pieces(points, np.unique(np.sort(faces, axis=1), axis=0), name)
+
+
+def join_pieces(points: np.ndarray, faces: np.ndarray, name: str = "cloud", links: int = 3) -> np.ndarray:
+    """``faces`` with triangles added that join every piece to the rest across its narrowest
+    gap: ``links`` triangles, each from one of the piece's points nearest the rest to its two
+    nearest points there (largest pieces first, so a small piece joins the body, not a crumb)."""
+    from scipy.spatial import cKDTree
+
+    from fusereg.geometry.topology import components
+
+    labels = components(faces, len(points))
+    sizes = np.bincount(labels)
+    if np.count_nonzero(sizes) <= 1:
+        return faces
+    order = np.argsort(-sizes)
+    joined = labels == order[0]
+    added, widest = [], 0.0
+    for piece in order[1:]:
+        if sizes[piece] == 0:
+            continue
+        inside = np.flatnonzero(labels == piece)
+        outside = np.flatnonzero(joined)
+        gap, near = cKDTree(points[outside]).query(points[inside], k=2)
+        pick = np.argsort(gap[:, 0])[:links]
+        added.append(np.column_stack([inside[pick], outside[near[pick, 0]], outside[near[pick, 1]]]))
+        widest = max(widest, float(gap[pick[0], 0]))
+        joined[inside] = True
+    log.info("%s: joined %d separate pieces across gaps of up to %.3f (the shape's units)", name, len(added), widest)
+    return np.vstack([faces, *added])
 
 
 def _cut_off(faces: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:

@@ -198,3 +198,24 @@ def test_shared_solver_keeps_only_the_last_few(sphere):
     solvers = [shared_solver(TriangleMesh(sphere.vertices * (1 + 0.1 * k), sphere.faces), 1.0) for k in range(SHARED_SOLVERS + 1)]
     assert shared_solver(TriangleMesh(sphere.vertices * (1 + 0.1 * SHARED_SOLVERS), sphere.faces), 1.0) is solvers[-1]
     assert shared_solver(TriangleMesh(sphere.vertices * 1.0, sphere.faces), 1.0) is not solvers[0]  # the oldest was let go
+
+
+def test_pieces_a_gap_cuts_apart_are_joined_across_it():
+    # Two flat patches 10 cm apart (a one-view scan's head beyond the shadow under its chin):
+    # joined, the distance from one patch across to the other is its way to the gap plus the gap,
+    # not an arbitrary offset of the far piece.
+    from fusereg.geodesics import join_pieces
+    from fusereg.geometry.topology import components
+
+    rng = np.random.default_rng(0)
+    near = np.column_stack([rng.uniform(0, 0.3, 800), rng.uniform(0, 0.3, 800), np.zeros(800)])
+    far = near + [0.4, 0.0, 0.0]
+    points = np.vstack([near, far])
+    normals = np.tile([0.0, 0.0, 1.0], (len(points), 1))
+    faces = filtered_local_triangulation(points, normals, 90.0)
+    assert len(np.unique(components(faces, len(points)))) == 1
+    d = HeatGeodesicSolver(TriangleMesh(points, faces)).distance(int(np.argmin(near[:, 0])))
+    right_edge = np.argmax(far[:, 0]) + len(near)
+    assert d[right_edge] == pytest.approx(0.7, abs=0.07)  # across the patch, the 10 cm gap, the other patch
+    # Already one piece: unchanged.
+    assert join_pieces(near, faces[(faces < len(near)).all(axis=1)]).shape[0] == int((faces < len(near)).all(axis=1).sum())

@@ -7,8 +7,9 @@
 2. **units**: scale to metres, given or detected from the scan's size.
 3. **floor**: a RANSAC plane that holds enough of the points, has (almost) everything else on
    one side and spreads wider than the rest is the floor; its points and the points below go.
-4. **largest cluster**: DBSCAN; only the largest piece stays, and a scan with several large
-   pieces is refused rather than silently cut.
+4. **largest cluster**: DBSCAN; the largest piece stays, with the pieces near it that hold
+   enough points (a one-view scan's leg beyond an occlusion gap: ``join_gap``), and a scan
+   with several large pieces is refused rather than silently cut.
 5. **statistical / radius outliers**: isolated points go.
 6. **up axis**: given, else the floor normal, else the principal axis of what is left (see
    :func:`clean_scan`).
@@ -99,6 +100,11 @@ class CleanupConfig:
         cluster_min_points: DBSCAN points within ``cluster_eps`` that make a core point.
         max_piece_share: refuse the scan when the second-largest cluster holds more than this
             share (0-1] of the largest one's points: several large disconnected pieces.
+        join_gap: clusters within this distance (m) of the kept body, holding at least
+            ``join_min_share`` of its points, are kept as its parts (0: off). A depth camera cuts
+            a body into pieces: a thigh hidden behind a hand or a hole leaves the lower leg
+            10-20 cm from the rest, and the largest cluster alone lost a leg.
+        join_min_share: the smallest such part, as a share of the largest cluster's points.
         statistical_outliers: remove points whose mean distance to their neighbours is unusual.
         nb_neighbors: neighbours averaged by the statistical test.
         std_ratio: the statistical test removes points whose mean distance exceeds the mean over
@@ -137,6 +143,8 @@ class CleanupConfig:
     cluster_eps: float = 0.10  # one-view scans: an arm's occlusion shadow leaves gaps of several cm
     cluster_min_points: int = 10
     max_piece_share: float = 0.5
+    join_gap: float = 0.25
+    join_min_share: float = 0.01
     statistical_outliers: bool = True
     nb_neighbors: int = 20
     std_ratio: float = 3.0
@@ -172,7 +180,9 @@ class CleanupConfig:
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
                 raise ConfigError(f"cleanup.{key} must be a number > 0, got {value!r}")
         shares = {"floor_min_share": (0, 1, False), "floor_max_below": (0, 1, True), "max_piece_share": (0, 1, False)}
-        shares |= {"mesh_max_fragments": (0, 1, True), "mesh_max_nonmanifold": (0, 1, True)}
+        shares |= {"mesh_max_fragments": (0, 1, True), "mesh_max_nonmanifold": (0, 1, True), "join_min_share": (0, 1, True)}
+        if isinstance(self.join_gap, bool) or not isinstance(self.join_gap, (int, float)) or not np.isfinite(self.join_gap) or self.join_gap < 0:
+            raise ConfigError(f"cleanup.join_gap must be a number >= 0 (m), got {self.join_gap!r}")
         for key, (low, high, closed) in shares.items():
             value = getattr(self, key)
             ok = isinstance(value, (int, float)) and not isinstance(value, bool) and (low <= value <= high if closed else low < value <= high)
@@ -666,7 +676,20 @@ def _largest_cluster(o3d, pts: np.ndarray, config: CleanupConfig, name: str) -> 
             f"{sizes[order[1]] / sizes[order[0]]:.0%} of the largest, more than max_piece_share = {config.max_piece_share}. "
             f"Crop the scan to one person, or raise cluster_eps if these are parts of one body"
         )
-    return labels == order[0]
+    keep = labels == order[0]
+    if config.join_gap > 0:
+        from scipy.spatial import cKDTree
+
+        # Parts of the body beyond a gap (cleanup config doc), nearest first, until none is near.
+        rest = [c for c in order[1:] if sizes[c] >= config.join_min_share * sizes[order[0]]]
+        while rest:
+            tree = cKDTree(pts[keep])
+            gaps = [float(tree.query(pts[labels == c], distance_upper_bound=config.join_gap)[0].min()) for c in rest]
+            k = int(np.argmin(gaps))
+            if not gaps[k] <= config.join_gap:
+                break
+            keep |= labels == rest.pop(k)
+    return keep
 
 
 def _principal_axis(pts: np.ndarray) -> np.ndarray:

@@ -321,3 +321,17 @@ def test_config_from_dict_round_trip_and_unknown_key():
         CleanupConfig.from_dict({"floor": True})
     with pytest.raises(ConfigError, match="allowed: auto, m, cm, mm"):
         CleanupConfig.from_dict({"units": "inch"})
+
+
+def test_a_body_part_beyond_a_gap_stays_and_clutter_does_not(scene):
+    # A one-view scan's lower leg 15 cm from the rest (its thigh hidden): a part of the body; the
+    # blob 1.7 m away is not.
+    rng = np.random.default_rng(1)
+    leg = np.column_stack([rng.normal(0.1, 0.03, 600), rng.normal(0.0, 0.03, 600), rng.uniform(-0.45, -0.15, 600)])
+    points = np.concatenate([scene["body"], leg, rng.normal(BLOB_CENTRE, 0.03, (200, 3))])
+    config = CleanupConfig(units="m", downsample="none", normals=False, remove_floor=False, statistical_outliers=False, radius_outliers=False)
+    kept, _ = clean_scan(points, config=config)
+    assert survivors(kept.points, leg).mean() > 0.95 and survivors(kept.points, scene["body"]).mean() > 0.95
+    assert np.linalg.norm(kept.points - BLOB_CENTRE, axis=1).min() > 1.0
+    alone, _ = clean_scan(points, config=dataclasses.replace(config, join_gap=0.0))
+    assert survivors(alone.points, leg).mean() < 0.05
