@@ -162,6 +162,7 @@ def cmd_bench_body(args) -> int:
         faust_inputs=faust,
         seed=args.seed,
         angles=_floats(args.angles, "--angles"),
+        multi_view=_floats(args.multi_view, "--multi-view"),
     )
     t0 = time.perf_counter()
     result = run_body_benchmark(args.dataset, opts, args.work, tuple(args.set or ()))
@@ -316,7 +317,7 @@ def cmd_register(args) -> int:
     from fusereg.jobs.register import register_scan
 
     reg = register_scan(
-        args.scan,
+        args.scan if len(args.scan) > 1 else args.scan[0],
         Path(args.out),
         body=args.body,
         model_path=args.model_path,
@@ -326,6 +327,7 @@ def cmd_register(args) -> int:
         config=args.config,
         overrides=tuple(args.set or ()),
         threads=args.threads,
+        views_aligned=args.views_aligned,
     )
     from fusereg.jobs.register import FAILED_EXIT_CODE
 
@@ -340,6 +342,10 @@ def cmd_register(args) -> int:
         f"{s['median']:.1f} median; landmarks {lm.get('source', '?')} (confidence {lm.get('confidence', 1.0):.2f}, "
         f"{len(reg.summary.get('attempts', [])) or 1} labelling(s) fitted)"
     )
+    views = reg.summary.get("views")
+    if views:
+        fits = ", ".join(f"{f:.2f}" for f in views["fitness"][1:])
+        print(f"register: {len(views['files'])} views aligned into one cloud (share of each view's points on the view before: {fits})")
     if reg.summary.get("one_view"):
         unseen = reg.summary.get("unseen_share") or 0.0
         print(
@@ -539,7 +545,12 @@ def _declare_register(commands) -> None:
         "register",
         help="fit a body model to a scan and re-pose the scan (the scan_to_body pipeline); exit code 3 when the result is implausible",
     )
-    p.add_argument("scan", help="the raw scan: point cloud (PLY, PCD, XYZ, NPY) or mesh")
+    p.add_argument(
+        "scan",
+        nargs="+",
+        help="the raw scan: point cloud (PLY, PCD, XYZ, NPY) or mesh; several: views of one still person (a turn in front of one camera), aligned and fitted as one",
+    )
+    p.add_argument("--views-aligned", action="store_true", help="several views are already in one frame (a calibrated rig): merge them as they are")
     p.add_argument("--out", required=True, help="output folder (results under readable names, run/ keeps the pipeline's nodes)")
     p.add_argument("--body", default="anny", choices=("anny", "smplx"), help="body model (default anny: needs nothing)")
     p.add_argument("--model-path", help="SMPL-X model folder or SMPLX_*.npz file (for --body smplx)")
@@ -629,6 +640,7 @@ def _declare_bench_body(commands) -> None:
     p.add_argument("--anny", type=int, default=5, help="number of seeded Anny bodies (default 5)")
     p.add_argument("--profiles", default="body_scanner,depth_camera", help="profiles of the Anny scans")
     p.add_argument("--angles", default="0,45,90", help="camera azimuths (degrees from the body's front) of one-view profiles (default 0,45,90)")
+    p.add_argument("--multi-view", default="", help="also register each Anny body from several depth-camera views of it turning, at these azimuths (e.g. 0,60,120)")
     p.add_argument("--shapes", type=int, default=0, help="use the first N dataset shapes (default all)")
     p.add_argument("--faust", default="scan", help="dataset shapes as: scan (virtual body-scanner scans), mesh (the meshes), or scan,mesh")
     p.add_argument("--poses", default="random", choices=("random", "hard"), help="hard: also Anny bodies in hard poses (hands on hips, arms crossed, sitting, lying, ...)")

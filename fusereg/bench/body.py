@@ -30,6 +30,12 @@ true error is beyond the documented limits: an Anny vertex error over 25 mm
 landmarks read off the fitted body with the hands or the feet mirrored, or a head top more
 than 12 cm from the true one (:func:`landmarks_agree`).
 
+``multi_view`` (azimuths, e.g. 0, 60, 120): each Anny body is also seen by the depth camera
+from each of them, as a person turning in front of one camera: every view's points are turned
+back by its azimuth (less the first's) about the body's up axis through its centre, and moved
+a few cm, so only the first view is in the body's frame; ``fusereg register`` is given the
+views, aligns them and fits one body (case profile ``depth_camera@0+60+120``).
+
 Scans are taken ``distance`` metres from the body (3.2 by default instead of the profile's 2.5:
 the tallest Anny bodies, near 2 m with arms forward, do not fit the 2.5 m frame).
 Summary (body-scanner cases): ``anny_v2v_mm``, ``anny_repose_mm`` (skinning),
@@ -38,7 +44,8 @@ Summary (body-scanner cases): ``anny_v2v_mm``, ``anny_repose_mm`` (skinning),
 The same keys for the depth camera at each angle, prefixed ``depth<angle>_`` (``depth0_anny_v2v_mm``,
 ``depth45_succeeded``, ...; the vertex errors are medians over ok cases, as the single-view
 targets are), with ``depth<angle>_anny_v2v_visible_mm``, ``..._unseen_share`` and
-``..._silent_failures``.
+``..._silent_failures``; multi-view cases ``multiview_anny_v2v_mm`` (median),
+``multiview_succeeded``, ``multiview_silent_failures``.
 """
 
 from __future__ import annotations
@@ -106,6 +113,8 @@ class BodyBenchOptions:
         distance: camera distance of every scan (m).
         pose: target pose of the re-posing.
         angles: camera azimuths (degrees from the body's front) of the one-view profiles.
+        multi_view: azimuths of the depth camera's views of one turning person (module doc;
+            empty: no multi-view cases).
     """
 
     anny_bodies: int = 5
@@ -119,6 +128,7 @@ class BodyBenchOptions:
     distance: float = SCAN_DISTANCE
     pose: str = "T"
     angles: tuple[float, ...] = (0.0, 45.0, 90.0)
+    multi_view: tuple[float, ...] = ()
 
     def __post_init__(self):
         from fusereg.scan.scanner import PROFILES
@@ -135,6 +145,8 @@ class BodyBenchOptions:
             raise ConfigError("anny_bodies, hard_bodies and max_faust must be >= 0 and distance > 0")
         if not self.angles or not all(np.isfinite(a) for a in self.angles):
             raise ConfigError(f"angles must be one or more finite azimuths in degrees, got {self.angles!r}")
+        if len(self.multi_view) == 1 or not all(np.isfinite(a) for a in self.multi_view):
+            raise ConfigError(f"multi_view must be empty or two or more finite azimuths in degrees, got {self.multi_view!r}")
 
 
 def one_view(profile: str) -> bool:
@@ -156,6 +168,25 @@ def _scan(mesh, profile: str, seed: int, distance: float, angle: float | None = 
     return scan_mesh(mesh, dataclasses.replace(PROFILES[profile], **changes), seed=seed)
 
 
+def _turned_views(mesh, seed: int, distance: float, angles, folder: Path) -> list[Path]:
+    """The depth camera's views of ``mesh`` from ``angles``, each turned back as a person turning
+    in front of a fixed camera would be seen (module doc), written as PLY files."""
+    from scipy.spatial.transform import Rotation
+
+    from fusereg.shapes import PointCloud, save_shape
+
+    paths = []
+    for k, angle in enumerate(angles):
+        scan = _scan(mesh, "depth_camera", seed + 100 * k, distance, angle)
+        centre = 0.5 * (mesh.vertices.min(axis=0) + mesh.vertices.max(axis=0))
+        R = Rotation.from_rotvec(np.radians(angles[0] - angle) * scan.up).as_matrix()
+        shift = np.zeros(3) if k == 0 else np.random.default_rng(seed + k).normal(0.0, 0.03, 3)
+        body = scan.is_body
+        points = (scan.points[body] - centre) @ R.T + centre + shift
+        paths.append(save_shape(PointCloud(points, scan.normals[body] @ R.T, name=f"view{k}"), folder / f"view{k}_{angle:g}.ply"))
+    return paths
+
+
 def _seen_vertices(scan, faces: np.ndarray, n_vertices: int) -> np.ndarray:
     """(V,) bool: the corners of the triangles the scan hit (the side the camera saw)."""
     seen = np.zeros(n_vertices, bool)
@@ -170,7 +201,7 @@ def _unseen_share(fit, points: np.ndarray, gap: float = 0.03) -> float:
     return float(np.mean(cKDTree(points).query(fit.vertices)[0] > gap))
 
 
-def _register(path: Path, work: Path, name: str, pose: str, overrides: tuple[str, ...]):
+def _register(path: Path | list[Path], work: Path, name: str, pose: str, overrides: tuple[str, ...]):
     """(record, fit or None, re-posed points or None) of one registration."""
     from fusereg.jobs.register import register_scan
 
@@ -207,6 +238,8 @@ def run_body_benchmark(
     work = Path(work_dir)
     views = [(p, a) for p in opts.profiles for a in (opts.angles if one_view(p) else (None,))]
     plan = [("anny", s, p, a) for s in range(opts.seed, opts.seed + opts.anny_bodies) for p, a in views]
+    if opts.multi_view:
+        plan += [("multiview", s, "depth_camera", None) for s in range(opts.seed, opts.seed + opts.anny_bodies)]
     if opts.poses == "hard":
         plan += [("hard", opts.seed + 1000 + i, "body_scanner" if how == "scan" else "mesh", None) for how in opts.hard_inputs for i in range(opts.hard_bodies)]
     faust, faust_lm = [], []
@@ -230,8 +263,20 @@ def run_body_benchmark(
         rec = {"kind": kind, "profile": _label(profile, angle)}
         if angle is not None:
             rec["angle"] = float(angle)
+        if kind == "multiview":
+            rec["profile"], rec["views"] = "depth_camera@" + "+".join(f"{a:g}" for a in opts.multi_view), list(opts.multi_view)
         try:
-            if kind in ("anny", "hard"):
+            if kind == "multiview":
+                truth, rec["name"] = body.params_of(*random_body(k, body)), f"anny_{k}"
+                mesh = body.forward(truth).mesh(rec["name"])
+                case = f"{rec['name']}_views"
+                paths = _turned_views(mesh, k, opts.distance, opts.multi_view, work / case)
+                info, fit, reposed = _register(paths, work, case, opts.pose, overrides)
+                rec.update(info)
+                if fit is not None:
+                    rec.update(truth_errors(body, truth, fit.vertices, reposed, body.pose(opts.pose)))
+                    rec["truth_wrong"] = rec["v2v_mm"] > SILENT_V2V_MM
+            elif kind in ("anny", "hard"):
                 if kind == "anny":
                     truth, rec["name"] = body.params_of(*random_body(k, body)), f"anny_{k}"
                 else:
@@ -334,6 +379,13 @@ def _summary(cases: list[dict]) -> dict:
         "succeeded_faust": share(c for c in cases if c["kind"] == "faust"),
         "silent_failures": sum(c["silent_failure"] for c in cases),
     }
+    views = [c for c in cases if c["kind"] == "multiview"]
+    if views:
+        out.update(
+            multiview_anny_v2v_mm=_median([c.get("v2v_mm") for c in views if c["status"] == "ok"]),
+            multiview_succeeded=share(views),
+            multiview_silent_failures=sum(c["silent_failure"] for c in views),
+        )
     for label in sorted({c["profile"] for c in cases if "angle" in c}, key=lambda l: float(l.split("@")[1])):
         p = f"depth{label.split('@')[1]}_" if label.startswith("depth_camera@") else f"{label}_"
         sel = [c for c in cases if c["profile"] == label]

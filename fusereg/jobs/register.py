@@ -33,6 +33,13 @@ labelling undecided. A registration with no plausible fit, an undecided labellin
 extremities to label has ``"status": "failed"`` and its ``reasons`` in ``summary.json`` and
 ``report.md`` (with the pictures of its best attempt, to see why), writes none of the result
 files above, and ``fusereg register`` exits with code 3.
+
+**Several views.** Given several scans of one still person (one depth camera, the person
+turning in front of it), each is cleaned on its own, they are aligned rigidly into the first
+one's frame (:mod:`fusereg.scan.views`: a turn search with Open3D's ICP, ranked by what each
+camera saw), and the merged cloud (``OUT/views/merged.ply``, in metres) is registered like one
+scan; ``summary.json`` has the alignment under ``views``. Views that cannot be aligned (too
+little shared surface, or a placement another camera contradicts) are refused with that reason.
 """
 
 from __future__ import annotations
@@ -52,7 +59,7 @@ from fusereg.pipeline.graph import shipped_graph
 if TYPE_CHECKING:
     from fusereg.pipeline.runner import RunResult
 
-__all__ = ["Registration", "register_scan", "write_report", "GRAPH", "FAILED_EXIT_CODE", "ANCHOR_WEIGHT"]
+__all__ = ["Registration", "register_scan", "merge_view_files", "write_report", "GRAPH", "FAILED_EXIT_CODE", "ANCHOR_WEIGHT"]
 
 log = logging.getLogger(__name__)
 
@@ -122,7 +129,7 @@ class Registration:
 
 
 def register_scan(
-    scan: str | Path,
+    scan: str | Path | list,
     out_dir: str | Path,
     *,
     body: str = "anny",
@@ -136,11 +143,12 @@ def register_scan(
     max_attempts: int = 3,
     arbitration_margin: float = 0.1,
     report: bool = True,
+    views_aligned: bool = False,
 ) -> Registration:
     """Register ``scan`` to a body model and re-pose it (module doc).
 
     Args:
-        scan: the raw scan file.
+        scan: the raw scan file, or a list of files: views of one still person (module doc).
         out_dir: where results go (``out_dir/run`` keeps the pipeline's nodes).
         body: "anny" (default, needs nothing) or "smplx" (needs ``model_path``).
         model_path: SMPL-X model folder or .npz file.
@@ -154,6 +162,7 @@ def register_scan(
             than this share leave the labelling undecided.
         report: write ``report.md``; a job that adds its own section leaves it to
             :meth:`Registration.write_report`.
+        views_aligned: several views are already in one frame (a calibrated rig): merged as they are.
 
     Returns the :class:`Registration`; ``registration.ok`` is False when it failed (module doc).
     """
@@ -162,6 +171,14 @@ def register_scan(
     if max_attempts < 1 or not 0 <= arbitration_margin < 1:
         raise ConfigError(f"max_attempts must be >= 1 and arbitration_margin in [0, 1), got {max_attempts}, {arbitration_margin}")
     out_dir = Path(out_dir)
+    views = None
+    if isinstance(scan, (list, tuple)):
+        if not scan:
+            raise ConfigError("register: no scan given")
+        if len(scan) > 1:
+            scan, views = merge_view_files([Path(p) for p in scan], out_dir / "views" / "merged.ply", aligned=views_aligned)
+        else:
+            scan = scan[0]
     inputs: dict[str, str | Path] = {"scan": scan}
     # Typed settings in the --set layer, before the user's items (which may override them).
     sets = {"body": body, "gender": gender}
@@ -188,7 +205,28 @@ def register_scan(
             attempt["body_fit"] = {"fit": {"landmark_weight": ANCHOR_WEIGHT}}
         return load_graph(GRAPH, config, [*base, attempt])
 
-    return _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin, report).register()
+    registration = _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin, report, views).register()
+    return registration
+
+
+def merge_view_files(paths: list[Path], out_path: Path, aligned: bool = False) -> tuple[Path, dict]:
+    """Clean each view file, align the views (:func:`fusereg.scan.views.align_views`), write the
+    merged cloud to ``out_path`` (metres, the first view's frame); (its path, the alignment)."""
+    from fusereg.scan.cleanup import clean_point_cloud
+    from fusereg.scan.views import align_views, merge_views
+    from fusereg.shapes import PointCloud, load_raw_scan, save_shape
+
+    clouds = []
+    for path in paths:
+        shape, _ = load_raw_scan(path)
+        cloud, _ = clean_point_cloud(PointCloud(shape.points, getattr(shape, "normals", None), name=path.stem))
+        clouds.append(cloud)
+    alignment = align_views(clouds, aligned=aligned)
+    merged = merge_views(clouds, alignment, name=out_path.stem)
+    save_shape(merged, out_path)
+    info = {"files": [str(p) for p in paths], "points": [len(c.points) for c in clouds], "aligned_as_given": aligned, **alignment.to_dict()}
+    log.info("%d views aligned into %s", len(paths), out_path)
+    return out_path, info
 
 
 #: Weight of the landmark term in the anchored attempts (module doc).
@@ -206,6 +244,7 @@ class _Attempts:
     max_attempts: int
     margin: float
     report: bool
+    views: dict | None = None
 
     def folder(self, k: int, anchored: bool = False) -> Path:
         if k == 0 and not anchored:
@@ -271,6 +310,8 @@ class _Attempts:
         reuse = (self.folder(chosen, anchored),) if (chosen, anchored) != (0, False) else ()
         run = run_graph(self.graph(chosen, anchored), self.inputs, self.out_dir / "run", reuse=reuse, threads=self.threads)
         summary = run.value("summary") | {"attempts": attempts, "chosen_hypothesis": chosen, "anchored": anchored}
+        if self.views is not None:
+            summary["views"] = self.views
         summary["input"] = input_summary(run.value("cleaned", "report"))
         if reasons:
             return self.failed(reasons, attempts, run, summary)
@@ -285,6 +326,8 @@ class _Attempts:
     def failed(self, reasons: list[str], attempts: list, run, summary: dict | None = None) -> Registration:
         """Write the failure's summary, report and (with a run) its pictures; nothing else."""
         summary = (summary or {}) | {"status": "failed", "reasons": reasons, "attempts": attempts}
+        if self.views is not None:
+            summary["views"] = self.views
         log.warning("registration failed: %s", "; ".join(reasons))
         files = {}
         if run is not None:
@@ -375,6 +418,20 @@ def write_report(path: Path, summary: dict, run: RunResult | None, extra: str = 
     if status != "ok":
         lines += ["This registration is not to be used: no result files were written. The pictures show its best attempt.", ""]
     lines += _input_lines(summary.get("input"))
+    views = summary.get("views")
+    if views:
+        rows = "\n".join(
+            f"| {Path(f).name} | {fit:.3f} | {rmse:.1f} | {v:.3f} |"
+            for f, fit, rmse, v in zip(views["files"], views["fitness"], views["rmse_mm"], views["free_space_violation"])
+        )
+        lines += [
+            f"**{len(views['files'])} views** of one still person, aligned into the first one's frame (views/merged.ply):",
+            "",
+            "| view | share of its points on the view before | RMS (mm) | contradicting another camera |",
+            "|---|---|---|---|",
+            rows,
+            "",
+        ]
     if summary.get("one_view"):
         unseen = summary.get("unseen_share")
         share = f"{unseen:.0%} of the fitted body" if isinstance(unseen, float) else "the far side"

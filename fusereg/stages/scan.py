@@ -23,7 +23,7 @@ from fusereg.viz import Picture
 
 log = logging.getLogger(__name__)
 
-TemplateMethod = Literal[tuple(TRANSPORTS)]  # fuse, knn
+TemplateMethod = Literal[("auto", *TRANSPORTS)]  # auto, fuse, knn
 
 
 def load_scan(path: Path) -> tuple[Surface, dict]:
@@ -93,16 +93,33 @@ def template_correspondence(
     template_flow: ShapeFlow | None = None,
     scan: Surface | None = None,
     *,
-    method: TemplateMethod = "fuse",
+    method: TemplateMethod = "auto",
     ode: ODEConfig = ODEConfig(),
     refine: RefineSpec = RefineSpec(method="none"),
     cache: bool = True,
 ) -> TemplateCorrespondence:
     """Every scan point's template surface point (triangle, barycentric), nearest vertex and
     confidence; refined as ``refine`` says on the scan's and the template's eigenfunctions (the
-    scan input is then needed; the bases are kept in the user's spectral cache when ``cache``)."""
+    scan input is then needed; the bases are kept in the user's spectral cache when ``cache``).
+
+    ``method`` "auto": FUSE, but nearest neighbour on the embedding for a scan seen from one side
+    (:func:`fusereg.geometry.visibility.one_view_direction`; needs the scan input). The scan's
+    embedding then covers one side of the body while the template's flow spreads it over all of
+    it: on FAUST depth-camera scans with right landmarks FUSE was 0.044-0.074 against 0.032-0.039
+    for nearest neighbour, and a template flow fine-tuned on the very part the camera saw still
+    0.042-0.070 against 0.026-0.047 (README, One view)."""
     from fusereg.correspondence.template import match_to_template, refine_template_map
 
+    if method == "auto":
+        method = "fuse"
+        if scan is not None:
+            from fusereg.geometry.differential import outward_normals
+            from fusereg.geometry.visibility import one_view_direction
+
+            normals = scan.normals if getattr(scan, "normals", None) is not None else outward_normals(scan)
+            if one_view_direction(normals) is not None:
+                method = "knn"
+                log.info("%s: seen from one side: nearest neighbour on the embedding instead of FUSE", scan.name)
     corr = match_to_template(scan_gfe.values, template_gfe.values, template, scan_flow, template_flow, method, ode)
     if not refine.enabled:
         return corr
@@ -166,7 +183,7 @@ STAGES = {
     "load_scan": (load_scan, ("scan", "report"), 3),  # 2: meshes stay meshes; 3: NaN points dropped
     "clean_scan": (clean_scan, ("scan", "report"), 3),  # 3: points dropped on reading
     "detect_landmarks": (detect_landmarks, ("landmarks", "scan_embedding", "template_embedding", "report"), 3),  # 3: labelling over hypotheses
-    "template_correspondence": (template_correspondence, ("correspondence",), 2),  # 2: optional refinement
+    "template_correspondence": (template_correspondence, ("correspondence",), 3),  # 2: optional refinement; 3: auto: knn for one view
     "color_by_template": (color_by_template, ("colored",), 1),
     "render_template_correspondence": (render_template_correspondence, ("picture",), 1),
     "summarize_template_correspondence": (summarize_template_correspondence, ("summary",), 1),
