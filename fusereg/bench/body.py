@@ -168,7 +168,7 @@ def _scan(mesh, profile: str, seed: int, distance: float, angle: float | None = 
     return scan_mesh(mesh, dataclasses.replace(PROFILES[profile], **changes), seed=seed)
 
 
-def _turned_views(mesh, seed: int, distance: float, angles, folder: Path) -> list[Path]:
+def turning_views(mesh, seed: int, distance: float, angles, folder: Path) -> list[Path]:
     """The depth camera's views of ``mesh`` from ``angles``, each turned back as a person turning
     in front of a fixed camera would be seen (module doc), written as PLY files."""
     from scipy.spatial.transform import Rotation
@@ -270,7 +270,7 @@ def run_body_benchmark(
                 truth, rec["name"] = body.params_of(*random_body(k, body)), f"anny_{k}"
                 mesh = body.forward(truth).mesh(rec["name"])
                 case = f"{rec['name']}_views"
-                paths = _turned_views(mesh, k, opts.distance, opts.multi_view, work / case)
+                paths = turning_views(mesh, k, opts.distance, opts.multi_view, work / case)
                 info, fit, reposed = _register(paths, work, case, opts.pose, overrides)
                 rec.update(info)
                 if fit is not None:

@@ -214,6 +214,19 @@ def test_template_correspondence_knn(embedded, template, scan):
     assert c.method == "knn" and len(c.points) == len(scan.points)
 
 
+def test_template_correspondence_auto_takes_nearest_neighbours_for_a_scan_seen_from_one_side(embedded, template, scan):
+    from fusereg.embedding import GeodesicEmbedding
+
+    args = (embedded["scan_gfe"], embedded["template_gfe"], template, embedded["scan_flow"], embedded["template_flow"])
+    assert stages.template_correspondence(*args, scan=scan).method == "fuse"  # seen all round
+    front = scan.normals @ scan.normals.mean(axis=0) > 0  # what one camera would have seen
+    front &= scan.normals @ (scan.normals[front].mean(axis=0)) > 0.2
+    one_side = PointCloud(scan.points[front], scan.normals[front], name="front")
+    gfe = embedded["scan_gfe"]
+    c = stages.template_correspondence(GeodesicEmbedding(gfe.values[front], gfe.scale, gfe.spec), *args[1:], scan=one_side)
+    assert c.method == "knn" and len(c.points) == len(one_side.points)
+
+
 def test_color_by_template(scan, template, fuse_map):
     from fusereg.viz import correspondence_colors
 
