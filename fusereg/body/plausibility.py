@@ -23,7 +23,11 @@ disagrees must never be handed over as a registration. :func:`assess_fit` measur
   direction. ``uncovered_share`` counts those only, and ``free_space_share`` is the share of
   them with no scan point within ``free_space_gap``: body the camera would have seen where it
   saw nothing (an arm raised into empty space because a labelling took a hand for the head
-  passed every other test at 5.8 mm from the scan, 108 mm from the true body). What no test
+  passed every other test at 5.8 mm from the scan, 108 mm from the true body). The gap is a
+  hand's length: depth scans lose hands (thin, at grazing angles), and at 8 cm a right fit
+  whose hands the scan lacked failed (10 %); on the attempts of ten Anny depth-camera
+  registrations (seeds 0-4, one view and three), the right fits (7-11 mm from the true body)
+  had at most 0.1 % beyond 15 cm, the wrong ones (31-858 mm) 3.6-67 %. What no test
   can see is reported: ``unseen_share``, the share of all fitted vertices with no scan point
   within ``far`` (the model's guess, about half the body for one view);
 - ``penetration``: for the legs, and for the arms, the share of one limb's vertices more than
@@ -66,7 +70,7 @@ class PlausibilityConfig:
         one_view_share: a scan with a larger share of its normals facing one way is judged as
             one view (module doc).
         free_space_gap: a visible fitted vertex (one view) with no scan point this close is
-            where the camera saw nothing (m; holes of the scan are smaller).
+            where the camera saw nothing (m; holes of the scan are smaller, a lost hand about as long).
         max_free_space_share: largest share of such vertices among the visible ones.
     """
 
@@ -80,7 +84,7 @@ class PlausibilityConfig:
     penetration_depth: float = 0.03
     max_penetration: float = 0.003
     one_view_share: float = ONE_VIEW_SHARE
-    free_space_gap: float = 0.08
+    free_space_gap: float = 0.15
     max_free_space_share: float = 0.02
 
     def __post_init__(self):

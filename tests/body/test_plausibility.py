@@ -123,7 +123,7 @@ def test_a_one_view_fit_with_body_where_the_camera_saw_nothing_fails(body):
     # A wrong labelling raised an arm into empty space: every scan point still lies on the fit.
     mesh, _, regions = body
     points, normals, front = _front(mesh)
-    keep = front & (points[:, 0] > -0.12)  # the scan lacks the fit's side at x < -0.12
+    keep = front & (points[:, 0] > 0.05)  # the scan lacks the fit's side at x < 0.05
     verdict = _judge_with_normals(mesh, regions, points[keep], normals[keep], PlausibilityConfig(max_uncovered_share=1.0))
     assert verdict.figures["mean_distance_mm"] < 3 and verdict.figures["free_space_share"] > 0.05
     assert not verdict.ok and any("where the camera saw nothing" in r for r in verdict.reasons)
