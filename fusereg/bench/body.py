@@ -13,8 +13,13 @@ Cases, each run through :func:`fusereg.jobs.register.register_scan` exactly as a
   body scanner and given as the meshes themselves (as a user with a clean mesh would).
 - ``faust``: the shapes of a dataset folder (FAUST registrations) scanned in the body-scanner
   profile (and the depth camera's, when ``profiles`` has it), and (``faust_inputs`` with "mesh")
-  registered as the meshes themselves. Figure: mean distance from the scan's body points (floor
-  and outliers excluded by the scan's truth), or the mesh's vertices, to the fitted surface.
+  registered as the meshes themselves. Figures: mean distance from the scan's body points (floor
+  and outliers excluded by the scan's truth), or the mesh's vertices, to the fitted surface; and
+  for scans ``scan_to_template_eucl``, the scan -> template correspondence after the fits: the
+  dataset's first shape is the template, registered once as a mesh, and each cleaned scan point
+  goes to its closest point on its fitted body, to the same body point on the template's fitted
+  body and to the template's nearest surface point; error over the template's largest extent,
+  against the scan's truth (as ``fusereg bench scans``).
 
 A one-view profile (the depth camera) is scanned from each of ``angles``: the camera's azimuth
 from the body's front (0: facing it, 45, 90: its left side). Such a case also has
@@ -39,7 +44,7 @@ views, aligns them and fits one body (case profile ``depth_camera@0+60+120``).
 Scans are taken ``distance`` metres from the body (3.2 by default instead of the profile's 2.5:
 the tallest Anny bodies, near 2 m with arms forward, do not fit the 2.5 m frame).
 Summary (body-scanner cases): ``anny_v2v_mm``, ``anny_repose_mm`` (skinning),
-``anny_repose_offsets_mm``, ``faust_scan_to_fit_mm`` (means over ok cases), ``fit_s`` and
+``anny_repose_offsets_mm``, ``faust_scan_to_fit_mm``, ``faust_scan_to_template_eucl`` (means over ok cases), ``fit_s`` and
 ``register_total_s_median`` (medians), ``succeeded`` (share of all cases), ``silent_failures``.
 The same keys for the depth camera at each angle, prefixed ``depth<angle>_`` (``depth0_anny_v2v_mm``,
 ``depth45_succeeded``, ...; the vertex errors are medians over ok cases, as the single-view
@@ -202,18 +207,37 @@ def _unseen_share(fit, points: np.ndarray, gap: float = 0.03) -> float:
 
 
 def _register(path: Path | list[Path], work: Path, name: str, pose: str, overrides: tuple[str, ...]):
-    """(record, fit or None, re-posed points or None) of one registration."""
+    """(record, fit or None, re-posed points or None, cleaned points or None) of one registration."""
     from fusereg.jobs.register import register_scan
 
     reg = register_scan(path, work / name / "out", pose=pose, overrides=overrides)
     rec = {"status": reg.summary["status"], "reasons": reg.reasons, "attempts": len(reg.summary.get("attempts", [])) or 1}
     rec["landmark_confidence"] = reg.summary.get("landmarks", {}).get("confidence")
     if reg.run is None:
-        return rec, None, None
+        return rec, None, None, None
     fit = reg.run.value("body_fit")
     reposed = {m: reg.run.value(f"reposed_{m}").shape.points for m in ("lbs", "offsets")}
     rec.update(fit_s=fit.seconds, scan_to_fit_mm_cleaned=float(1000 * fit.surface_distance.mean()))
-    return rec, fit, reposed
+    return rec, fit, reposed, reg.run.value("cleaned").points
+
+
+def _to_template(scan, cleaned: np.ndarray, fit, template, template_fit, extent: float) -> float:
+    """Mean error (over the template's largest extent) of the scan -> template correspondence
+    after the fits (module doc): each cleaned point's closest point on its fitted body, the same
+    body point on the template's fitted body, its closest point on the template; the truth is
+    the scan hit nearest each cleaned point, on the template (same connectivity)."""
+    from scipy.spatial import cKDTree
+
+    from fusereg.body.fit import closest_surface
+    from fusereg.shapes import surface_points
+
+    _, hit = cKDTree(scan.points).query(cleaned)
+    truth = scan.truth_points(template.vertices, template.faces)[hit]
+    known = np.isfinite(truth[:, 0])
+    on_body = surface_points(template_fit.vertices, template_fit.faces, fit.surface_triangle, fit.surface_barycentric)
+    tri, bary, _ = closest_surface(template.vertices, template.faces, on_body)
+    predicted = surface_points(template.vertices, template.faces, tri, bary)
+    return float(np.linalg.norm(predicted[known] - truth[known], axis=1).mean() / extent)
 
 
 def run_body_benchmark(
@@ -258,6 +282,11 @@ def run_body_benchmark(
             faust_views += [("body_scanner", None)] + [v for v in views if v[1] is not None]
         plan += [("faust", k, p, a) for p, a in faust_views for k in range(len(faust))]
     cases = []
+    template_fit = None
+    if faust:
+        from fusereg.correspondence.metrics import max_pairwise_distance
+
+        extent = max_pairwise_distance(faust[0].vertices)
     for kind, k, profile, angle in progress(plan, desc="body bench"):
         t0 = time.perf_counter()
         rec = {"kind": kind, "profile": _label(profile, angle)}
@@ -271,7 +300,7 @@ def run_body_benchmark(
                 mesh = body.forward(truth).mesh(rec["name"])
                 case = f"{rec['name']}_views"
                 paths = turning_views(mesh, k, opts.distance, opts.multi_view, work / case)
-                info, fit, reposed = _register(paths, work, case, opts.pose, overrides)
+                info, fit, reposed, _ = _register(paths, work, case, opts.pose, overrides)
                 rec.update(info)
                 if fit is not None:
                     rec.update(truth_errors(body, truth, fit.vertices, reposed, body.pose(opts.pose)))
@@ -292,7 +321,7 @@ def run_body_benchmark(
                     scan = _scan(mesh, profile, k, opts.distance, angle)
                     path, points = save_scan(scan, work / case / "scan.ply"), scan.points[scan.is_body]
                     seen = _seen_vertices(scan, mesh.faces, len(mesh.vertices)) if angle is not None else None
-                info, fit, reposed = _register(path, work, case, opts.pose, overrides)
+                info, fit, reposed, _ = _register(path, work, case, opts.pose, overrides)
                 rec.update(info)
                 if fit is not None:
                     rec.update(truth_errors(body, truth, fit.vertices, reposed, body.pose(opts.pose)))
@@ -310,11 +339,17 @@ def run_body_benchmark(
                 else:
                     scan = _scan(mesh, profile, opts.seed + k, opts.distance, angle)
                     path, points = save_scan(scan, work / f"faust_{mesh.name}" / case / "scan.ply"), scan.points[scan.is_body]
-                info, fit, _ = _register(path, work, f"faust_{mesh.name}_{case}", opts.pose, overrides)
+                info, fit, _, cleaned = _register(path, work, f"faust_{mesh.name}_{case}", opts.pose, overrides)
                 rec.update(info)
                 if fit is not None:
                     rec["scan_to_fit_mm"] = float(1000 * closest_surface(fit.vertices, fit.faces, points)[2].mean())
                     rec["unseen_share"] = _unseen_share(fit, points)
+                    if profile != "mesh":
+                        if template_fit is None:
+                            # The dataset's first shape, registered once as a mesh, is the template.
+                            template_fit = _register(data.paths[0], work, "faust_template_mesh", opts.pose, overrides)[1]
+                        if template_fit is not None:
+                            rec["scan_to_template_eucl"] = _to_template(scan, cleaned, fit, faust[0], template_fit, extent)
                     rec["truth_wrong"] = not landmarks_agree(fit.vertices[body.landmarks().indices], faust_lm[k])
         except (FuseregError, NodeBug) as exc:
             # A bug in one case is recorded (with its traceback in the log), not the end of a long bench.
@@ -363,6 +398,7 @@ def _summary(cases: list[dict]) -> dict:
         "anny_repose_mm": _mean(of("anny", "body_scanner", "repose_lbs_mm")),
         "anny_repose_offsets_mm": _mean(of("anny", "body_scanner", "repose_offsets_mm")),
         "faust_scan_to_fit_mm": _mean(of("faust", "body_scanner", "scan_to_fit_mm")),
+        "faust_scan_to_template_eucl": _mean(of("faust", "body_scanner", "scan_to_template_eucl")),
         "faust_mesh_to_fit_mm": _mean(of("faust", "mesh", "scan_to_fit_mm")),
         "hard_v2v_mm": _mean(of("hard", "body_scanner", "v2v_mm")),
         "hard_mesh_v2v_mm": _mean(of("hard", "mesh", "v2v_mm")),
@@ -396,6 +432,7 @@ def _summary(cases: list[dict]) -> dict:
                 p + "anny_repose_mm": _mean(of("anny", label, "repose_lbs_mm")),
                 p + "anny_repose_offsets_mm": _mean(of("anny", label, "repose_offsets_mm")),
                 p + "faust_scan_to_fit_mm": _mean(of("faust", label, "scan_to_fit_mm")),
+                p + "faust_scan_to_template_eucl": _mean(of("faust", label, "scan_to_template_eucl")),
                 p + "unseen_share": _mean([c.get("unseen_share") for c in ok if c["profile"] == label]),
                 p + "succeeded": share(sel),
                 p + "silent_failures": sum(c["silent_failure"] for c in sel),
