@@ -43,7 +43,7 @@ from fusereg.errors import ConfigError
 from fusereg.geodesics import HeatGeodesicSolver
 from fusereg.landmarks.format import Landmarks
 
-__all__ = ["EmbeddingSpec", "GeodesicEmbedding", "compute_gfe", "NORMALIZATIONS"]
+__all__ = ["EmbeddingSpec", "GeodesicEmbedding", "compute_gfe", "spec_for", "NORMALIZATIONS"]
 
 
 def _scale_landmarks(dist: np.ndarray, idx: np.ndarray) -> float:
@@ -159,6 +159,27 @@ class GeodesicEmbedding:
     def at(self, samples) -> np.ndarray:
         """(n, L) GFE at :class:`~fusereg.shapes.SurfaceSamples` (barycentric blend on meshes)."""
         return samples.interpolate(self.values)
+
+
+#: The orientation channel's landmarks when a hand is missing: the feet span the body's width too.
+_FEET_ORIENTATION = ("head_top", "right_foot", "left_foot")
+
+
+def spec_for(spec: EmbeddingSpec, names) -> EmbeddingSpec:
+    """``spec`` on the landmarks among ``names`` (in the spec's order), when some of its own are
+    missing (a one-view scan's hidden hand or foot): the orientation channel takes the head and
+    the feet when a hand is missing, and is off when neither pair is whole. ``spec`` itself when
+    every landmark is there."""
+    have = [n for n in spec.landmarks if n in names]
+    if len(have) == len(spec.landmarks):
+        return spec
+    if len(have) < 2:
+        raise ConfigError(f"the GFE needs at least 2 of its landmarks {list(spec.landmarks)}; have {list(names)}")
+    orientation, weight = spec.orientation_landmarks, spec.orientation_weight
+    if not set(orientation) <= set(have):
+        orientation = _FEET_ORIENTATION if set(_FEET_ORIENTATION) <= set(have) else orientation
+        weight = weight if set(orientation) <= set(have) else 0.0
+    return dataclasses.replace(spec, landmarks=tuple(have), orientation_landmarks=orientation, orientation_weight=weight)
 
 
 def compute_gfe(

@@ -211,3 +211,17 @@ def test_spec_dict_round_trip():
         EmbeddingSpec.from_dict({"weight": 1.0})
     with pytest.raises(ConfigError, match="embedding.landmarks"):
         EmbeddingSpec.from_dict({"landmarks": "head_top"})
+
+
+def test_an_embedding_on_the_landmarks_a_scan_has():
+    # A one-view scan's hidden hand: the GFE on the other four, its orientation from the feet.
+    from fusereg.embedding import EmbeddingSpec, spec_for
+
+    spec = EmbeddingSpec()
+    assert spec_for(spec, spec.landmarks) is spec
+    no_hand = spec_for(spec, ("head_top", "right_foot", "left_foot", "left_hand"))
+    assert no_hand.landmarks == ("head_top", "right_foot", "left_foot", "left_hand")
+    assert no_hand.orientation_landmarks == ("head_top", "right_foot", "left_foot") and no_hand.orientation_weight == spec.orientation_weight
+    no_foot = spec_for(spec, ("head_top", "right_hand", "left_foot", "left_hand"))
+    assert no_foot.orientation_landmarks == spec.orientation_landmarks
+    assert spec_for(spec, ("head_top", "right_hand", "left_foot")).orientation_weight == 0.0

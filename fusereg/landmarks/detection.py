@@ -41,6 +41,13 @@
    whose definitions agree by construction (:attr:`LandmarkDetection.extremities` and
    :attr:`TemplateLandmarks.extremities`).
 
+**A missing extremity.** A one-view scan may hide a hand or a foot (behind the body, or lost at
+grazing angles). With only four extremities (``min_extremities`` 4), a labelling names the head
+and three of the four limb ends and leaves one out; the matrix and the sliced Wasserstein
+distance compare the four with the template's same four (their own normalization), a pair with
+a missing member has no side score, and the landmarks are four: the embedding is built on those
+four on both shapes, and the fitted model supplies the fifth.
+
 **Doubt.** Every hypothesis gets a cost in tolerances: ``(its distance / the best's - 1) /
 class_tolerance``, plus ``|side score| / side_tolerance`` for each pair it puts against the
 evidence of step 3. The cheapest labelling is chosen; a runner-up under 1 lies within the
@@ -104,6 +111,8 @@ class DetectorConfig:
         neighbors: k of the k-nearest-neighbour graph used for the maxima when the geodesic
             solver has no triangles of its own.
         candidates: how many extremities to collect (5 to 10); the labelling chooses five.
+        min_extremities: with fewer than five extremities but at least this many (4 or 5),
+            the labellings leave a hand or a foot out (module doc); fewer is refused.
         min_persistence: a maximum must stand this share of the largest centre distance above
             its saddle to be a candidate (noise along a limb stands millimetres).
         classes: groups (head, hands, feet) whose sliced Wasserstein distances are computed,
@@ -119,6 +128,7 @@ class DetectorConfig:
     suppression: float = 0.25
     neighbors: int = 12
     candidates: int = 8
+    min_extremities: int = 4
     min_persistence: float = 0.03
     classes: int = 12
     samples: int = 2000
@@ -131,6 +141,8 @@ class DetectorConfig:
             raise ConfigError(f"detector.suppression must lie in (0, 1), got {self.suppression}")
         if self.neighbors < 1 or not 5 <= self.candidates <= 10:
             raise ConfigError(f"detector: neighbors >= 1 and 5 <= candidates <= 10 are required, got {self.neighbors}, {self.candidates}")
+        if self.min_extremities not in (4, 5):
+            raise ConfigError(f"detector.min_extremities must be 4 or 5, got {self.min_extremities}")
         if not 0 <= self.min_persistence < 1:
             raise ConfigError(f"detector.min_persistence must lie in [0, 1), got {self.min_persistence}")
         if self.classes < 1 or self.samples < 10 or self.projections < 1:
@@ -227,7 +239,7 @@ def _persistent_maxima(values: np.ndarray, graph) -> tuple[np.ndarray, np.ndarra
 
 def find_extremities(points: np.ndarray, solver, config: DetectorConfig = DetectorConfig(), graph=None) -> Extremities:
     """The geodesic extremities of a shape (step 1 of the module doc); raises LandmarkError with
-    fewer than five. ``graph``: the surface graph, when the caller has built it."""
+    fewer than ``config.min_extremities``. ``graph``: the surface graph, when the caller has built it."""
     points = np.asarray(points, dtype=np.float64)
     graph = graph if graph is not None else _adjacency(points, solver, config.neighbors)
     center = int(np.argmin(np.linalg.norm(points - points.mean(axis=0), axis=1)))
@@ -260,10 +272,11 @@ def find_extremities(points: np.ndarray, solver, config: DetectorConfig = Detect
         taken.append(c)
         tp.append(p)
         dist.append(solver.distance(c))
-    if len(taken) < 5:
+    if len(taken) < config.min_extremities:
         raise LandmarkError(f"found {len(taken)} geodesic extremities, a body has 5 (head, hands, feet); {_HOW_TO}")
     taken, tp, dist = np.array(taken), np.array(tp), np.stack(dist, axis=1)
-    order = sorted(range(5), key=lambda i: -d0[taken[i]]) + list(range(5, len(taken)))
+    first = min(5, len(taken))
+    order = sorted(range(first), key=lambda i: -d0[taken[i]]) + list(range(first, len(taken)))
     return Extremities(taken[order], center, d0[taken[order]], tp[order], dist[:, order])
 
 
@@ -278,7 +291,7 @@ def _normalized_pairs(distances: np.ndarray, indices: np.ndarray) -> np.ndarray:
 
 
 def _extremity_embedding(distances: np.ndarray, indices: np.ndarray) -> np.ndarray:
-    """(N, 5) the GFE on five extremities: distances over their mean pairwise distance."""
+    """(N, L) the GFE on L extremities (five, or four): distances over their mean pairwise distance."""
     pair = distances[indices]
     return distances / (0.5 * (pair + pair.T))[np.triu_indices(len(indices), 1)].mean()
 
@@ -307,6 +320,7 @@ class TemplateLandmarks:
         projected: (samples, projections) its embedding at area-uniform samples projected onto
             :attr:`directions`, sorted per column (step 2b).
         directions: (5, projections) the sliced Wasserstein directions.
+        sampled: (samples, 5) its embedding at those samples (for labellings of four).
     """
 
     landmarks: Landmarks
@@ -315,6 +329,15 @@ class TemplateLandmarks:
     pairs: np.ndarray
     projected: np.ndarray
     directions: np.ndarray
+    sampled: np.ndarray | None = None
+
+    def projected_without(self, missing: int) -> tuple[np.ndarray, np.ndarray]:
+        """(sorted projections (samples, P), directions (4, P)) of the embedding on the four
+        extremities other than ``missing``, normalized by their own mean pairwise distance."""
+        keep = [i for i in range(5) if i != missing]
+        scale = self.pairs[np.ix_(keep, keep)][np.triu_indices(4, 1)].mean()
+        directions = _directions(4, self.directions.shape[1])
+        return np.sort(self.sampled[:, keep] / scale @ directions, axis=0), directions
 
 
 def template_landmarks(shape, landmarks: Landmarks, solver, config: DetectorConfig = DetectorConfig()) -> TemplateLandmarks:
@@ -329,9 +352,10 @@ def template_landmarks(shape, landmarks: Landmarks, solver, config: DetectorConf
     embedding = _extremity_embedding(dist, ext.indices[near])
     directions = _directions(5, config.projections)
     samples = shape.sample(config.samples, np.random.default_rng(0))
-    projected = np.sort(samples.interpolate(embedding) @ directions, axis=0)
+    sampled = samples.interpolate(embedding)
+    projected = np.sort(sampled @ directions, axis=0)
     pairs = _normalized_pairs(dist, ext.indices[near])
-    return TemplateLandmarks(lm, Landmarks(HUMAN_LANDMARKS, ext.indices[near]), embedding, pairs, projected, directions)
+    return TemplateLandmarks(lm, Landmarks(HUMAN_LANDMARKS, ext.indices[near]), embedding, pairs, projected, directions, sampled)
 
 
 # -- step 3: the body's directions --------------------------------------------------------------
@@ -402,14 +426,16 @@ def body_frame(points: np.ndarray, distances: np.ndarray, tips: np.ndarray, grap
         points: (N, 3) the shape's points.
         distances: (N, 5) geodesic distances from the five labelled extremities, HUMAN_LANDMARKS
             order (head, right hand, right foot, left foot, left hand).
-        tips: (5,) their point indices.
+        tips: (5,) their point indices; -1 for a hand or foot the labelling leaves out (its
+            pair then has side score 0, no evidence either way).
         graph: the surface graph (CSR indptr, indices) the descents follow.
         front: optional (3,) the way the body faces, when known (e.g. towards a depth camera).
     """
-    up = unit(points[tips[_HEAD]] - points[tips[[_RF, _LF]]].mean(axis=0))
+    feet = [f for f in (_RF, _LF) if tips[f] >= 0]
+    up = unit(points[tips[_HEAD]] - points[tips[feet]].mean(axis=0))
     across = lambda v: v - (v @ up) * up
     cues, toe_dirs = [], []
-    for f in (_RF, _LF):
+    for f in feet:
         d, length = distances[:, f], distances[tips[_HEAD], f]
         foot = points[d < 0.07 * length].mean(axis=0)
         ankle = _band(points, d, 0.12, length, foot)
@@ -431,14 +457,19 @@ def body_frame(points: np.ndarray, distances: np.ndarray, tips: np.ndarray, grap
     else:
         front_v, how = unit(across(np.sum(cues, axis=0))), "toes"
     right = np.cross(front_v, up)
-    height = float(distances[tips[_HEAD], [_RF, _LF]].mean())
+    height = float(distances[tips[_HEAD], feet].mean())
     d_head = distances[:, _HEAD]
     scores = []
     for r, l, share in ((_RH, _LH, _ARM_ROOT), (_RF, _LF, _LEG_ROOT)):
+        if tips[r] < 0 or tips[l] < 0:
+            scores.append(0.0)
+            continue
         offset = across(_root(points, d_head, tips[r], share, graph) - _root(points, d_head, tips[l], share, graph))
         separation = min(1.0, float(np.linalg.norm(offset)) / (0.1 * height))
         scores.append(float(unit(offset) @ right) * separation)
-    return BodyFrame(up, front_v, scores[0], scores[1], float(toe_dirs[0] @ toe_dirs[1]), how)
+    # One foot gives one toe: the front is half as sure.
+    agreement = float(toe_dirs[0] @ toe_dirs[1]) if len(toe_dirs) == 2 else 0.5
+    return BodyFrame(up, front_v, scores[0], scores[1], agreement, how)
 
 
 # -- step 2: labellings -------------------------------------------------------------------------
@@ -539,6 +570,56 @@ def _score(points, ext: Extremities, template: TemplateLandmarks, samples, graph
     return _distinct(sorted(out, key=lambda h: h.cost), D < config.suppression * ext.center_distance.max())
 
 
+def _labelled(ext: Extremities, order) -> tuple[np.ndarray, np.ndarray]:
+    """(distances (N, 5), tips (5,)) of a labelling in HUMAN_LANDMARKS order; a label left out
+    (-1 in ``order``) has tip -1 and zero distances."""
+    order = np.asarray(order, dtype=np.int64)
+    tips = np.where(order >= 0, ext.indices[np.maximum(order, 0)], -1)
+    distances = np.where(order >= 0, ext.distances[:, np.maximum(order, 0)], 0.0)
+    return distances, tips
+
+
+def _score_four(points, ext: Extremities, template: TemplateLandmarks, samples, graph, config: DetectorConfig, front) -> list[Labelling]:
+    """Every labelling of four extremities (head and three of the limb ends; module doc) with
+    its cost, cheapest first; ``order`` holds -1 for the label left out."""
+    D = ext.distances[ext.indices]
+    D = 0.5 * (D + D.T)
+    field = samples.interpolate(ext.distances)
+    iu = np.triu_indices(4, 1)
+    targets = {m: template.projected_without(m) for m in (_RH, _RF, _LF, _LH)}
+    scored = []
+    for head in range(4):
+        rest = [c for c in range(4) if c != head]
+        for missing in (_RH, _RF, _LF, _LH):
+            labels = [i for i in (_RH, _RF, _LF, _LH) if i != missing]
+            for perm in itertools.permutations(rest):
+                order = [-1] * 5
+                order[_HEAD] = head
+                for label, c in zip(labels, perm):
+                    order[label] = c
+                o = [order[i] for i in range(5) if i != missing]  # the four, in label order
+                sub = D[np.ix_(o, o)]
+                keep = [i for i in range(5) if i != missing]
+                ref = template.pairs[np.ix_(keep, keep)]
+                matrix = float(np.abs(sub[iu] / sub[iu].mean() - ref[iu] / ref[iu].mean()).sum())
+                scored.append((matrix, tuple(order), missing, o))
+    scored.sort(key=lambda t: t[0])
+    scored = scored[: 4 * config.classes]
+    dists = []
+    for _, _, missing, o in scored:
+        target, directions = targets[missing]
+        dists.append(sliced_wasserstein(field[:, o] / D[np.ix_(o, o)][iu].mean(), target, directions))
+    best = min(dists)
+    out = []
+    for (matrix, order, _, _), dist in zip(scored, dists):
+        distances, tips = _labelled(ext, order)
+        frame = body_frame(points, distances, tips, graph, front)
+        cost = (dist / max(best, TINY) - 1.0) / config.class_tolerance if best > 0 else 0.0
+        cost += (max(0.0, -frame.hands) + max(0.0, -frame.feet)) / config.side_tolerance
+        out.append(Labelling(order, matrix, dist, frame.hands, frame.feet, cost))
+    return _distinct(sorted(out, key=lambda h: h.cost), D < config.suppression * ext.center_distance.max())
+
+
 def _distinct(hyps: list[Labelling], near: np.ndarray) -> list[Labelling]:
     """``hyps`` without those that only put a candidate near one of a cheaper labelling's in
     its place (a thumb for a fingertip, a heel for a toe: the same labelling, not a rival).
@@ -548,7 +629,7 @@ def _distinct(hyps: list[Labelling], near: np.ndarray) -> list[Labelling]:
         same = False
         for k in kept:
             swapped_in = set(h.order) - set(k.order)
-            if swapped_in and all(a == b or (near[a, b] and a in swapped_in) for a, b in zip(h.order, k.order)):
+            if swapped_in and all(a == b or (a >= 0 and b >= 0 and near[a, b] and a in swapped_in) for a, b in zip(h.order, k.order)):
                 same = True
                 break
         if not same:
@@ -576,7 +657,8 @@ class LandmarkDetection:
     """Detected landmarks with how sure the detector is.
 
     Attributes:
-        landmarks: HUMAN_LANDMARKS on the shape (refined to the template's definitions when a
+        landmarks: HUMAN_LANDMARKS on the shape, or four of them when only four extremities
+            stood out (module doc), refined to the template's definitions when a
             template was given).
         extremities: the labelled extremities before refinement (same names).
         up, front: (3,) the body's directions (unit vectors; :class:`BodyFrame`).
@@ -649,9 +731,13 @@ def detect_landmarks(
     points = np.asarray(shape.points, dtype=np.float64)
     graph = _adjacency(points, solver, config.neighbors)
     ext = find_extremities(points, solver, config, graph)
+    four = len(ext.indices) < 5
+    if four and template is None:
+        raise LandmarkError(f"{name}: found 4 geodesic extremities, a body has 5 (head, hands, feet), and four are labelled only against a template; {_HOW_TO}")
     if template is not None:
         samples = shape.sample(config.samples, np.random.default_rng(0))
-        hyps = _score(points, ext, template, samples, graph, config, front)
+        score = _score_four if four else _score
+        hyps = score(points, ext, template, samples, graph, config, front)
     else:
         group = list(_rules_group(ext))
         frame = body_frame(points, ext.distances[:, group], ext.indices[group], graph, front)
@@ -660,7 +746,8 @@ def detect_landmarks(
         raise ConfigError(f"{name}: hypothesis {hypothesis} asked for; {len(hyps)} labellings were scored")
     pick = hyps[hypothesis]
     order = list(pick.order)
-    frame = body_frame(points, ext.distances[:, order], ext.indices[order], graph, front)
+    distances, tips = _labelled(ext, order)
+    frame = body_frame(points, distances, tips, graph, front)
     mirror_order = tuple(pick.order[i] for i in (_HEAD, _LH, _LF, _RF, _RH))
     others = [h for k, h in enumerate(hyps) if k != hypothesis]
     margin = lambda hs: float(np.clip(min((h.cost for h in hs), default=pick.cost + 1.0) - pick.cost, 0, 1))
@@ -669,24 +756,31 @@ def detect_landmarks(
         "sides": margin([h for h in others if h.order == mirror_order]),
         "front": 1.0 if front is not None else float(np.clip(frame.toe_agreement, 0, 1)),
     }
-    raw = Landmarks(HUMAN_LANDMARKS, ext.indices[order])
+    present = [i for i in range(5) if order[i] >= 0]
+    names = tuple(HUMAN_LANDMARKS[i] for i in present)
+    raw = Landmarks(names, tips[present])
     if template is not None:
-        emb = _extremity_embedding(ext.distances[:, order], ext.indices[order])
-        _, refined = cKDTree(emb).query(template.embedding[template.landmarks.indices])
+        used = [order[i] for i in present]
+        emb = _extremity_embedding(ext.distances[:, used], ext.indices[used])
+        # The template's embedding on the same extremities, in their own normalization.
+        ref = template.embedding[template.landmarks.indices[present]][:, present]
+        ref = ref / template.pairs[np.ix_(present, present)][np.triu_indices(len(present), 1)].mean()
+        _, refined = cKDTree(emb).query(ref)
         # The head top stays the extremity: around it the other distances barely change, so the
         # match would wander on a ring round the tip instead of following the definition.
         refined[0] = raw.indices[0]
-        found = Landmarks(HUMAN_LANDMARKS, np.asarray(refined))
+        found = Landmarks(names, np.asarray(refined))
     else:
         found = raw
-    if len(np.unique(found.indices)) != 5:
+    if len(np.unique(found.indices)) != len(names):
         raise LandmarkError(f"{name}: two detected landmarks fall on the same point; {_HOW_TO}")
     confidence = margin(others)
     log.info(
-        "%s: landmarks detected from %d candidates (confidence %.2f: %s)",
+        "%s: landmarks detected from %d candidates (confidence %.2f: %s)%s",
         name,
         len(ext.indices),
         confidence,
         ", ".join(f"{k} {v:.2f}" for k, v in parts.items()),
+        f"; {', '.join(n for n in HUMAN_LANDMARKS if n not in names)} left out (not found)" if four else "",
     )
     return LandmarkDetection(found, raw, frame.up, frame.front, confidence, parts, tuple(hyps), hypothesis, ext.indices.copy())

@@ -48,8 +48,12 @@ def load_landmarks(path: Path, shape: Surface) -> Landmarks:
 
 
 def geodesic_embedding(shape: Surface | TetMesh, landmarks: Landmarks, *, embedding: EmbeddingSpec = EmbeddingSpec()) -> GeodesicEmbedding:
-    """Heat-method geodesics from the landmarks and the GFE at every point."""
-    return compute_gfe(shape, landmarks, embedding)
+    """Heat-method geodesics from the landmarks and the GFE at every point. Landmarks that are
+    a subset of the settings' (a scan's hidden hand: fusereg.landmarks.detection) embed on that
+    subset (:func:`fusereg.embedding.spec_for`), the same on the scan and the template."""
+    from fusereg.embedding import spec_for
+
+    return compute_gfe(shape, landmarks, spec_for(embedding, landmarks.names))
 
 
 def train_flow(

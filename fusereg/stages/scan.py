@@ -82,7 +82,11 @@ def detect_landmarks(
         return lm, lm, template_landmarks, {"source": str(landmarks_file), "confidence": 1.0, "alternatives": 0}
     template_info = ld.template_landmarks(template, template_landmarks, embedding.solver(template), detector)
     found = ld.detect_landmarks(scan, embedding.solver(scan), template_info, detector, hypothesis=hypothesis)
-    return found.landmarks, found.extremities, template_info.extremities, {"source": "detected", **found.to_dict()}
+    report = {"source": "detected", **found.to_dict()}
+    missing = [n for n in template_info.extremities.names if n not in found.extremities.names]
+    if missing:
+        report["missing"] = missing  # not found on the scan: both embeddings leave it out
+    return found.landmarks, found.extremities, template_info.extremities.reorder(found.extremities.names), report
 
 
 def template_correspondence(
@@ -182,7 +186,7 @@ def summarize_template_correspondence(correspondence: TemplateCorrespondence, te
 STAGES = {
     "load_scan": (load_scan, ("scan", "report"), 3),  # 2: meshes stay meshes; 3: NaN points dropped
     "clean_scan": (clean_scan, ("scan", "report"), 3),  # 3: points dropped on reading
-    "detect_landmarks": (detect_landmarks, ("landmarks", "scan_embedding", "template_embedding", "report"), 3),  # 3: labelling over hypotheses
+    "detect_landmarks": (detect_landmarks, ("landmarks", "scan_embedding", "template_embedding", "report"), 4),  # 3: labelling over hypotheses; 4: four when a hand or foot is hidden
     "template_correspondence": (template_correspondence, ("correspondence",), 3),  # 2: optional refinement; 3: auto: knn for one view
     "color_by_template": (color_by_template, ("colored",), 1),
     "render_template_correspondence": (render_template_correspondence, ("picture",), 1),

@@ -114,7 +114,7 @@ def test_a_shape_with_three_limbs_is_refused_with_how_to_pass_landmarks(seed):
     assert "fusereg landmarks pick" in message
     assert '"landmarks"' in message and "head_top" in message  # the JSON form too
     with pytest.raises(LandmarkError, match="fusereg landmarks pick"):
-        find_extremities(cloud.points, solver)
+        find_extremities(cloud.points, solver, DetectorConfig(min_extremities=5))
 
 
 # --- settings ----------------------------------------------------------------------------------
@@ -171,6 +171,32 @@ def scan(request, faust_dir, template):
 def detection(scan, template) -> LandmarkDetection:
     cloud, solver, _ = scan
     return detect_landmarks(cloud, solver, template[2])
+
+
+def test_four_extremities_are_labelled_with_the_missing_one_left_out(scan, template, monkeypatch):
+    # A one-view scan hides a hand: the detector finds four extremities. The labelling names the
+    # head and feet, leaves one hand out, and cannot tell which hand is left (no pair to
+    # compare): the other side lies within the margins, for the fits to decide.
+    from fusereg.landmarks import detection as ld
+
+    cloud, solver, truth = scan
+    ext = find_extremities(cloud.points, solver)
+    tips = cloud.points[ext.indices[:5]]  # the five limb ends
+    hidden = int(np.argmin(np.linalg.norm(tips - truth["left_hand"], axis=1)))
+    keep = [i for i in range(5) if i != hidden]
+    four = ld.Extremities(ext.indices[keep], ext.center, ext.center_distance[keep], ext.persistence[keep], ext.distances[:, keep])
+    monkeypatch.setattr(ld, "find_extremities", lambda *a, **k: four)
+    found = ld.detect_landmarks(cloud, solver, template[2])
+    names = found.landmarks.names
+    assert len(names) == 4 and names[0] == "head_top" and {"right_foot", "left_foot"} <= set(names)
+    hand = next(n for n in names if n.endswith("hand"))
+    position = dict(zip(names, cloud.points[found.landmarks.indices]))
+    assert np.linalg.norm(position["head_top"] - truth["head_top"]) < 0.1
+    assert min(np.linalg.norm(position[hand] - truth[n]) for n in ("right_hand", "left_hand")) < 0.1
+    assert found.alternatives >= 1 and found.confidence < 1.0
+    assert found.hypotheses[0].order.count(-1) == 1 and json.dumps(found.to_dict())
+    with pytest.raises(LandmarkError, match="a template"):
+        ld.detect_landmarks(cloud, solver)
 
 
 def test_template_landmarks_fields(template):
