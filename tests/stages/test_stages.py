@@ -289,7 +289,7 @@ def test_match_methods_are_exactly_the_matchers():
     from fusereg.stages.scan import TemplateMethod
 
     assert typing.get_args(Method) == tuple(MATCHERS)
-    assert typing.get_args(TemplateMethod) == METHODS == ("fuse", "knn")
+    assert typing.get_args(TemplateMethod) == ("auto", *METHODS) and METHODS == ("fuse", "knn")  # auto: knn for one view
 
 
 def test_unknown_method_is_refused_when_the_graph_loads():
