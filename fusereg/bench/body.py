@@ -22,7 +22,9 @@ Cases, each run through :func:`fusereg.jobs.register.register_scan` exactly as a
   against the scan's truth (as ``fusereg bench scans``).
 
 A one-view profile (the depth camera) is scanned from each of ``angles``: the camera's azimuth
-from the body's front (0: facing it, 45, 90: its left side). Such a case also has
+from the body's front (0: facing it, 45, 90: its left side). The front is the model's (Anny),
+or the dataset's first shape's from its feet (:func:`fusereg.scan.scanner.landmark_front`), not
+the scanner's guess from the extents, which took a side for the front on 3 of 10 FAUST shapes. Such a case also has
 ``v2v_visible_mm``: the vertex error over the vertices of the triangles the camera hit (the side
 the scan saw), and every case the fit's ``unseen_share`` (the share of fitted vertices with no
 scan point within 3 cm: where the body is the model's guess).
@@ -166,14 +168,17 @@ def _label(profile: str, angle: float | None) -> str:
     return profile if angle is None else f"{profile}@{angle:g}"
 
 
-def _scan(mesh, profile: str, seed: int, distance: float, angle: float | None = None):
+def _scan(mesh, profile: str, seed: int, distance: float, angle: float | None = None, frame=None):
+    """A virtual scan; ``frame``: the body's (up, front), so that an azimuth means what it says
+    (the scanner's guess from the extents takes a side for the front when the arms reach forward)."""
     from fusereg.scan.scanner import PROFILES, scan_mesh
 
     changes = {"distance": distance} if angle is None else {"distance": distance, "azimuths_deg": (float(angle),)}
-    return scan_mesh(mesh, dataclasses.replace(PROFILES[profile], **changes), seed=seed)
+    up, front = frame if frame is not None else (None, None)
+    return scan_mesh(mesh, dataclasses.replace(PROFILES[profile], **changes), seed=seed, up=up, front=front)
 
 
-def turning_views(mesh, seed: int, distance: float, angles, folder: Path) -> list[Path]:
+def turning_views(mesh, seed: int, distance: float, angles, folder: Path, frame=None) -> list[Path]:
     """The depth camera's views of ``mesh`` from ``angles``, each turned back as a person turning
     in front of a fixed camera would be seen (module doc), written as PLY files."""
     from scipy.spatial.transform import Rotation
@@ -182,7 +187,7 @@ def turning_views(mesh, seed: int, distance: float, angles, folder: Path) -> lis
 
     paths = []
     for k, angle in enumerate(angles):
-        scan = _scan(mesh, "depth_camera", seed + 100 * k, distance, angle)
+        scan = _scan(mesh, "depth_camera", seed + 100 * k, distance, angle, frame)
         centre = 0.5 * (mesh.vertices.min(axis=0) + mesh.vertices.max(axis=0))
         R = Rotation.from_rotvec(np.radians(angles[0] - angle) * scan.up).as_matrix()
         shift = np.zeros(3) if k == 0 else np.random.default_rng(seed + k).normal(0.0, 0.03, 3)
@@ -255,6 +260,9 @@ def run_body_benchmark(
     from fusereg.shapes import save_shape
 
     body = create_body("anny")
+    # The model's frame: azimuth 0 looks at its face (left x up: Anny faces -y with z up, x left).
+    anny_frame = (body.up, np.cross(body.left, body.up))
+    faust_frame = None
     tmp = None
     if work_dir is None:
         tmp = tempfile.TemporaryDirectory(prefix="fusereg-bench-body-")
@@ -281,6 +289,12 @@ def run_body_benchmark(
         if "scan" in opts.faust_inputs:
             faust_views += [("body_scanner", None)] + [v for v in views if v[1] is not None]
         plan += [("faust", k, p, a) for p, a in faust_views for k in range(len(faust))]
+        if faust:
+            from fusereg.scan.scanner import default_up, landmark_front
+
+            # Registrations of a dataset share a frame: the first shape's, from its feet.
+            up = default_up(faust[0].vertices)
+            faust_frame = (up, landmark_front(faust_lm[0], up))
     cases = []
     template_fit = None
     if faust:
@@ -299,7 +313,7 @@ def run_body_benchmark(
                 truth, rec["name"] = body.params_of(*random_body(k, body)), f"anny_{k}"
                 mesh = body.forward(truth).mesh(rec["name"])
                 case = f"{rec['name']}_views"
-                paths = turning_views(mesh, k, opts.distance, opts.multi_view, work / case)
+                paths = turning_views(mesh, k, opts.distance, opts.multi_view, work / case, anny_frame)
                 info, fit, reposed, _ = _register(paths, work, case, opts.pose, overrides)
                 rec.update(info)
                 if fit is not None:
@@ -318,7 +332,7 @@ def run_body_benchmark(
                 if profile == "mesh":
                     path, points, seen = save_shape(mesh, work / case / "body.ply"), mesh.vertices, None
                 else:
-                    scan = _scan(mesh, profile, k, opts.distance, angle)
+                    scan = _scan(mesh, profile, k, opts.distance, angle, anny_frame if angle is not None else None)
                     path, points = save_scan(scan, work / case / "scan.ply"), scan.points[scan.is_body]
                     seen = _seen_vertices(scan, mesh.faces, len(mesh.vertices)) if angle is not None else None
                 info, fit, reposed, _ = _register(path, work, case, opts.pose, overrides)
@@ -337,7 +351,7 @@ def run_body_benchmark(
                 if profile == "mesh":
                     path, points = data.paths[data.names.index(mesh.name)], mesh.vertices
                 else:
-                    scan = _scan(mesh, profile, opts.seed + k, opts.distance, angle)
+                    scan = _scan(mesh, profile, opts.seed + k, opts.distance, angle, faust_frame if angle is not None else None)
                     path, points = save_scan(scan, work / f"faust_{mesh.name}" / case / "scan.ply"), scan.points[scan.is_body]
                 info, fit, _, cleaned = _register(path, work, f"faust_{mesh.name}_{case}", opts.pose, overrides)
                 rec.update(info)

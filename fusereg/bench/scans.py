@@ -19,7 +19,9 @@ detected counts as wrong for both landmark figures and is left out of the error 
 is reported).
 
 A one-view profile (the depth camera) scans each shape from each of ``angles``: the camera's
-azimuth from the body's front (0: facing it, 45, 90: its left side). Summary keys: ``scanner_<method>_eucl``
+azimuth from the body's front (0: facing it, 45, 90: its left side), the front being the
+template's from its feet (:func:`fusereg.scan.scanner.landmark_front`; the dataset's shapes
+share its frame). Summary keys: ``scanner_<method>_eucl``
 for the body scanner and ``depth<angle>_<method>_eucl`` (``depth0_fuse_eucl``, ``depth45_knn_eucl``,
 ...) for the depth camera, with ``<tag>_fuse_over_knn`` ratios and ``<tag>_landmarks_failed``.
 """
@@ -116,7 +118,9 @@ def _landmark_report(found, truth: np.ndarray, points: np.ndarray) -> dict:
     return {"errors_m": err.tolist(), "within_5cm": (err <= 0.05).tolist(), "left_right_correct": bool(sides_ok)}
 
 
-def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, methods, spectral, scan_kw=None, angle=None) -> dict:
+def _one_scan(
+    shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, methods, spectral, scan_kw=None, angle=None, frame=None
+) -> dict:
     """One virtual scan through the scan stages; the GFEs are built on both shapes' extremities."""
     from scipy.spatial import cKDTree
 
@@ -125,7 +129,8 @@ def _one_scan(shape, true_lm, profile, seed, template, tpl_gfe, tpl_flow, tpl_in
 
     timings = {}
     seen_as = PROFILES[profile] if angle is None else dataclasses.replace(PROFILES[profile], azimuths_deg=(float(angle),))
-    scan = scan_mesh(shape, seen_as, seed=seed, **(scan_kw or {}))
+    up, front = frame if frame is not None and angle is not None else (None, None)
+    scan = scan_mesh(shape, seen_as, seed=seed, up=up, front=front, **(scan_kw or {}))
     t0 = time.perf_counter()
     cloud, report = clean_point_cloud(scan.to_point_cloud(shape.name), cleanup)
     timings["cleanup"] = time.perf_counter() - t0
@@ -216,11 +221,17 @@ def run_scan_benchmark(
     template_s = time.perf_counter() - t0
     diameter = max_pairwise_distance(template.points)
 
+    from fusereg.landmarks.format import HUMAN_LANDMARKS
+    from fusereg.scan.scanner import default_up, landmark_front
+
+    # The dataset's frame, from the template's feet, so that an azimuth means what it says.
+    up = default_up(template.vertices)
+    frame = (up, landmark_front(template.vertices[tpl_lm.reorder(HUMAN_LANDMARKS).indices], up))
     records = []
     jobs = [(profile, angle, i, shape, lm) for profile, angle in opts.views() for i, (shape, lm) in enumerate(shapes)]
     for profile, angle, i, shape, lm in progress(jobs, desc="scans", disable=not show_progress):
         rec = _one_scan(
-            shape, lm, profile, opts.seed + i, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, opts.methods, spectral, angle=angle
+            shape, lm, profile, opts.seed + i, template, tpl_gfe, tpl_flow, tpl_info, diameter, config, detector, cleanup, opts, opts.methods, spectral, angle=angle, frame=frame
         )
         records.append(rec)
         log.info("%s %s: %s", rec["tag"], shape.name, rec.get("status"))

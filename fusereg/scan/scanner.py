@@ -65,6 +65,7 @@ __all__ = [
     "VirtualScan",
     "default_front",
     "default_up",
+    "landmark_front",
     "load_scan_truth",
     "save_scan",
     "scan_mesh",
@@ -348,6 +349,18 @@ def default_front(vertices: np.ndarray, up: np.ndarray) -> np.ndarray:
     w = np.eye(3)[int(np.argmax(extent))]
     front = np.cross(w, up)
     return front / np.linalg.norm(front)
+
+
+def landmark_front(landmarks: np.ndarray, up: np.ndarray) -> np.ndarray:
+    """(3,) the direction a body faces from its landmarks (5, 3) in HUMAN_LANDMARKS order (head,
+    right hand, right foot, left foot, left hand): ``up x right`` with right from the left foot to
+    the right foot, across ``up``. Safer than :func:`default_front` when the arms reach forward or
+    the legs spread: the extents then swap and a "front" camera sees the side (FAUST tr_reg_003,
+    016, 068)."""
+    up = _unit(up, "up")
+    right = np.asarray(landmarks[2], dtype=np.float64) - np.asarray(landmarks[3], dtype=np.float64)
+    right = _unit(right - (right @ up) * up, "right")
+    return np.cross(up, right)
 
 
 def _resolve_profile(profile: ScannerProfile | str) -> ScannerProfile:

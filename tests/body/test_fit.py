@@ -293,7 +293,7 @@ def test_a_one_view_fit_holds_only_the_side_the_camera_saw_to_the_scan(anny_body
     from fusereg.geometry.visibility import one_view_direction
     from fusereg.shapes import PointCloud
 
-    front = np.cross(anny_body.up, anny_body.left)
+    front = np.cross(anny_body.left, anny_body.up)
     all_normals = outward_normals(PointCloud(known["points"]))
     keep = all_normals @ front > 0.3
     points, tri, bary, normals = known["points"][keep], known["triangle"][keep], known["barycentric"][keep], all_normals[keep]
