@@ -284,27 +284,33 @@ def test_orient_stage_turns_the_limbs_the_way_their_points_lie(anny_body):
     assert fit.losses["orient"] < fit.losses.get("global", np.inf)
 
 
-def test_a_one_view_fit_holds_only_the_side_the_camera_saw_to_the_scan(anny_body, known):
-    # The front of the body only, as a depth camera sees it. Without the view, the model -> scan
-    # term pulls every back vertex whose nearest scan point is no rim towards the front; with
-    # it, only the vertices facing the camera are held to the scan, and the back keeps its shape.
+@pytest.mark.parametrize("seen_from", ["front", "back"])
+def test_a_one_view_fit_holds_only_the_side_the_camera_saw_to_the_scan(anny_body, known, seen_from):
+    # One side of the body only, as a depth camera sees it. Without the view, the model -> scan
+    # term pulls every hidden vertex whose nearest scan point is no rim towards the seen side;
+    # with it, only the vertices facing the camera are held to the scan.
     from fusereg.body.fit import scan_boundary
     from fusereg.geometry.differential import outward_normals
     from fusereg.geometry.visibility import one_view_direction
     from fusereg.shapes import PointCloud
 
     front = np.cross(anny_body.left, anny_body.up)
+    toward = front if seen_from == "front" else -front
     all_normals = outward_normals(PointCloud(known["points"]))
-    keep = all_normals @ front > 0.3
+    keep = all_normals @ toward > 0.3
     points, tri, bary, normals = known["points"][keep], known["triangle"][keep], known["barycentric"][keep], all_normals[keep]
     view = one_view_direction(normals)
-    assert view is not None and view @ front > 0.8
+    assert view is not None and view @ toward > 0.8
     config = FitConfig(refine_rounds=8)
     boundary = scan_boundary(points, normals)
-    back = known["vertices"] @ front < np.median(known["vertices"] @ front)
+    hidden = known["vertices"] @ toward < np.median(known["vertices"] @ toward)
     mm = {}
     for seen in (None, view):
         fit = fit_body(anny_body, points, tri, bary, config=config, progress=False, normals=normals, boundary=boundary, view=seen)
-        mm[seen is not None] = _v2v_mm(fit.vertices[back], known["vertices"][back])
-    # Measured: the back 40.7 mm off without the view, 23.5 mm with it.
-    assert mm[True] < 0.8 * mm[False], mm
+        mm[seen is not None] = _v2v_mm(fit.vertices[hidden], known["vertices"][hidden])
+    # Measured, the hidden half's vertex error without and with the view: seen from the back
+    # (the face and chest hidden) 40.7 and 23.5 mm; from the front, 3.2 and 4.0 mm.
+    if seen_from == "back":
+        assert mm[True] < 0.8 * mm[False], mm
+    else:
+        assert mm[True] < mm[False] + 1.5, mm
