@@ -7,21 +7,23 @@ vertical axis. :func:`align_views` brings every view into the first one's frame,
 through ``fusereg register`` like any scan (the fit does the rest: the person is still, so one
 body explains every view).
 
-How a view is aligned to those already placed (Open3D's registration):
+How a view is aligned to the view before it (neighbours in a turn overlap most; Open3D's
+registration):
 
-1. **turn search**: the view's centroid moved onto theirs and the view turned about the up axis
-   (the first view's longest principal axis: a standing body's height) in ``angle_step``
-   steps all round; each start is refined by point-to-plane ICP within ``coarse_distance``.
+1. **turn search**: the view's centroid moved onto the view before's and the view turned about
+   the up axis (the first view's longest principal axis: a standing body's height) in
+   ``angle_step`` steps all round; each start is refined by point-to-plane ICP within 2.5 x
+   ``coarse_distance``, then within ``coarse_distance``.
    Two views of a body overlap only where both cameras saw it, so ICP alone, started from the
    identity, slides a side view onto the front;
-2. **free space**: a body is round enough that a wrong turn overlaps the others nearly as well
-   as the right one (fitness 0.49 wrong against 0.5-0.8 right on FAUST views 45 degrees
-   apart). What tells them apart is what each camera saw *not* to be there: a view's points
+2. **free space**: a body is round enough that a wrong turn overlaps the view before nearly
+   as well as the right one (Open3D's fitness 0.49 wrong against 0.5-0.8 right on FAUST views
+   45 degrees apart). What tells them apart is what each camera saw *not* to be there: a view's points
    that face another view's camera must lie on that camera's surface, not where it saw nothing
    or in front of what it saw. Each camera looks along its view's mean outward normal
    (orthographic, ``pixel`` cells dilated by one, ``margin`` of depth: a pinhole's parallax is
    a few cm); the share of such points that break this, both ways and averaged over the views,
-   is subtracted from the fitness to rank the starts;
+   against every view placed so far, is subtracted from the fitness to rank the starts;
 3. **finish**: the best start is refined by point-to-plane ICP within ``fine_distance``.
 
 A view whose best fitness (share of its points within ``fine_distance`` of the view before,
@@ -29,8 +31,7 @@ after the finish) is below ``min_fitness``, or that contradicts what another cam
 than ``max_violation`` of its points, is refused with those figures: views more than about 90
 degrees apart share too little surface. A placement that leaves two cameras looking the same way
 (within ``same_side_deg``) says the two views saw the same side, so they must overlap almost
-entirely (``same_side_fitness``): the back of a body laid onto its front overlaps it 43 %
-within 2 cm, with nothing any camera contradicts.
+entirely (``same_side_fitness``), or the placement laid one side over another.
 
 Fitness counts only points whose nearest point on the view before, within ``fine_distance``,
 has an outward normal within 60 degrees of theirs: a body's back laid onto its front with the
