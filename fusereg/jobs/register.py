@@ -171,15 +171,10 @@ def register_scan(
     if max_attempts < 1 or not 0 <= arbitration_margin < 1:
         raise ConfigError(f"max_attempts must be >= 1 and arbitration_margin in [0, 1), got {max_attempts}, {arbitration_margin}")
     out_dir = Path(out_dir)
-    views = None
-    if isinstance(scan, (list, tuple)):
-        if not scan:
-            raise ConfigError("register: no scan given")
-        if len(scan) > 1:
-            scan, views = merge_view_files([Path(p) for p in scan], out_dir / "views" / "merged.ply", aligned=views_aligned)
-        else:
-            scan = scan[0]
-    inputs: dict[str, str | Path] = {"scan": scan}
+    paths = [Path(p) for p in scan] if isinstance(scan, (list, tuple)) else [Path(scan)]
+    if not paths:
+        raise ConfigError("register: no scan given")
+    inputs: dict[str, str | Path] = {"scan": paths[0]}
     # Typed settings in the --set layer, before the user's items (which may override them).
     sets = {"body": body, "gender": gender}
     if body == "smplx":
@@ -198,6 +193,9 @@ def register_scan(
         inputs["scan_landmarks"] = landmarks
     base = [sets, *overrides]
     load_graph(GRAPH, config, base)  # bad settings are refused before any work
+    views = None
+    if len(paths) > 1:
+        inputs["scan"], views = merge_view_files(paths, out_dir / "views" / "merged.ply", aligned=views_aligned)
 
     def graph(k: int, anchored: bool):
         attempt = {"scan_landmarks": {"hypothesis": k}}
