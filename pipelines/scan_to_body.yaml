@@ -34,11 +34,14 @@ nodes:
     stage: detect_landmarks
     inputs: {scan: cleaned.scan, template: template.template, template_landmarks: template.landmarks, landmarks_file: inputs.scan_landmarks}
   scan_gfe:
+    # subset: a detection may leave a hidden hand or foot out; both embeddings then use the four.
     stage: geodesic_embedding
     inputs: {shape: cleaned.scan, landmarks: scan_landmarks.scan_embedding}
+    params: {subset: true}
   template_gfe:
     stage: geodesic_embedding
     inputs: {shape: template.template, landmarks: scan_landmarks.template_embedding}
+    params: {subset: true}
   template_flow:
     stage: train_flow
     inputs: {shape: template.template, gfe: template_gfe}

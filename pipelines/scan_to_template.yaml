@@ -32,11 +32,14 @@ nodes:
     stage: detect_landmarks
     inputs: {scan: cleaned.scan, template: template, template_landmarks: template_landmarks, landmarks_file: inputs.scan_landmarks}
   scan_gfe:
+    # subset: a detection may leave a hidden hand or foot out; both embeddings then use the four.
     stage: geodesic_embedding
     inputs: {shape: cleaned.scan, landmarks: scan_landmarks.scan_embedding}
+    params: {subset: true}
   template_gfe:
     stage: geodesic_embedding
     inputs: {shape: template, landmarks: scan_landmarks.template_embedding}
+    params: {subset: true}
   scan_flow:
     # Fine-tunes the template's flow: as accurate as training afresh (3000 steps) on FAUST
     # scans, five times faster.

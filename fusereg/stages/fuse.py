@@ -47,13 +47,17 @@ def load_landmarks(path: Path, shape: Surface) -> Landmarks:
     return landmarks.load_landmarks(path, shape.points, shape_name=shape.name)
 
 
-def geodesic_embedding(shape: Surface | TetMesh, landmarks: Landmarks, *, embedding: EmbeddingSpec = EmbeddingSpec()) -> GeodesicEmbedding:
-    """Heat-method geodesics from the landmarks and the GFE at every point. Landmarks that are
-    a subset of the settings' (a scan's hidden hand: fusereg.landmarks.detection) embed on that
-    subset (:func:`fusereg.embedding.spec_for`), the same on the scan and the template."""
+def geodesic_embedding(
+    shape: Surface | TetMesh, landmarks: Landmarks, *, embedding: EmbeddingSpec = EmbeddingSpec(), subset: bool = False
+) -> GeodesicEmbedding:
+    """Heat-method geodesics from the landmarks and the GFE at every point.
+
+    ``subset``: landmarks that are some of the settings' embed on those (the scan graphs: a
+    detection that left a hidden hand out, the same on the scan and the template;
+    :func:`fusereg.embedding.spec_for`); off, a missing landmark is refused with its name."""
     from fusereg.embedding import spec_for
 
-    return compute_gfe(shape, landmarks, spec_for(embedding, landmarks.names))
+    return compute_gfe(shape, landmarks, spec_for(embedding, landmarks.names) if subset else embedding)
 
 
 def train_flow(
@@ -234,7 +238,7 @@ def render_error_map(
 STAGES = {
     "load_shape": (load_shape, ("shape",), 1),
     "load_landmarks": (load_landmarks, ("landmarks",), 1),
-    "geodesic_embedding": (geodesic_embedding, ("gfe",), 1),
+    "geodesic_embedding": (geodesic_embedding, ("gfe",), 1),  # subset off (the default) is version 1's behaviour
     "train_flow": (train_flow, ("flow",), 2),
     "match": (match, ("correspondence",), 2),  # 2: optional refinement
     "evaluate": (evaluate, ("metrics",), 1),

@@ -79,6 +79,7 @@ def detect_landmarks(
     from fusereg.landmarks import format as landmarks
     if landmarks_file is not None:
         lm = landmarks.load_landmarks(landmarks_file, scan.points, shape_name=scan.name)
+        lm.reorder(template_landmarks.names)  # a file must name every landmark (only a detection leaves one out)
         return lm, lm, template_landmarks, {"source": str(landmarks_file), "confidence": 1.0, "alternatives": 0}
     template_info = ld.template_landmarks(template, template_landmarks, embedding.solver(template), detector)
     found = ld.detect_landmarks(scan, embedding.solver(scan), template_info, detector, hypothesis=hypothesis)

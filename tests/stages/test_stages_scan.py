@@ -214,6 +214,19 @@ def test_template_correspondence_knn(embedded, template, scan):
     assert c.method == "knn" and len(c.points) == len(scan.points)
 
 
+def test_a_landmarks_file_missing_one_is_refused_with_its_name(scan, template, capsule_landmarks, landmarks_file, tmp_path):
+    # Only a detection leaves a hidden hand out; a user's file must name every landmark.
+    from fusereg.errors import LandmarkError
+
+    table = json.loads(landmarks_file.read_text())
+    gone = next(iter(table["landmarks"]))
+    del table["landmarks"][gone]
+    short = tmp_path / "short.json"
+    short.write_text(json.dumps(table))
+    with pytest.raises(LandmarkError, match=f"missing landmarks \\['{gone}'\\]"):
+        stages.detect_landmarks(scan, template, capsule_landmarks, short)
+
+
 def test_template_correspondence_auto_takes_nearest_neighbours_for_a_scan_seen_from_one_side(embedded, template, scan):
     from fusereg.embedding import GeodesicEmbedding
 
