@@ -110,7 +110,7 @@ def template_correspondence(
     ``method`` "auto": FUSE, but nearest neighbour on the embedding for a scan seen from one side
     (:func:`fusereg.geometry.visibility.one_view_direction`; needs the scan input). The scan's
     embedding then covers one side of the body while the template's flow spreads it over all of
-    it: on FAUST depth-camera scans with right landmarks FUSE was 0.044-0.074 against 0.032-0.039
+    it: on FAUST depth-camera scans with right landmarks FUSE was 0.051-0.076 against 0.031-0.050
     for nearest neighbour, and a template flow fine-tuned on the very part the camera saw still
     0.042-0.070 against 0.026-0.047 (README, One view)."""
     from fusereg.correspondence.template import match_to_template, refine_template_map
