@@ -223,7 +223,7 @@ def _register(path: Path | list[Path], work: Path, name: str, pose: str, overrid
     fit = reg.run.value("body_fit")
     reposed = {m: reg.run.value(f"reposed_{m}").shape.points for m in ("lbs", "offsets")}
     rec.update(fit_s=fit.seconds, scan_to_fit_mm_cleaned=float(1000 * fit.surface_distance.mean()))
-    return rec, fit, reposed, reg.run.value("cleaned").points
+    return rec, fit, reposed, reg.run.value("cleaned", "scan").points
 
 
 def _to_template(scan, cleaned: np.ndarray, fit, template, template_fit, extent: float) -> float:
