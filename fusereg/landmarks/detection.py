@@ -769,6 +769,11 @@ def detect_landmarks(
         # The head top stays the extremity: around it the other distances barely change, so the
         # match would wander on a ring round the tip instead of following the definition.
         refined[0] = raw.indices[0]
+        # Two definitions landing on one point (a short or foreshortened limb on a one-view
+        # scan): those landmarks stay their extremities, which are distinct.
+        values, counts = np.unique(refined, return_counts=True)
+        clash = np.isin(refined, values[counts > 1])
+        refined[clash] = raw.indices[clash]
         found = Landmarks(names, np.asarray(refined))
     else:
         found = raw
