@@ -203,8 +203,7 @@ def register_scan(
             attempt["body_fit"] = {"fit": {"landmark_weight": ANCHOR_WEIGHT}}
         return load_graph(GRAPH, config, [*base, attempt])
 
-    registration = _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin, report, views).register()
-    return registration
+    return _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin, report, views).register()
 
 
 def merge_view_files(paths: list[Path], out_path: Path, aligned: bool = False) -> tuple[Path, dict]:
@@ -271,10 +270,8 @@ class _Attempts:
         detected = summary["landmarks"].get("source") == "detected"
         within = summary["landmarks"].get("alternatives", 0)
         plausible = lambda: any(s["status"] == "ok" for _, _, s in tried)
-        # A scan that fails a test by itself (seen from one side) fails under every labelling.
-        hopeless = bool(summary.get("scan_unusable"))
         k = 1
-        while detected and not hopeless and k < self.max_attempts and (k <= within or not plausible()):
+        while detected and k < self.max_attempts and (k <= within or not plausible()):
             try:
                 run, s = self.judge(k)
             except NodeError as exc:  # e.g. fewer hypotheses than asked for
@@ -282,7 +279,7 @@ class _Attempts:
                 break
             tried.append(((k, False), run, s))
             k += 1
-        if not plausible() and not hopeless:
+        if not plausible():
             # Touching limbs mix the geodesics and FUSE's map there; the extremities, when right,
             # still anchor the fit: the two best labellings again, with the landmark term.
             for (k, _), _, _ in sorted(tried, key=lambda t: t[2]["check_score"])[:2]:
