@@ -8,6 +8,14 @@ disagrees must never be handed over as a registration. :func:`assess_fit` measur
 - ``mean_distance``: the mean distance from the scan points to the fitted surface;
 - ``far_share``: the share of scan points farther than ``far`` from it (parts the fit does not
   explain: an arm placed where the scan has none);
+- ``misplaced_share``: the share of scan points farther than ``misplaced_distance`` (10 cm, more
+  than a limb is thick) from the fitted surface: a part of the body the fit put elsewhere. A limb
+  the fit hung down while the scan saw it raised leaves a few hundred such points, too few for
+  ``far_share`` (a merged three-view scan whose forearm the cameras lost, fitted 77 mm from the
+  true body, had 1.6 % beyond 3 cm and 0.37 % beyond 10 cm). On the calibration's fits with a
+  known truth (Anny bodies: random and hard poses, body scanner, meshes, one and three depth
+  views; FAUST body-scanner scans and meshes) every fit within 13 mm of the true body had none,
+  and the wrong ones that passed every other test (30-110 mm) 0.37-6.7 %;
 - ``part_distance``: per extremity (head top, hands, feet), the mean distance of the scan points
   whose nearest fitted vertex lies within ``part_radius`` (geodesic, on the template) of that
   landmark. A body fitted facing backwards has its toes in the scan's heels and its face in the
@@ -61,6 +69,8 @@ class PlausibilityConfig:
         max_mean_distance: largest mean distance from scan points to the fitted surface.
         far: a scan point (fitted vertex) farther than this from the fit (the scan) is unexplained.
         max_far_share: largest share of unexplained scan points.
+        misplaced_distance: a scan point farther than this from the fit is body the fit put elsewhere.
+        max_misplaced_share: largest share of such scan points.
         max_part_distance: largest mean distance around any one extremity.
         max_uncovered_share: largest share of unexplained fitted vertices (seen parts only).
         part_radius: geodesic radius, on the template, of each extremity's region.
@@ -77,6 +87,8 @@ class PlausibilityConfig:
     max_mean_distance: float = 0.015
     far: float = 0.03
     max_far_share: float = 0.08
+    misplaced_distance: float = 0.10
+    max_misplaced_share: float = 0.001
     max_part_distance: float = 0.025
     max_uncovered_share: float = 0.10
     part_radius: float = 0.15
@@ -88,10 +100,10 @@ class PlausibilityConfig:
     max_free_space_share: float = 0.02
 
     def __post_init__(self):
-        for name in ("max_mean_distance", "far", "max_part_distance", "part_radius", "penetration_depth", "free_space_gap"):
+        for name in ("max_mean_distance", "far", "misplaced_distance", "max_part_distance", "part_radius", "penetration_depth", "free_space_gap"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"checks.{name} must be > 0 (metres), got {getattr(self, name)}")
-        for name in ("max_far_share", "max_uncovered_share", "max_penetration", "one_view_share", "max_free_space_share"):
+        for name in ("max_far_share", "max_misplaced_share", "max_uncovered_share", "max_penetration", "one_view_share", "max_free_space_share"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ConfigError(f"checks.{name} must lie in [0, 1], got {getattr(self, name)}")
         if self.min_part_points < 1:
@@ -217,6 +229,7 @@ def assess_fit(
     figures = {
         "mean_distance_mm": mm(dist.mean()),
         "far_share": round(float(np.mean(dist > config.far)), 4),
+        "misplaced_share": round(float(np.mean(dist > config.misplaced_distance)), 4),
         "part_distance_mm": parts,
         "uncovered_share": round(float(np.mean((gap > config.far) & seen & visible) / max(visible.mean(), 1e-9)), 4),
         "one_side_share": None if facing is None else round(facing, 4),
@@ -244,6 +257,12 @@ def assess_fit(
     if figures["far_share"] > config.max_far_share:
         reasons.append(
             f"{figures['far_share']:.0%} of the scan points are more than {1000 * config.far:.0f} mm from the fitted surface (limit {config.max_far_share:.0%})"
+        )
+    if float(np.mean(dist > config.misplaced_distance)) > config.max_misplaced_share:
+        reasons.append(
+            f"{figures['misplaced_share']:.1%} of the scan points ({int((dist > config.misplaced_distance).sum())}) are more than "
+            f"{1000 * config.misplaced_distance:.0f} mm from the fitted surface (limit {config.max_misplaced_share:.1%}): "
+            "a part of the body the fit put elsewhere (a limb the scan saw raised or bent), or clutter the cleanup kept"
         )
     bad = {k: v for k, v in parts.items() if v is not None and v > 1000 * config.max_part_distance}
     if bad:

@@ -81,6 +81,31 @@ def test_a_misfit_extremity_fails_though_the_mean_is_fine(body):
     assert verdict.score > _judge(mesh, regions, _scan(mesh)).score
 
 
+def _lift_near(mesh, lm, points, name, share, offset):
+    """The ``share`` of scan points nearest a landmark moved ``offset`` metres off the surface, along its normal."""
+    from scipy.spatial import cKDTree
+
+    tip = mesh.vertices[lm.indices[lm.names.index(name)]]
+    normal = tip / np.array([0.3, 0.2, 0.85]) ** 2  # the ellipsoid's
+    _, near = cKDTree(points).query(tip, k=int(share * len(points)))
+    moved = points.copy()
+    moved[near] += offset * normal / np.linalg.norm(normal)
+    return moved
+
+
+def test_a_small_piece_of_scan_the_fit_put_elsewhere_fails(body):
+    mesh, lm, regions = body
+    # 0.5 % of the scan (a forearm the scan saw raised) 12 cm from the fit: too few points for the
+    # far share, the mean or the extremity's mean, but more than a limb's thickness away.
+    raised = _judge(mesh, regions, _lift_near(mesh, lm, _scan(mesh), "right_hand", 0.005, 0.12))
+    assert raised.figures["misplaced_share"] == pytest.approx(0.005, abs=0.001)
+    assert raised.figures["far_share"] < 0.08 and raised.figures["mean_distance_mm"] < 15
+    assert not raised.ok and len(raised.reasons) == 1 and "more than 100 mm from the fitted surface" in raised.reasons[0]
+    # The same piece 6 cm off (a bent wrist, a hand the model shapes otherwise) is not misplaced.
+    bent = _judge(mesh, regions, _lift_near(mesh, lm, _scan(mesh), "right_hand", 0.005, 0.06))
+    assert bent.figures["misplaced_share"] == 0 and bent.ok
+
+
 def test_a_body_part_with_no_scan_fails_unless_unseen(body):
     mesh, _, regions = body
     points = _scan(mesh)
@@ -176,6 +201,8 @@ def test_limbs_through_each_other_fail_the_fit(body):
         ("max_mean_distance", 0.0),
         ("far", -1.0),
         ("max_far_share", 1.5),
+        ("misplaced_distance", 0.0),
+        ("max_misplaced_share", 1.1),
         ("max_uncovered_share", -0.1),
         ("part_radius", 0.0),
         ("min_part_points", 0),
