@@ -1,5 +1,8 @@
 """Shapes: triangle meshes and point clouds as plain arrays, loading, and surface sampling.
 
+Signed distance fields (:class:`fusereg.sdf.SignedDistanceField`, ``.npz`` with an ``sdf`` array
+or ``.vti``) load here too: a field is a point cloud of its level-set samples, with normals.
+
 Every representation offers the same small interface (:class:`Shape`): its ``points`` (N, 3),
 and ``sample(n, rng)`` giving uniform surface samples as :class:`SurfaceSamples`, i.e. positions
 plus the vertices and weights that interpolate any per-vertex field (such as the geodesic
@@ -37,6 +40,7 @@ __all__ = [
     "save_shape",
     "MESH_SUFFIXES",
     "CLOUD_SUFFIXES",
+    "SDF_SUFFIXES",
     "MIN_POINTS",
 ]
 
@@ -44,6 +48,8 @@ log = logging.getLogger(__name__)
 
 MESH_SUFFIXES = (".ply", ".obj", ".off", ".stl")
 CLOUD_SUFFIXES = (".ply", ".pcd", ".xyz", ".npy")
+#: Signed distance grids (see :mod:`fusereg.sdf`).
+SDF_SUFFIXES = (".npz", ".vti")
 
 #: Fewest points (mesh vertices) a loaded shape may have. potpourri3d's point-cloud heat solver
 #: builds its Laplacian on each point's 30 nearest neighbours and fails below 31 points ("k+1 is
@@ -187,7 +193,8 @@ class PointCloud:
         return SurfaceSamples(self.points[ids], ids[:, None], np.ones((n, 1)))
 
 
-#: A surface as stages and graphs take it: a mesh or a cloud (a graph checks its inputs against it).
+#: A surface as stages and graphs take it: a mesh or a cloud (a graph checks its inputs against it;
+#: a signed distance field is a cloud of its level-set samples).
 Surface = TriangleMesh | PointCloud
 
 
@@ -211,10 +218,12 @@ class ColoredShape:
 
 
 def load_shape(path: str | Path, kind: str = "auto") -> Surface:
-    """Load a mesh (PLY, OBJ, OFF, STL) or a point cloud (PLY, PCD, XYZ, NPY).
+    """Load a mesh (PLY, OBJ, OFF, STL), a point cloud (PLY, PCD, XYZ, NPY) or a signed
+    distance field (NPZ with an ``sdf`` grid, VTI; :func:`fusereg.sdf.load_sdf`).
 
-    ``kind`` is "auto" (a file with faces is a mesh), "mesh" or "cloud". Raises
-    FileNotFoundError or ShapeError with the file name and the problem.
+    ``kind`` is "auto" (a file with faces is a mesh), "mesh" or "cloud" (a signed distance field
+    then gives the plain cloud of its level-set samples). Raises FileNotFoundError or ShapeError
+    with the file name and the problem.
     """
     return _load(Path(path), kind, drop_non_finite=False)[0]
 
@@ -296,11 +305,21 @@ def _read_shape(path: Path, kind: str, drop_non_finite: bool = False) -> tuple[S
     if not path.is_file():
         raise FileNotFoundError(f"{path}: no such file")
     suffix = path.suffix.lower()
-    if suffix not in MESH_SUFFIXES + CLOUD_SUFFIXES:
-        raise ShapeError(f"{path}: unsupported format {suffix!r}; meshes: {', '.join(MESH_SUFFIXES)}; point clouds: {', '.join(CLOUD_SUFFIXES)}")
+    if suffix not in MESH_SUFFIXES + CLOUD_SUFFIXES + SDF_SUFFIXES:
+        raise ShapeError(
+            f"{path}: unsupported format {suffix!r}; meshes: {', '.join(MESH_SUFFIXES)}; point clouds: {', '.join(CLOUD_SUFFIXES)}; "
+            f"signed distance fields: {', '.join(SDF_SUFFIXES)}"
+        )
     if path.stat().st_size == 0:
         raise ShapeError(f"{path}: file is empty")
     name = path.stem
+    if suffix in SDF_SUFFIXES:
+        if kind == "mesh":
+            raise ShapeError(f"{path}: expected a mesh, but {suffix} files hold signed distance fields")
+        from fusereg.sdf import load_sdf
+
+        sdf = load_sdf(path)
+        return (sdf.surface if kind == "cloud" else sdf), 0
     if kind == "mesh" and suffix in (".npy", ".pcd", ".xyz"):
         raise ShapeError(f"{path}: expected a mesh, but {suffix} files hold point clouds")
     if suffix == ".npy":
@@ -308,6 +327,11 @@ def _read_shape(path: Path, kind: str, drop_non_finite: bool = False) -> tuple[S
             arr = np.load(path, allow_pickle=False)
         except ValueError as exc:
             raise ShapeError(f"{path}: not a plain numeric .npy array ({exc})") from None
+        if arr.ndim == 3:
+            raise ShapeError(
+                f"{path}: a 3-D array {arr.shape} reads as a signed distance grid, but a .npy file cannot hold its origin and spacing; "
+                "save it as .npz with keys sdf, origin, spacing"
+            )
         arr, _, _, dropped = _finite(arr, drop=drop_non_finite)
         return PointCloud(arr, name=name), dropped
     if suffix in (".pcd", ".xyz"):
@@ -382,14 +406,21 @@ def _load_cloud_open3d(path: Path, name: str, drop_non_finite: bool = False) -> 
 
 
 def save_shape(shape: Surface, path: str | Path, colors: np.ndarray | None = None) -> Path:
-    """Write atomically: meshes as PLY/OBJ/OFF/STL, clouds as PLY/OBJ/XYZ/NPY; ``colors`` (N, 3)
-    in [0, 1] per point (PLY and OBJ keep them)."""
+    """Write atomically: meshes as PLY/OBJ/OFF/STL, clouds as PLY/OBJ/XYZ/NPY, signed distance
+    fields as NPZ/VTI (the grid; :func:`fusereg.sdf.save_sdf`) or as any cloud format (their
+    level-set samples); ``colors`` (N, 3) in [0, 1] per point (PLY and OBJ keep them)."""
     import trimesh
 
     from fusereg.io import atomic_path
 
     path = Path(path)
     suffix = path.suffix.lower()
+    if suffix in SDF_SUFFIXES:
+        from fusereg.sdf import SignedDistanceField, save_sdf
+
+        if not isinstance(shape, SignedDistanceField):
+            raise ShapeError(f"{path}: {suffix} files hold signed distance fields; {shape.name} is a {type(shape).__name__}")
+        return save_sdf(shape, path)
     if isinstance(shape, PointCloud) and suffix not in (".ply", ".obj", ".xyz", ".npy"):
         raise ShapeError(f"{path}: point clouds are saved as .ply, .obj, .xyz or .npy, not {suffix!r}")
     if suffix in (".xyz", ".npy"):

@@ -8,7 +8,8 @@ the files themselves).
 
     kind            Python type(s)                       file
     file            pathlib.Path (graph inputs only)     the user's file, hashed by content
-    shape           TriangleMesh, PointCloud, TetMesh    .npz  (points, faces, normals or tets, name)
+    shape           TriangleMesh, PointCloud, TetMesh    .npz  (points, faces, normals or tets, name;
+                    SignedDistanceField                        a field: its grid, the samples recomputed)
     landmarks       Landmarks                            .json (the landmarks file format)
     gfe             GeodesicEmbedding                    .npz  (values, scale, spec as JSON)
     flow            ShapeFlow                            .safetensors (see fusereg.flow)
@@ -43,6 +44,7 @@ from fusereg.errors import FuseregError
 from fusereg.flow.shape_flow import ShapeFlow
 from fusereg.io import atomic_path, read_json, write_json, write_npz
 from fusereg.landmarks.format import Landmarks, parse_landmarks
+from fusereg.sdf import SignedDistanceField
 from fusereg.shapes import ColoredShape, PointCloud, TriangleMesh
 from fusereg.viz import Picture
 from fusereg.volume.tetmesh import TetMesh, TetMeshFile, read_tetmesh, save_tetmesh
@@ -88,6 +90,10 @@ def _save_shape(shape, path: Path) -> None:
         write_npz(path, kind=np.array("volume"), points=shape.vertices, tets=shape.tets, name=np.array(shape.name))
     elif isinstance(shape, TriangleMesh):
         write_npz(path, kind=np.array("mesh"), points=shape.vertices, faces=shape.faces, name=np.array(shape.name))
+    elif isinstance(shape, SignedDistanceField):
+        # The grid, not only its samples: they are recomputed on load (deterministic), and the
+        # node's consumers get the field they would get from a fresh run.
+        write_npz(path, kind=np.array("sdf"), sdf=shape.values, origin=shape.origin, spacing=shape.spacing, n_points=np.int64(shape.n_points), name=np.array(shape.name))
     else:
         extra = {} if shape.normals is None else {"normals": shape.normals}
         write_npz(path, kind=np.array("cloud"), points=shape.points, name=np.array(shape.name), **extra)
@@ -99,6 +105,8 @@ def _load_shape(path: Path):
         return TetMesh(d["points"], d["tets"], name=str(d["name"]))
     if str(d["kind"]) == "mesh":
         return TriangleMesh(d["points"], d["faces"], name=str(d["name"]))
+    if str(d["kind"]) == "sdf":
+        return SignedDistanceField(values=d["sdf"], origin=d["origin"], spacing=d["spacing"], n_points=int(d["n_points"]), name=str(d["name"]))
     return PointCloud(d["points"], d.get("normals"), name=str(d["name"]))
 
 
@@ -182,7 +190,7 @@ KINDS: dict[str, Kind] = {
     k.name: k
     for k in (
         Kind("file", (Path,), "", _no_save, Path),
-        Kind("shape", (TriangleMesh, PointCloud, TetMesh), ".npz", _save_shape, _load_shape),
+        Kind("shape", (TriangleMesh, PointCloud, SignedDistanceField, TetMesh), ".npz", _save_shape, _load_shape),
         Kind("landmarks", (Landmarks,), ".json", lambda v, p: write_json(p, v.to_json()), lambda p: parse_landmarks(read_json(p), what=str(p))),
         Kind("gfe", (GeodesicEmbedding,), ".npz", _save_gfe, _load_gfe),
         Kind("flow", (ShapeFlow,), ".safetensors", lambda v, p: v.save(p), ShapeFlow.load),
