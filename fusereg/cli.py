@@ -81,6 +81,27 @@ def cmd_bench_match(args) -> int:
     return _emit(result, format_table(result), args.out)
 
 
+def cmd_bench_cross(args) -> int:
+    from fusereg.bench.cross import CrossOptions, format_cross_table, run_cross_benchmark
+    from fusereg.dataset import load_dataset
+
+    config = _fuse_config(args)
+    split = lambda text: tuple(x.strip() for x in text.split(",") if x.strip())
+    opts = CrossOptions(
+        representations=split(args.representations),
+        methods=split(args.methods),
+        pairs=args.pairs,
+        max_shapes=args.shapes,
+        seed=args.seed,
+        cloud_points=args.cloud_points,
+        sdf_spacing=args.sdf_spacing,
+    )
+    t0 = time.perf_counter()
+    result = run_cross_benchmark(load_dataset(args.dataset), config, opts, _cache(args), show_progress=not args.quiet)
+    result["wall_s"] = time.perf_counter() - t0
+    return _emit(result, format_cross_table(result), args.out)
+
+
 def cmd_bench_scans(args) -> int:
     from fusereg.bench.scans import ScanBenchOptions, format_scan_table, run_scan_benchmark
     from fusereg.config import build_dataclass
@@ -617,6 +638,21 @@ def _declare_bench_match(commands) -> None:
     p.set_defaults(func=cmd_bench_match, outputs={"out": False})
 
 
+def _declare_bench_cross(commands) -> None:
+    p = commands.add_parser("cross", help="FUSE across representations: each shape as mesh, point cloud and SDF, all nine pairings")
+    p.add_argument("--dataset", required=True, help="folder of closed meshes with landmarks.json and shared vertex order (e.g. ../shared/data/faust)")
+    p.add_argument("--out", help="results JSON")
+    p.add_argument("--representations", default="mesh,pcd,sdf", help="comma-separated subset of mesh, pcd, sdf (default all three)")
+    p.add_argument("--methods", default="fuse,knn,fuse_shells", help="comma-separated matchers or refined matchers (default fuse,knn,fuse_shells)")
+    p.add_argument("--pairs", type=int, default=0, help="evaluate a seeded subset of N pairs (default: all)")
+    p.add_argument("--shapes", type=int, default=0, help="only the first N shapes (default all)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pair subset and the clouds")
+    p.add_argument("--cloud-points", type=int, default=10_000, help="samples of each point cloud (default 10000)")
+    p.add_argument("--sdf-spacing", type=float, help="SDF grid spacing in the dataset's units (default 0.008: 8 mm for bodies in metres)")
+    _add_common(p)
+    p.set_defaults(func=cmd_bench_cross, outputs={"out": False})
+
+
 def _declare_bench_scans(commands) -> None:
     p = commands.add_parser("scans", help="virtual scans of a dataset registered to a template (FUSE vs KNN, landmarks)")
     p.add_argument("--dataset", required=True, help="meshes with the template's connectivity and landmarks.json (e.g. ../shared/data/faust)")
@@ -734,6 +770,7 @@ def build_parser() -> argparse.ArgumentParser:
     bench = sub.add_parser("bench", help="benchmarks").add_subparsers(dest="bench", required=True)
     for declare in (
         _declare_bench_match,
+        _declare_bench_cross,
         _declare_bench_scans,
         _declare_bench_body,
         _declare_bench_register_pairs,
