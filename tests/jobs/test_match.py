@@ -53,6 +53,27 @@ def test_match_a_point_cloud_file_to_a_mesh_file(ellipsoid, tiny_fuse_config, tm
     assert euclidean_errors(idx, np.arange(642), mesh.vertices).mean() < 0.05
 
 
+def test_match_a_mesh_file_to_a_signed_distance_field_file_of_itself(ellipsoid, tiny_fuse_config, tmp_path):
+    from fusereg.landmarks.format import Landmarks
+    from fusereg.sdf import save_sdf, sdf_from_mesh
+    from fusereg.shapes import load_shape, save_shape
+
+    mesh, lm = ellipsoid
+    mesh_path = save_shape(mesh, tmp_path / "ellipsoid.ply")
+    sdf_path = save_sdf(sdf_from_mesh(mesh, spacing=0.06), tmp_path / "ellipsoid_sdf.npz")
+    field = load_shape(sdf_path)
+    on_field = Landmarks(lm.names, field.nearest_samples(mesh.vertices[lm.indices]))  # positions snapped onto the level set
+    out = tmp_path / "out"
+    summary = match_files(mesh_path, sdf_path, out, tiny_fuse_config, source_landmarks=lm, target_landmarks=on_field, render=False, show_progress=False)
+    assert summary["source_kind"] == "TriangleMesh" and summary["target_kind"] == "SignedDistanceField"
+    assert summary["n_target"] == len(field.points)
+    with np.load(out / "correspondence.npz") as z:
+        idx = z["target_index"]
+    # The same ellipsoid on both sides: each vertex maps to level-set samples near itself.
+    err = np.linalg.norm(field.points[idx] - mesh.vertices, axis=1) / np.ptp(mesh.vertices, axis=0).max()
+    assert err.mean() < 0.05
+
+
 def test_landmarks_are_required(capsule_dataset, tmp_path):
     with pytest.raises(ValueError, match="source_landmarks is required"):
         match_files(capsule_dataset / "capsule_0.off", capsule_dataset / "capsule_1.off", tmp_path)
