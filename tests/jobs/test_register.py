@@ -150,7 +150,8 @@ def test_the_registration_is_judged_and_says_so(registered):
     assert registered.ok and s["status"] == "ok" and s["reasons"] == [] and registered.reasons == []
     assert s["attempts"][0]["hypothesis"] == 0 and s["chosen_hypothesis"] in [a["hypothesis"] for a in s["attempts"]]
     assert all(a["status"] in ("ok", "failed") for a in s["attempts"])
-    assert set(s["checks"]) == {"mean_distance_mm", "far_share", "part_distance_mm", "uncovered_share", "one_side_share", "one_view", "unseen_share", "penetration"}
+    assert set(s["checks"]) == {"mean_distance_mm", "far_share", "misplaced_share", "part_distance_mm", "uncovered_share", "one_side_share", "one_view", "unseen_share", "penetration"}
+    assert s["checks"]["misplaced_share"] == 0  # a right fit leaves no scan point 10 cm away
     assert s["checks"]["one_side_share"] < 0.7 and s["one_view"] is False  # a body scanner sees all round
     assert s["unseen_share"] < 0.1 and "One view" not in (registered.out_dir / "report.md").read_text()
     assert s["landmarks"]["source"] == "detected" and 0 <= s["landmarks"]["confidence"] <= 1
