@@ -508,9 +508,9 @@ def _add_common(p: argparse.ArgumentParser, engine: bool = True) -> None:
 
 
 def _declare_match(commands) -> None:
-    p = commands.add_parser("match", help="match two shapes (meshes or point clouds) with FUSE")
-    p.add_argument("source")
-    p.add_argument("target")
+    p = commands.add_parser("match", help="match two shapes (meshes, point clouds or signed distance fields) with FUSE")
+    p.add_argument("source", help="mesh (.ply .obj .off .stl), point cloud (.ply .pcd .xyz .npy) or signed distance field (.npz .vti)")
+    p.add_argument("target", help="as the source")
     p.add_argument("--landmarks", required=True, help="landmarks JSON of the source (and target, unless --target-landmarks)")
     p.add_argument("--target-landmarks", help="landmarks JSON of the target")
     p.add_argument("--out", required=True, help="output folder")

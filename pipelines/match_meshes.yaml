@@ -6,14 +6,15 @@
 #   fusereg run pipelines/match_meshes.yaml --input source=A.ply --input target=B.ply \
 #       --input landmarks=landmarks.json --out out/match [--config sample_configs/preview.yaml]
 #
-# landmarks.json holds one table for both shapes or {"shapes": {stem: table}} (see fusereg.landmarks.format).
+# landmarks.json holds one table for both shapes or {"shapes": {stem: table}} (see fusereg.landmarks.format);
+# a signed distance field takes its landmarks as 3D positions, snapped onto its level-set samples.
 # The optional truth input (.npy/.txt, one target index per source point) turns on error metrics;
 # without it, meshes with identical faces (registrations) use the shared vertex index.
 name: match_meshes
 description: FUSE map between two shapes (geodesic embeddings, one flow per shape, composed map).
 inputs:
-  source: {description: source mesh or point cloud}
-  target: {description: target mesh or point cloud}
+  source: {description: "source mesh, point cloud or signed distance field (.npz with sdf, origin, spacing; .vti)"}
+  target: {description: "target mesh, point cloud or signed distance field"}
   landmarks: {description: "landmarks JSON: one table, or per-shape tables by file stem"}
   truth: {description: "optional ground truth: target index per source point (.npy or .txt)", optional: true}
 nodes:
