@@ -103,7 +103,10 @@ class CleanupConfig:
         join_gap: clusters within this distance (m) of the kept body, holding at least
             ``join_min_share`` of its points, are kept as its parts (0: off). A depth camera cuts
             a body into pieces: a thigh hidden behind a hand or a hole leaves the lower leg
-            10-20 cm from the rest, and the largest cluster alone lost a leg.
+            10-20 cm from the rest, and the largest cluster alone lost a leg; a hand held out to
+            the camera hides its forearm and floats 30 cm in front of the rest (at 25 cm it was
+            dropped, and the fit hung that arm down unseen, 80 mm from the true body). Clutter
+            kept this way is left to the fit's verdict (scan points it cannot explain).
         join_min_share: the smallest such part, as a share of the largest cluster's points.
         statistical_outliers: remove points whose mean distance to their neighbours is unusual.
         nb_neighbors: neighbours averaged by the statistical test.
@@ -143,7 +146,7 @@ class CleanupConfig:
     cluster_eps: float = 0.10  # one-view scans: an arm's occlusion shadow leaves gaps of several cm
     cluster_min_points: int = 10
     max_piece_share: float = 0.5
-    join_gap: float = 0.25
+    join_gap: float = 0.5
     join_min_share: float = 0.01
     statistical_outliers: bool = True
     nb_neighbors: int = 20

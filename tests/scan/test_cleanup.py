@@ -335,3 +335,8 @@ def test_a_body_part_beyond_a_gap_stays_and_clutter_does_not(scene):
     assert np.linalg.norm(kept.points - BLOB_CENTRE, axis=1).min() > 1.0
     alone, _ = clean_scan(points, config=dataclasses.replace(config, join_gap=0.0))
     assert survivors(alone.points, leg).mean() < 0.05
+    # A hand held out to the camera, its forearm hidden: 150 points 35 cm in front of the chest.
+    chest = BODY_CENTRE + [0.0, -BODY_AXES[1], 0.3]
+    hand = rng.normal(chest + [0.0, -0.4, 0.0], 0.025, (150, 3))
+    with_hand, _ = clean_scan(np.concatenate([scene["body"], hand]), config=config)
+    assert survivors(with_hand.points, hand).mean() > 0.95
