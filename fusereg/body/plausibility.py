@@ -226,10 +226,11 @@ def assess_fit(
     for name, mask in regions.extremities.items():
         sel = mask[nearest_vertex]
         parts[name] = mm(dist[sel].mean()) if sel.sum() >= config.min_part_points else None
+    misplaced = dist > config.misplaced_distance
     figures = {
         "mean_distance_mm": mm(dist.mean()),
         "far_share": round(float(np.mean(dist > config.far)), 4),
-        "misplaced_share": round(float(np.mean(dist > config.misplaced_distance)), 4),
+        "misplaced_share": round(float(misplaced.mean()), 4),
         "part_distance_mm": parts,
         "uncovered_share": round(float(np.mean((gap > config.far) & seen & visible) / max(visible.mean(), 1e-9)), 4),
         "one_side_share": None if facing is None else round(facing, 4),
@@ -258,9 +259,9 @@ def assess_fit(
         reasons.append(
             f"{figures['far_share']:.0%} of the scan points are more than {1000 * config.far:.0f} mm from the fitted surface (limit {config.max_far_share:.0%})"
         )
-    if float(np.mean(dist > config.misplaced_distance)) > config.max_misplaced_share:
+    if misplaced.mean() > config.max_misplaced_share:
         reasons.append(
-            f"{figures['misplaced_share']:.1%} of the scan points ({int((dist > config.misplaced_distance).sum())}) are more than "
+            f"{figures['misplaced_share']:.1%} of the scan points ({int(misplaced.sum())}) are more than "
             f"{1000 * config.misplaced_distance:.0f} mm from the fitted surface (limit {config.max_misplaced_share:.1%}): "
             "a part of the body the fit put elsewhere (a limb the scan saw raised or bent), or clutter the cleanup kept"
         )
