@@ -54,6 +54,7 @@ from fusereg.shapes import MIN_POINTS, SDF_SUFFIXES, PointCloud, TriangleMesh
 __all__ = [
     "SignedDistanceField",
     "level_set_samples",
+    "project_onto_level_set",
     "sdf_from_mesh",
     "load_sdf",
     "save_sdf",
@@ -173,6 +174,16 @@ def _node_coords(points: np.ndarray, origin: np.ndarray, spacing: np.ndarray) ->
     return (points - origin) / spacing
 
 
+def project_onto_level_set(values: np.ndarray, origin: np.ndarray, spacing: np.ndarray, points: np.ndarray, steps: int = NEWTON_STEPS) -> np.ndarray:
+    """(M, 3) ``points`` moved onto the zero set of the grid's trilinear interpolant by Newton
+    steps ``x <- x - f(x) g / |g|^2`` (no convergence check: see :func:`level_set_samples`)."""
+    x = np.array(points, dtype=np.float64).reshape(-1, 3)
+    for _ in range(steps):
+        f, g = _trilinear(values, spacing, _node_coords(x, origin, spacing))
+        x -= (f / np.maximum(np.einsum("ij,ij->i", g, g), 1e-12))[:, None] * g
+    return x
+
+
 def level_set_samples(
     values: np.ndarray, origin: np.ndarray, spacing: np.ndarray, n_points: int = SAMPLE_POINTS, what: str = "sdf"
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -202,10 +213,7 @@ def level_set_samples(
         near[tuple(lo)] |= cross
         near[tuple(hi)] |= cross
     start = origin + np.argwhere(near) * spacing
-    x = start.copy()
-    for _ in range(NEWTON_STEPS):
-        f, g = _trilinear(values, spacing, _node_coords(x, origin, spacing))
-        x = x - (f / np.maximum(np.einsum("ij,ij->i", g, g), 1e-12))[:, None] * g
+    x = project_onto_level_set(values, origin, spacing, start)
     coords = _node_coords(x, origin, spacing)
     f, g = _trilinear(values, spacing, coords)
     upper = np.array(values.shape) - 1
@@ -286,6 +294,10 @@ class SignedDistanceField(PointCloud):
     def gradient(self, points: np.ndarray) -> np.ndarray:
         """(M, 3) interpolated gradient of the field at ``points`` (M, 3)."""
         return _trilinear(self.values, self.spacing, _node_coords(np.asarray(points, dtype=np.float64), self.origin, self.spacing))[1]
+
+    def project(self, points: np.ndarray, steps: int = NEWTON_STEPS) -> np.ndarray:
+        """(M, 3) ``points`` projected onto the field's zero level set (Newton steps along the gradient)."""
+        return project_onto_level_set(self.values, self.origin, self.spacing, points, steps)
 
     def nearest_samples(self, positions: np.ndarray) -> np.ndarray:
         """(M,) index of the level-set sample nearest each of ``positions`` (M, 3): how a 3D

@@ -108,15 +108,6 @@ class Represented:
     build_s: float
 
 
-def _project_onto_level_set(sdf, points: np.ndarray, steps: int = 3) -> np.ndarray:
-    """Newton steps ``x <- x - f g / |g|^2`` onto the field's zero level set."""
-    x = np.asarray(points, dtype=np.float64).copy()
-    for _ in range(steps):
-        f, g = sdf.distance(x), sdf.gradient(x)
-        x -= (f / np.maximum((g * g).sum(axis=1), 1e-12))[:, None] * g
-    return x
-
-
 def represent(mesh: TriangleMesh, landmarks: Landmarks, kind: str, opts: CrossOptions = CrossOptions()) -> Represented:
     """``mesh`` as ``kind`` (module doc), its landmarks and vertices carried onto the result."""
     from scipy.spatial import cKDTree
@@ -138,7 +129,7 @@ def represent(mesh: TriangleMesh, landmarks: Landmarks, kind: str, opts: CrossOp
         from fusereg.sdf import DEFAULT_SPACING, sdf_from_mesh
 
         shape = sdf_from_mesh(mesh, spacing=opts.sdf_spacing or DEFAULT_SPACING, name=name)
-        carry = shape.nearest_samples(_project_onto_level_set(shape, mesh.vertices))
+        carry = shape.nearest_samples(shape.project(mesh.vertices, steps=3))
     else:
         raise ConfigError(f"representation {kind!r}; allowed: {', '.join(REPRESENTATIONS)}")
     moved = Landmarks(landmarks.names, carry[landmarks.indices])
@@ -234,16 +225,13 @@ def _summary(rows: list[dict], timings: dict, opts: CrossOptions) -> dict:
             cell = f"{s}->{t}"
             mine = [r for r in rows if r["cell"] == cell]
             summary[cell] = {m: float(np.mean([r[f"{m}_eucl"] for r in mine])) if mine else None for m in opts.methods}
-    for cell in [c for c in summary if "->" in c]:
-        errors = summary[cell]
-        best = min((errors[m] for m in fuse_methods if errors.get(m) is not None), default=None)
-        extra = {"best_fuse": best}
-        if best is not None and errors.get("knn"):
-            extra["fuse_over_knn"] = best / errors["knn"]
-        mesh_best = summary.get("mesh->mesh", {}).get("best_fuse") if cell != "mesh->mesh" else None
-        if "sdf" in cell and best is not None and mesh_best:
-            extra["over_mesh"] = best / mesh_best
-        summary[cell] = {**errors, **extra}
+    best = {cell: min((e[m] for m in fuse_methods if e.get(m) is not None), default=None) for cell, e in summary.items()}
+    for cell, errors in summary.items():
+        errors["best_fuse"] = best[cell]
+        if best[cell] is not None and errors.get("knn"):
+            errors["fuse_over_knn"] = best[cell] / errors["knn"]
+        if "sdf" in cell and best[cell] is not None and best.get("mesh->mesh"):
+            errors["over_mesh"] = best[cell] / best["mesh->mesh"]
     sdf = [v for (_, kind), v in timings.items() if kind == "sdf"]
     summary["sdf_build_s"] = median([v["build_s"] for v in sdf])
     summary["sdf_embed_s"] = median([v["embed_s"] for v in sdf])
