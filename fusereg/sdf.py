@@ -224,10 +224,14 @@ def level_set_samples(
         & (coords >= 0).all(axis=1)
         & (coords <= upper).all(axis=1)
     )
+    slope = float(np.median(np.linalg.norm(g, axis=1))) if len(g) else 0.0
     x = x[ok]
     log.debug("%s: %d of %d level-set candidates converged", what, len(x), len(start))
     if len(x) < MIN_POINTS:
-        raise ShapeError(f"{what}: only {len(x)} points found on the zero level set, fewer than the {MIN_POINTS} fusereg needs (a grid too coarse for the surface?)")
+        raise ShapeError(
+            f"{what}: only {len(x)} points found on the zero level set, fewer than the {MIN_POINTS} fusereg needs: a grid too coarse for the "
+            f"surface, or distances and spacing in different units (a distance field's gradient is 1, this one's {slope:.3g})"
+        )
     if len(x) > n_points:
         # Farthest-point thinning (deterministic from the first candidate): even spacing, which
         # the cloud Laplacian and the flows' uniform training samples both assume.

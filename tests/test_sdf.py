@@ -156,6 +156,15 @@ def test_too_coarse_a_grid_and_a_3d_npy_are_refused(tmp_path):
         load_shape(tmp_path / "grid.npy")
 
 
+def test_distances_and_spacing_in_different_units_are_refused(tmp_path):
+    # Distances in metres on a grid whose origin and spacing were written in millimetres: the
+    # field's slope is 1/1000, no sample converges, and the message says why.
+    values, origin, h = _sphere_grid(0.1)
+    np.savez(tmp_path / "mm.npz", sdf=values, origin=origin * 1000, spacing=h * 1000)
+    with pytest.raises(ShapeError, match="mm.npz.*different units.*gradient is 1, this one's 0.00099"):
+        load_shape(tmp_path / "mm.npz")
+
+
 def test_vti_without_the_sdf_array_is_refused(tmp_path):
     import pyvista as pv
 
