@@ -67,11 +67,14 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: Level-set samples kept after thinning. A FAUST body (1.8 m², mesh edges of 17 mm) at 15k
-#: samples has them 9 mm apart, about the default grid spacing, denser than the mesh's 6890
-#: vertices; 10k and 20k gave the same geodesic and embedding agreement with the mesh at 10 mm
-#: (2.2 / 2.2 / 2.6 % geodesic error), and the embedding takes under a second at 15k.
-SAMPLE_POINTS = 15000
+#: Level-set samples kept after thinning. A FAUST body (1.8 m², mesh edges of 17 mm) at 25k
+#: samples has them 8 mm apart, about the default grid spacing, denser than the mesh's 6890
+#: vertices. 10k, 15k and 20k gave the same geodesic and embedding agreement with the mesh at
+#: 10 mm (2.2 / 2.2 / 2.6 % geodesic error); what more samples buy is the refinement, whose
+#: point-cloud Laplacian is the SDF's weak part: shells-refined sdf -> sdf error on 6 FAUST pairs
+#: (tr_reg_000/003/011/022) 0.0148 at 7k, 0.0122 at 15k, 0.0115 at 25k, 0.0113 at 40k (better
+#: on all six pairs from 15k to 25k), for an eigenbasis of 10 s instead of 6 s (17 s at 40k).
+SAMPLE_POINTS = 25000
 
 #: Grid spacing of :func:`sdf_from_mesh` in the mesh's units: 8 mm, for bodies in metres (see
 #: :func:`sdf_from_mesh` for the measurements that chose it).
@@ -324,7 +327,7 @@ def sdf_from_mesh(mesh: TriangleMesh, spacing: float = DEFAULT_SPACING, padding:
         name: the field's name (default: the mesh's).
 
     Measured on ../shared/data/faust tr_reg_000 (this 2-core machine, busy with a benchmark, so
-    times vary by 2x; build = grid + samples, embed = geodesics and GFE of the 15k samples;
+    times vary by 2x; build = grid + samples, embed = geodesics and GFE of the samples (15k then);
     geodesic error against the mesh's; "identity" = mean 3D distance, over the extent, from
     each mesh vertex to the SDF sample nearest it in embedding space):
 
@@ -337,7 +340,7 @@ def sdf_from_mesh(mesh: TriangleMesh, spacing: float = DEFAULT_SPACING, padding:
     6 mm    20 s    0.7 s           (tr_reg_047: no better than 8 mm)
     ======= ======= ===== ========= ======== ====================================
 
-    For comparison, 15k uniform samples of the mesh as a cloud with the mesh's normals give
+    For comparison (at 15k), 15k uniform samples of the mesh as a cloud with the mesh's normals give
     0.0173 identity error: at 8 mm the SDF is as good an input as a clean cloud.
     """
     import open3d as o3d  # lazy: heavy import

@@ -9,7 +9,7 @@ from scipy.spatial import cKDTree
 
 from fusereg.errors import ShapeError
 from fusereg.geodesics import HeatGeodesicSolver
-from fusereg.sdf import DEFAULT_SPACING, SignedDistanceField, level_set_mesh, save_sdf, sdf_from_mesh
+from fusereg.sdf import DEFAULT_SPACING, SAMPLE_POINTS, SignedDistanceField, level_set_mesh, save_sdf, sdf_from_mesh
 from fusereg.shapes import PointCloud, Shape, SurfaceSamples, load_shape, save_shape
 
 H = 0.08  # sphere grid spacing (unit sphere)
@@ -197,7 +197,7 @@ def test_faust_sdf_samples_lie_on_the_mesh(faust_pair):
     import open3d as o3d
 
     mesh, sdf, _ = faust_pair
-    assert len(sdf.points) == 15000 and sdf.spacing.tolist() == [DEFAULT_SPACING] * 3
+    assert len(sdf.points) == SAMPLE_POINTS and sdf.spacing.tolist() == [DEFAULT_SPACING] * 3
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(mesh.vertices.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
     d = scene.compute_distance(o3d.core.Tensor(sdf.points.astype(np.float32))).numpy() / DEFAULT_SPACING
