@@ -642,7 +642,7 @@ def _declare_bench_cross(commands) -> None:
     p = commands.add_parser("cross", help="FUSE across representations: each shape as mesh, point cloud and SDF, all nine pairings")
     p.add_argument("--dataset", required=True, help="folder of closed meshes with landmarks.json and shared vertex order (e.g. ../shared/data/faust)")
     p.add_argument("--out", help="results JSON")
-    p.add_argument("--representations", default="mesh,pcd,sdf", help="comma-separated subset of mesh, pcd, sdf (default all three)")
+    p.add_argument("--representations", default="mesh,pcd,sdf", help="comma-separated subset of mesh, remesh, pcd, sdf (default mesh,pcd,sdf; remesh: the mesh with other triangles, a mesh pair without a shared triangulation)")
     p.add_argument("--methods", default="fuse,knn,fuse_shells", help="comma-separated matchers or refined matchers (default fuse,knn,fuse_shells)")
     p.add_argument("--pairs", type=int, default=0, help="evaluate a seeded subset of N pairs (default: all)")
     p.add_argument("--shapes", type=int, default=0, help="only the first N shapes (default all)")

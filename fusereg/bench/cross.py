@@ -4,6 +4,10 @@ Each dataset shape (a mesh whose vertices carry the dataset's ground truth) is g
 representations (:func:`represent`):
 
 - ``mesh``: the mesh itself;
+- ``remesh`` (not in the default set): the same surface with other triangles: Open3D's Loop
+  subdivision, then quadric decimation back to the mesh's face count. FAUST's registrations share
+  one triangulation, so their cotangent Laplacians are alike to the last triangle and mesh ->
+  mesh is flattered: this cell measures a mesh pair without that help;
 - ``pcd``: a fresh uniform sampling of its surface (``cloud_points``, 10k, seeded; not its
   vertices) with isotropic Gaussian noise of ``cloud_noise`` times the shape's largest extent
   (0.05 %: about 0.9 mm on a FAUST body), and normals estimated from the points alone
@@ -11,7 +15,7 @@ representations (:func:`represent`):
 - ``sdf``: its signed distance field (:func:`fusereg.sdf.sdf_from_mesh`, the default 8 mm grid
   and its 25k level-set samples).
 
-All nine source -> target pairings run on every pair (source before target in name order), for
+All source -> target pairings (nine for the default three) run on every pair (source before target in name order), for
 each method: a matcher of :data:`fusereg.correspondence.maps.MATCHERS` (``fuse``, ``knn``) or one
 refined, ``<matcher>_<refiner>`` (``fuse_shells``). Errors are measured on the original mesh
 vertices, so every cell is scored on the same points: each source vertex is carried onto the
@@ -23,7 +27,8 @@ distance to the true vertex over the target mesh's largest extent, as ``bench ma
 ``summary``: ``"SRC->TGT"`` -> ``{method: mean error}`` for the nine cells; ``sdf_build_s`` and
 ``sdf_embed_s`` (build + geodesics + GFE) medians per shape; ``pair_s`` -> method -> median map
 seconds; per cell ``fuse_over_knn`` (best FUSE method over nearest neighbour) and, for the cells
-with an SDF, ``over_mesh`` (best FUSE over the mesh -> mesh cell's).
+with an SDF, ``over_mesh`` (best FUSE over the mesh -> mesh cell's) and, when ``remesh`` runs,
+``over_remesh`` (over the remesh -> remesh cell's).
 """
 
 from __future__ import annotations
@@ -46,11 +51,13 @@ from fusereg.landmarks.format import Landmarks
 from fusereg.progress import progress
 from fusereg.shapes import PointCloud, TriangleMesh
 
-__all__ = ["REPRESENTATIONS", "CrossOptions", "Represented", "represent", "run_cross_benchmark", "format_cross_table"]
+__all__ = ["REPRESENTATIONS", "DEFAULT_REPRESENTATIONS", "CrossOptions", "Represented", "represent", "run_cross_benchmark", "format_cross_table"]
 
 log = logging.getLogger(__name__)
 
-REPRESENTATIONS = ("mesh", "pcd", "sdf")
+#: Representations :func:`represent` builds; the benchmark runs :data:`DEFAULT_REPRESENTATIONS` unless told.
+REPRESENTATIONS = ("mesh", "remesh", "pcd", "sdf")
+DEFAULT_REPRESENTATIONS = ("mesh", "pcd", "sdf")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,7 +75,7 @@ class CrossOptions:
         sdf_spacing: the SDF grid's spacing (the dataset's units; None: :data:`fusereg.sdf.DEFAULT_SPACING`).
     """
 
-    representations: tuple[str, ...] = REPRESENTATIONS
+    representations: tuple[str, ...] = DEFAULT_REPRESENTATIONS
     methods: tuple[str, ...] = ("fuse", "knn", "fuse_shells")
     pairs: int = 0
     max_shapes: int = 0
@@ -116,7 +123,10 @@ def represent(mesh: TriangleMesh, landmarks: Landmarks, kind: str, opts: CrossOp
     name = f"{mesh.name}_{kind}"
     if kind == "mesh":
         return Represented(mesh, landmarks, np.arange(len(mesh.vertices)), 0.0)
-    if kind == "pcd":
+    if kind == "remesh":
+        shape = remesh(mesh, name)
+        carry = cKDTree(shape.vertices).query(mesh.vertices)[1]
+    elif kind == "pcd":
         from fusereg.geometry.differential import outward_normals
 
         # Seeded by the shape's name too, so every shape gets its own sampling.
@@ -134,6 +144,17 @@ def represent(mesh: TriangleMesh, landmarks: Landmarks, kind: str, opts: CrossOp
         raise ConfigError(f"representation {kind!r}; allowed: {', '.join(REPRESENTATIONS)}")
     moved = Landmarks(landmarks.names, carry[landmarks.indices])
     return Represented(shape, moved, np.asarray(carry, dtype=np.int64), time.perf_counter() - t0)
+
+
+def remesh(mesh: TriangleMesh, name: str | None = None) -> TriangleMesh:
+    """The surface of ``mesh`` with other triangles (the ``remesh`` representation): one Loop
+    subdivision, then quadric decimation back to its face count (deterministic)."""
+    import open3d as o3d  # lazy: heavy import
+
+    m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(mesh.vertices), o3d.utility.Vector3iVector(mesh.faces))
+    m = m.subdivide_loop(number_of_iterations=1).simplify_quadric_decimation(len(mesh.faces))
+    m.remove_unreferenced_vertices()
+    return TriangleMesh(np.asarray(m.vertices, dtype=np.float64), np.asarray(m.triangles, dtype=np.int64), name=name or f"{mesh.name}_remesh")
 
 
 def _select_pairs(dataset: Dataset, names: list[str], opts: CrossOptions) -> list[tuple[str, str]]:
@@ -230,8 +251,10 @@ def _summary(rows: list[dict], timings: dict, opts: CrossOptions) -> dict:
         errors["best_fuse"] = best[cell]
         if best[cell] is not None and errors.get("knn"):
             errors["fuse_over_knn"] = best[cell] / errors["knn"]
-        if "sdf" in cell and best[cell] is not None and best.get("mesh->mesh"):
-            errors["over_mesh"] = best[cell] / best["mesh->mesh"]
+        if "sdf" in cell and best[cell] is not None:
+            for ref, key in (("mesh->mesh", "over_mesh"), ("remesh->remesh", "over_remesh")):
+                if best.get(ref):
+                    errors[key] = best[cell] / best[ref]
     sdf = [v for (_, kind), v in timings.items() if kind == "sdf"]
     summary["sdf_build_s"] = median([v["build_s"] for v in sdf])
     summary["sdf_embed_s"] = median([v["embed_s"] for v in sdf])
