@@ -49,6 +49,7 @@ from pathlib import Path
 import numpy as np
 
 from fusereg.errors import ShapeError
+from fusereg.geometry.topology import edge_face_counts
 from fusereg.shapes import MIN_POINTS, SDF_SUFFIXES, PointCloud, TriangleMesh
 
 __all__ = [
@@ -62,6 +63,7 @@ __all__ = [
     "SDF_SUFFIXES",
     "SAMPLE_POINTS",
     "DEFAULT_SPACING",
+    "FLIP_SHARE",
     "MIN_GRID",
 ]
 
@@ -75,6 +77,11 @@ log = logging.getLogger(__name__)
 #: (tr_reg_000/003/011/022) 0.0148 at 7k, 0.0122 at 15k, 0.0115 at 25k, 0.0113 at 40k (better
 #: on all six pairs from 15k to 25k), for an eigenbasis of 10 s instead of 6 s (17 s at 40k).
 SAMPLE_POINTS = 25000
+
+#: Largest number of isolated sign flips repaired, as a share of the grid's sign changes along x
+#: (about its surface nodes); more is not flips but a grid whose distances are not in its
+#: spacing's units, left to the slope check.
+FLIP_SHARE = 0.01
 
 #: Grid spacing of :func:`sdf_from_mesh` in the mesh's units: 8 mm, for bodies in metres (see
 #: :func:`sdf_from_mesh` for the measurements that chose it).
@@ -130,7 +137,32 @@ def _check_grid(values, origin, spacing, what: str) -> tuple[np.ndarray, np.ndar
         # The other sign convention would turn every normal inward (and the front/back
         # orientation channel with them): refuse rather than guess.
         raise ShapeError(f"{what}: most of the grid's border is negative; fusereg reads negative as inside and positive as outside (negate the grid?)")
-    return values, origin, spacing
+    return _repair_sign_flips(values, spacing, what), origin, spacing
+
+
+def _repair_sign_flips(values: np.ndarray, spacing: np.ndarray, what: str) -> np.ndarray:
+    """``values`` with isolated sign flips undone: a node whose six neighbours all have the other
+    sign and whose distance exceeds a spacing cannot be a distance (its neighbours are within a
+    spacing of it, so they would share its sign). One ray grazing an edge makes such a node when
+    a field is built by ray parity; left alone, it is a bubble of zero level set far from the
+    surface, which would be sampled. Only when they are rare (:data:`FLIP_SHARE` of the surface
+    nodes): many is a field whose distances are not in its spacing's units."""
+    sign = values < 0
+    alone = np.ones(values.shape, dtype=bool)  # beyond the border counts as the other sign
+    for axis in range(3):
+        lo, hi = [slice(None)] * 3, [slice(None)] * 3
+        lo[axis], hi[axis] = slice(None, -1), slice(1, None)
+        differs = sign[tuple(lo)] != sign[tuple(hi)]
+        alone[tuple(lo)] &= differs
+        alone[tuple(hi)] &= differs
+    flipped = alone & (np.abs(values) > float(spacing.max()))
+    count = int(flipped.sum())
+    if not count or count > FLIP_SHARE * max(1, np.count_nonzero(np.diff(sign, axis=0))):
+        return values
+    log.warning("%s: %d isolated grid node(s) with the wrong sign (a distance over a spacing, every neighbour's sign the other); sign flipped back", what, count)
+    values = values.copy()
+    values[flipped] = -values[flipped]
+    return values
 
 
 def _trilinear(values: np.ndarray, spacing: np.ndarray, coords: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -318,8 +350,8 @@ def sdf_from_mesh(mesh: TriangleMesh, spacing: float = DEFAULT_SPACING, padding:
     """The signed distance field of a closed mesh on a regular grid (Open3D's ``RaycastingScene``).
 
     Args:
-        mesh: a closed (watertight) triangle mesh; the sign comes from counting ray crossings,
-            so holes or self-intersections flip it locally.
+        mesh: a closed (watertight) triangle mesh, else refused; the sign comes from counting
+            ray crossings (majority of three rays), so self-intersections flip it locally.
         spacing: grid spacing in the mesh's units (:data:`DEFAULT_SPACING`, 10 mm for bodies in
             metres).
         padding: nodes of margin beyond the mesh's bounding box on every side.
@@ -347,6 +379,12 @@ def sdf_from_mesh(mesh: TriangleMesh, spacing: float = DEFAULT_SPACING, padding:
 
     if not spacing > 0:
         raise ShapeError(f"{mesh.name}: spacing must be > 0, got {spacing}")
+    open_edges = int((edge_face_counts(mesh.faces)[1] == 1).sum())
+    if open_edges:  # ray parity has no inside to count for an open surface: signs would be noise
+        raise ShapeError(
+            f"{mesh.name}: not closed ({open_edges} open edge(s), in only one triangle, rim its holes); a signed distance field needs "
+            "a closed mesh: close or repair it first (e.g. trimesh's fill_holes, or a watertight remesh), or match the mesh itself"
+        )
     v = mesh.vertices
     origin = v.min(axis=0) - padding * spacing
     counts = np.ceil((v.max(axis=0) + padding * spacing - origin) / spacing).astype(int) + 1
@@ -355,7 +393,10 @@ def sdf_from_mesh(mesh: TriangleMesh, spacing: float = DEFAULT_SPACING, padding:
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(v.astype(np.float32)), o3d.core.Tensor(mesh.faces.astype(np.uint32)))
     # float32 inside Open3D: 1e-7 relative, far below any spacing used here.
-    values = scene.compute_signed_distance(o3d.core.Tensor(grid.reshape(-1, 3).astype(np.float32))).numpy().reshape(grid.shape[:3])
+    # Signs by a majority of three rays: one ray grazing an edge or a vertex flips a node's sign
+    # (13 nodes of tr_reg_016 at 5 mm, none with three rays; same time).
+    query = o3d.core.Tensor(grid.reshape(-1, 3).astype(np.float32))
+    values = scene.compute_signed_distance(query, nsamples=3).numpy().reshape(grid.shape[:3])
     return SignedDistanceField(values=values.astype(np.float64), origin=origin, spacing=spacing, n_points=n_points, name=name or mesh.name)
 
 

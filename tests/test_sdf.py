@@ -165,6 +165,31 @@ def test_distances_and_spacing_in_different_units_are_refused(tmp_path):
         load_shape(tmp_path / "mm.npz")
 
 
+@pytest.mark.parametrize("where", [(0.0, 0.0, 1.2), (0.5, -0.6, 0.0), (1.25, 0.0, 0.0)])
+def test_an_isolated_sign_flip_leaves_no_samples_off_the_surface(caplog, where):
+    # One ray grazing an edge flips a node's sign when a field is made: a bubble of zero level
+    # set around it (outside the unit sphere, inside it, at the grid's border), which must not
+    # become samples.
+    values, origin, h = _sphere_grid()
+    i = tuple(np.round((np.array(where) - origin) / h).astype(int))
+    assert abs(values[i]) > 1.5 * h
+    given = values.copy()
+    values[i] = -values[i]
+    with caplog.at_level("WARNING", logger="fusereg.sdf"):
+        field = SignedDistanceField(values=values, origin=origin, spacing=h, n_points=1500, name="flipped")
+    assert np.abs(np.linalg.norm(field.points, axis=1) - 1).max() < 0.02 * H
+    assert "flipped: 1 isolated grid node(s) with the wrong sign" in caplog.text
+    assert np.array_equal(field.values, given) and values[i] != given[i]  # repaired, the caller's array untouched
+
+
+def test_an_open_mesh_gets_no_signed_distance_field(sphere):
+    from fusereg.shapes import TriangleMesh
+
+    holed = TriangleMesh(sphere.vertices, sphere.faces[1:], name="holed")
+    with pytest.raises(ShapeError, match=r"holed: not closed \(3 open edge\(s\).*needs a closed mesh"):
+        sdf_from_mesh(holed, spacing=0.1)
+
+
 def test_vti_without_the_sdf_array_is_refused(tmp_path):
     import pyvista as pv
 
