@@ -69,14 +69,15 @@ __all__ = [
 
 log = logging.getLogger(__name__)
 
-#: Level-set samples kept after thinning. A FAUST body (1.8 m², mesh edges of 17 mm) at 25k
-#: samples has them 8 mm apart, about the default grid spacing, denser than the mesh's 6890
-#: vertices. 10k, 15k and 20k gave the same geodesic and embedding agreement with the mesh at
-#: 10 mm (2.2 / 2.2 / 2.6 % geodesic error); what more samples buy is the refinement, whose
-#: point-cloud Laplacian is the SDF's weak part: shells-refined sdf -> sdf error on 6 FAUST pairs
-#: (tr_reg_000/003/011/022) 0.0148 at 7k, 0.0122 at 15k, 0.0115 at 25k, 0.0113 at 40k (better
-#: on all six pairs from 15k to 25k), for an eigenbasis of 10 s instead of 6 s (17 s at 40k).
-SAMPLE_POINTS = 25000
+#: Level-set samples kept after thinning. A FAUST body (1.8 m², mesh edges of 17 mm) at 15k
+#: samples has them 9 mm apart, about the default grid spacing, denser than the mesh's 6890
+#: vertices; 10k and 20k gave the same geodesic and embedding agreement with the mesh at 10 mm
+#: (2.2 / 2.2 / 2.6 % geodesic error). More samples help the refinement, whose point-cloud
+#: Laplacian is the field's weak part, but little for their cost: shells-refined sdf -> sdf on 6
+#: FAUST pairs 0.0148 at 7k, 0.0122 at 15k, 0.0115 at 25k, 0.0113 at 40k; on all 45 pairs 25k
+#: gave 0.0246 against 0.0242 (better on 33 of the 36 pairs without tr_reg_016's joined hands,
+#: 0.0146 vs 0.0153; worse on its 9) for refined maps of 11.8 s instead of 4.6 s.
+SAMPLE_POINTS = 15000
 
 #: Largest number of isolated sign flips repaired, as a share of the grid's sign changes along x
 #: (about its surface nodes); more is not flips but a grid whose distances are not in its
@@ -359,7 +360,7 @@ def sdf_from_mesh(mesh: TriangleMesh, spacing: float = DEFAULT_SPACING, padding:
         name: the field's name (default: the mesh's).
 
     Measured on ../shared/data/faust tr_reg_000 (this 2-core machine, busy with a benchmark, so
-    times vary by 2x; build = grid + samples, embed = geodesics and GFE of the samples (15k then);
+    times vary by 2x; build = grid + samples, embed = geodesics and GFE of the 15k samples;
     geodesic error against the mesh's; "identity" = mean 3D distance, over the extent, from
     each mesh vertex to the SDF sample nearest it in embedding space):
 
@@ -372,7 +373,7 @@ def sdf_from_mesh(mesh: TriangleMesh, spacing: float = DEFAULT_SPACING, padding:
     6 mm    20 s    0.7 s           (tr_reg_047: no better than 8 mm)
     ======= ======= ===== ========= ======== ====================================
 
-    For comparison (at 15k), 15k uniform samples of the mesh as a cloud with the mesh's normals give
+    For comparison, 15k uniform samples of the mesh as a cloud with the mesh's normals give
     0.0173 identity error: at 8 mm the SDF is as good an input as a clean cloud.
     """
     import open3d as o3d  # lazy: heavy import

@@ -13,7 +13,7 @@ representations (:func:`represent`):
   (0.05 %: about 0.9 mm on a FAUST body), and normals estimated from the points alone
   (:func:`fusereg.geometry.differential.outward_normals`), as a raw cloud file would come;
 - ``sdf``: its signed distance field (:func:`fusereg.sdf.sdf_from_mesh`, the default 8 mm grid
-  and its 25k level-set samples).
+  and its 15k level-set samples).
 
 All source -> target pairings (nine for the default three) run on every pair (source before target in name order), for
 each method: a matcher of :data:`fusereg.correspondence.maps.MATCHERS` (``fuse``, ``knn``) or one
