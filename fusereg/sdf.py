@@ -353,7 +353,7 @@ def sdf_from_mesh(mesh: TriangleMesh, spacing: float = DEFAULT_SPACING, padding:
     Args:
         mesh: a closed (watertight) triangle mesh, else refused; the sign comes from counting
             ray crossings (majority of three rays), so self-intersections flip it locally.
-        spacing: grid spacing in the mesh's units (:data:`DEFAULT_SPACING`, 10 mm for bodies in
+        spacing: grid spacing in the mesh's units (:data:`DEFAULT_SPACING`, 8 mm for bodies in
             metres).
         padding: nodes of margin beyond the mesh's bounding box on every side.
         n_points: level-set samples kept.

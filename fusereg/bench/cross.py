@@ -15,8 +15,8 @@ representations (:func:`represent`):
 - ``sdf``: its signed distance field (:func:`fusereg.sdf.sdf_from_mesh`, the default 8 mm grid
   and its 15k level-set samples).
 
-All source -> target pairings (nine for the default three) run on every pair (source before target in name order), for
-each method: a matcher of :data:`fusereg.correspondence.maps.MATCHERS` (``fuse``, ``knn``) or one
+All source -> target pairings (nine of the default three) run on every pair (source before
+target in name order), for each method: a matcher of :data:`fusereg.correspondence.maps.MATCHERS` (``fuse``, ``knn``) or one
 refined, ``<matcher>_<refiner>`` (``fuse_shells``). Errors are measured on the original mesh
 vertices, so every cell is scored on the same points: each source vertex is carried onto the
 source representation's samples (itself on the mesh, its nearest sample on the cloud, its
