@@ -75,8 +75,9 @@ log = logging.getLogger(__name__)
 #: (2.2 / 2.2 / 2.6 % geodesic error). More samples help the refinement, whose point-cloud
 #: Laplacian is the field's weak part, but little for their cost: shells-refined sdf -> sdf on 6
 #: FAUST pairs 0.0148 at 7k, 0.0122 at 15k, 0.0115 at 25k, 0.0113 at 40k; on all 45 pairs 25k
-#: gave 0.0246 against 0.0242 (better on 33 of the 36 pairs without tr_reg_016's joined hands,
-#: 0.0146 vs 0.0153; worse on its 9) for refined maps of 11.8 s instead of 4.6 s.
+#: gave 0.0246 against 0.0242 (2026-12-18, signs by one ray), better on 33 of the 36 pairs
+#: without tr_reg_016's joined hands (0.0146 vs 0.0153) and worse on its 9, for refined maps of
+#: 11.8 s instead of 4.6 s. With signs by three rays, 15k gives 0.0246 (2026-12-21).
 SAMPLE_POINTS = 15000
 
 #: Largest number of isolated sign flips repaired, as a share of the grid's sign changes along x
