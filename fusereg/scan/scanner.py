@@ -35,12 +35,23 @@ Truth
     position, :meth:`VirtualScan.truth_points` evaluates it on *any* mesh with the same faces:
     a scan of one FAUST registration has known correspondence to every other FAUST shape.
 
+Kinds
+    The degradations above are those of kind ``"rays"`` (the default). Profiles of kind
+    ``"depth"`` and ``"fusion"`` cast the same rays and apply 1-3, then model a time-of-flight
+    depth sensor instead of 4 (flying pixels, depth-dependent noise, quantization, camera pose
+    errors; ``"fusion"`` fuses the frames as a TSDF and keeps the mesh's vertices), then 5-6;
+    see :mod:`fusereg.scan.capture`. A ``garment_offset`` (any kind) scans the body pushed out by
+    a loose garment.
+
 Profiles
     :data:`PROFILES` holds ``"body_scanner"`` (8 views around, ~1 mm noise, little dropout, no
     holes: about 49k points on FAUST tr_reg_000) and ``"depth_camera"`` (one frontal view, 5 mm
-    noise, grazing dropout, three holes: about 14k points). Outliers and the floor are off in
-    both; switch them on with ``dataclasses.replace(profile, ...)`` or the keyword arguments of
-    :func:`scan_mesh`. All lengths are metres.
+    noise, grazing dropout, three holes: about 14k points); outliers and the floor are off in
+    both. The Kinect v2-like ``"kinect_view"`` (one frontal depth frame, ~15k points on an Anny
+    body), ``"multi_camera"`` (six miscalibrated depth cameras and a floor, ~240k points) and
+    ``"kinect_fusion"`` (36 frames around, fused: ~50k vertices) have their noise tuned against
+    real captures of the same kinds. Change any with ``dataclasses.replace(profile, ...)`` or the
+    keyword arguments of :func:`scan_mesh`. All lengths are metres.
 """
 
 from __future__ import annotations
@@ -55,11 +66,13 @@ from pathlib import Path
 import numpy as np
 
 from fusereg.errors import ConfigError, FuseregError, ShapeError
-from fusereg.geometry.differential import face_normals, unit
+from fusereg.geometry.differential import face_normals, unit, vertex_normals
+from fusereg.scan import capture
 from fusereg.shapes import PointCloud, TriangleMesh, surface_points
 from fusereg.tolerances import NONZERO, TINY
 
 __all__ = [
+    "KINDS",
     "PROFILES",
     "ScannerProfile",
     "VirtualScan",
@@ -102,6 +115,37 @@ class ScannerProfile:
         floor_extent: side of the square floor, centred under the body (m, > 0).
         floor_gap: floor height below the body's lowest point (m, >= 0).
         max_points: keep at most this many points (a seeded uniform subset); None keeps all.
+        kind: how the views become a cloud, one of :data:`KINDS`: ``"rays"`` (each ray's hit,
+            the degradations above), ``"depth"`` (time-of-flight depth frames with flying pixels
+            and per-camera pose errors, merged) or ``"fusion"`` (those frames fused as a TSDF,
+            the mesh's vertices); see :mod:`fusereg.scan.capture`. The fields below marked
+            *depth* apply to ``"depth"`` and ``"fusion"``, *fusion* to ``"fusion"`` only; a kind
+            refuses fields it does not use unless they keep their defaults.
+        garment_offset: loose clothing: the scanned surface is the body pushed out along its
+            vertex normals by this much (m, >= 0), which joins limbs closer than twice the offset
+            (legs pressed together, arms against the torso); the truth stays on the body (the
+            garment's triangle and barycentric, evaluated on the body).
+        noise_depth: *depth* time-of-flight noise growing with depth z: adds ``noise_depth *
+            z^2`` to ``noise_sigma`` (m per m^2, >= 0).
+        noise_grazing: *depth* noise growing at grazing angles theta: adds ``noise_grazing *
+            (theta / (90 deg - theta))^2`` (m, >= 0).
+        depth_step: *depth* depth quantization (m, >= 0; 0 keeps it continuous).
+        flying_pixels: *depth* probability that the far pixel of a depth edge returns a mixed
+            depth between the two surfaces, in [0, 1].
+        background_distance: *depth* pixels that see no surface see a background this far behind
+            the body's centre (m, > 0): flying pixels reach towards it.
+        calibration_shift: *depth* each camera's pose is off by a translation of this length
+            (m, >= 0) along a seeded random direction ...
+        calibration_angle_deg: *depth* ... and by a rotation of this angle about a seeded random
+            axis through the body's centre, in [0, 180).
+        drift_shift: *depth* RMS translation (m, >= 0) that a random walk of the camera pose
+            reaches at the last frame (Kinect Fusion tracking drift); frame 0 is exact.
+        drift_angle_deg: *depth* the same walk's RMS rotation at the last frame, in [0, 180).
+        truth_radius: *depth* a point no single ray gives (flying pixel, fused vertex) takes the
+            nearest surface point as its truth when it is within this distance (m, > 0), else
+            none (triangle -1, not body).
+        voxel_size: *fusion* TSDF voxel edge (m, > 0).
+        tsdf_trunc: *fusion* TSDF truncation distance (m, >= ``voxel_size``).
     """
 
     name: str = "custom"
@@ -123,6 +167,20 @@ class ScannerProfile:
     floor_extent: float = 2.0
     floor_gap: float = 0.002
     max_points: int | None = None
+    kind: str = "rays"
+    garment_offset: float = 0.0
+    noise_depth: float = 0.0
+    noise_grazing: float = 0.0
+    depth_step: float = 0.0
+    flying_pixels: float = 0.0
+    background_distance: float = 0.5
+    calibration_shift: float = 0.0
+    calibration_angle_deg: float = 0.0
+    drift_shift: float = 0.0
+    drift_angle_deg: float = 0.0
+    truth_radius: float = 0.03
+    voxel_size: float = 0.006
+    tsdf_trunc: float = 0.024
 
     def __post_init__(self):
         def fail(field: str, requirement: str):
@@ -169,6 +227,19 @@ class ScannerProfile:
             "outlier_margin": (0, math.inf, True, False),
             "floor_extent": (0, math.inf, False, False),
             "floor_gap": (0, math.inf, True, False),
+            "garment_offset": (0, math.inf, True, False),
+            "noise_depth": (0, math.inf, True, False),
+            "noise_grazing": (0, math.inf, True, False),
+            "depth_step": (0, math.inf, True, False),
+            "flying_pixels": (0, 1, True, True),
+            "background_distance": (0, math.inf, False, False),
+            "calibration_shift": (0, math.inf, True, False),
+            "calibration_angle_deg": (0, 180, True, False),
+            "drift_shift": (0, math.inf, True, False),
+            "drift_angle_deg": (0, 180, True, False),
+            "truth_radius": (0, math.inf, False, False),
+            "voxel_size": (0, math.inf, False, False),
+            "tsdf_trunc": (0, math.inf, False, False),
         }
         for field, (low, high, low_in, high_in) in ranges.items():
             v = number(field)
@@ -183,6 +254,14 @@ class ScannerProfile:
         object.__setattr__(self, "hole_radius", (lo, hi))
         if not isinstance(self.floor, bool):
             fail("floor", "must be True or False")
+        if self.kind not in KINDS:
+            fail("kind", f"must be one of {', '.join(KINDS)}")
+        if self.tsdf_trunc < self.voxel_size:
+            fail("tsdf_trunc", f"must be >= voxel_size = {self.voxel_size!r}")
+        defaults = _field_defaults()
+        for field in (*_DEPTH_FIELDS, *_FUSION_FIELDS):
+            if field not in _KIND_FIELDS[self.kind] and getattr(self, field) != defaults[field]:
+                fail(field, f"is not used by kind {self.kind!r} and must keep its default {defaults[field]!r}")
 
     def azimuths(self) -> np.ndarray:
         """(V,) camera azimuths in degrees (``azimuths_deg``, or evenly around from the front)."""
@@ -190,6 +269,42 @@ class ScannerProfile:
             return np.asarray(self.azimuths_deg, dtype=np.float64)
         return 360.0 * np.arange(self.n_views) / self.n_views
 
+
+def _field_defaults() -> dict:
+    return {f.name: f.default for f in dataclasses.fields(ScannerProfile)}
+
+
+#: The ways a profile turns its views into a cloud (:attr:`ScannerProfile.kind`).
+KINDS = ("rays", "depth", "fusion")
+_DEPTH_FIELDS = (
+    "noise_depth",
+    "noise_grazing",
+    "depth_step",
+    "flying_pixels",
+    "background_distance",
+    "calibration_shift",
+    "calibration_angle_deg",
+    "drift_shift",
+    "drift_angle_deg",
+    "truth_radius",
+)
+_FUSION_FIELDS = ("voxel_size", "tsdf_trunc")
+_KIND_FIELDS = {"rays": (), "depth": _DEPTH_FIELDS, "fusion": _DEPTH_FIELDS + _FUSION_FIELDS}
+
+# The Kinect v2 depth camera: 512 x 424 pixels, about 70 x 60 degrees, 0.5-4.5 m. Its time-of-
+# flight noise figures are tuned so that capture_noise reads on these profiles about what it reads
+# on real Kinect v2 captures (proto script sensor_statistics; real files stay outside the package).
+_KINECT = {
+    "width": 512,
+    "height": 424,
+    "fov_deg": 60.0,
+    "noise_sigma": 0.0007,
+    "noise_depth": 0.0001,
+    "noise_grazing": 0.0006,
+    "depth_step": 0.001,
+    "max_grazing_deg": 75.0,
+    "dropout": 0.01,
+}
 
 PROFILES: dict[str, ScannerProfile] = {
     # A multi-camera body scanner booth: 8 columns around the body, cameras a little above the
@@ -223,6 +338,51 @@ PROFILES: dict[str, ScannerProfile] = {
         n_holes=3,
         hole_radius=(0.03, 0.08),
     ),
+    # A Kinect v2 moved once around the body (36 frames) and fused as Kinect Fusion does: a
+    # smooth, blobby vertex cloud, limbs closer than the truncation joined, doubled layers where
+    # the drifting frames disagree. The drift (3 cm, 3 degrees by the last frame) is more than
+    # tracking alone: real captures (a person turning before a fixed sensor) also sway, and their
+    # thickness figures need it.
+    "kinect_fusion": ScannerProfile(
+        name="kinect_fusion",
+        kind="fusion",
+        n_views=36,
+        elevation_deg=10.0,
+        distance=2.3,
+        **_KINECT,
+        flying_pixels=0.02,
+        drift_shift=0.03,
+        drift_angle_deg=3.0,
+        voxel_size=0.0075,
+        tsdf_trunc=0.03,
+    ),
+    # One Kinect v2 depth frame from the front: time-of-flight noise, depth in millimetre steps,
+    # flying pixels trailing behind the silhouette.
+    "kinect_view": ScannerProfile(
+        name="kinect_view",
+        kind="depth",
+        n_views=1,
+        elevation_deg=10.0,
+        distance=2.2,
+        **_KINECT,
+        flying_pixels=0.02,
+    ),
+    # Six fixed depth cameras at 60 degrees, each calibrated a little off: where two or three see
+    # the same surface it is doubled (layers 1-3 cm apart); flying pixels at every silhouette; a
+    # floor. Six rather than four: with four, most of the surface is seen by one camera only.
+    "multi_camera": ScannerProfile(
+        name="multi_camera",
+        kind="depth",
+        n_views=6,
+        elevation_deg=15.0,
+        distance=2.3,
+        **_KINECT,
+        flying_pixels=0.05,
+        calibration_shift=0.02,
+        calibration_angle_deg=2.0,
+        floor=True,
+        floor_extent=1.2,
+    ),
 }
 
 
@@ -241,15 +401,20 @@ class VirtualScan:
     """A virtual scan and its exact truth. N points, V cameras; lengths in metres.
 
     Attributes:
-        points: (N, 3) float64 measured positions (truth moved along the ray by the noise).
+        points: (N, 3) float64 measured positions (truth moved along the ray by the noise; kinds
+            ``"depth"`` and ``"fusion"`` also move them by the camera pose errors).
         normals: (N, 3) float64 unit normal of the hit triangle (or floor), turned towards the
             camera that saw it (outwards on a closed, outward-wound body); random unit vectors
-            for outliers.
-        triangle: (N,) int64 body triangle hit; -1 for floor points and outliers.
+            for outliers. Kind ``"fusion"``: the fused mesh's vertex normals (outwards).
+        triangle: (N,) int64 body triangle of the true surface point; -1 for floor points,
+            outliers and points (flying pixels, fused vertices) with no body surface within
+            the profile's ``truth_radius``.
         barycentric: (N, 3) float64 weights of the triangle's corners at the true surface point
-            (rows sum to 1, all >= 0); NaN rows where ``triangle`` is -1.
-        view: (N,) int64 camera that saw the point; -1 for outliers.
-        is_body: (N,) bool, True where the point is a hit on the body.
+            (rows sum to 1, all >= 0); NaN rows where ``triangle`` is -1. For a point no single
+            ray hit (flying pixel, fused vertex): the nearest surface point.
+        view: (N,) int64 camera that saw the point (kind ``"fusion"``: the frame that faced the
+            vertex most squarely); -1 for outliers.
+        is_body: (N,) bool, True where ``triangle`` is a body triangle.
         profile: name of the :class:`ScannerProfile` used.
         cameras: (V, 3) float64 camera positions.
         up: (3,) unit up vector used; front: (3,) unit direction the body faces (azimuth 0).
@@ -585,6 +750,59 @@ def _with_outliers(cloud: dict[str, np.ndarray], profile: ScannerProfile, lo, hi
     return {k: np.concatenate([a, outliers[k]]) for k, a in cloud.items()}
 
 
+@dataclasses.dataclass(frozen=True, eq=False)
+class _Setting:
+    """Where a scan happens: the body's centre (3,), box (2, 3) and up (3,), the cameras (V, 3),
+    and the scanned surface (``vertices`` (Nv, 3), ``faces`` (M, 3); the body, or its garment).
+    Lengths in metres, world coordinates."""
+
+    centre: np.ndarray
+    box: np.ndarray
+    up: np.ndarray
+    cameras: np.ndarray
+    vertices: np.ndarray
+    faces: np.ndarray
+
+
+def _ray_cloud(hits: _Hits, idx, profile: ScannerProfile, setting: _Setting, rngs) -> dict[str, np.ndarray]:
+    """Kind ``"rays"``: each kept hit moved along its ray by the depth noise (degradation 4)."""
+    return _measured(hits, idx, profile.noise_sigma, rngs["noise"])
+
+
+def _in_body_frame(hits: _Hits, profile: ScannerProfile, setting: _Setting):
+    """The depth rig, the hits and the scanned vertices relative to the body's centre, where
+    Open3D's float32 loses least (kinds ``"depth"`` and ``"fusion"``)."""
+    c = setting.centre
+    rig = capture.DepthRig.looking_at(setting.cameras - c, setting.up, profile.fov_deg, profile.width, profile.height, profile.background_distance)
+    return rig, dataclasses.replace(hits, truth=hits.truth - c), setting.vertices - c
+
+
+def _depth_cloud(hits: _Hits, idx, profile: ScannerProfile, setting: _Setting, rngs) -> dict[str, np.ndarray]:
+    """Kind ``"depth"``: :func:`fusereg.scan.capture.depth_cloud`."""
+    rig, local, vertices = _in_body_frame(hits, profile, setting)
+    cloud = capture.depth_cloud(local, idx, profile, rig, vertices, setting.faces, (rngs["noise"], rngs["fly"], rngs["pose"]))
+    return {**cloud, "points": cloud["points"] + setting.centre}
+
+
+def _fused_cloud(hits: _Hits, idx, profile: ScannerProfile, setting: _Setting, rngs) -> dict[str, np.ndarray]:
+    """Kind ``"fusion"``: :func:`fusereg.scan.capture.fused_cloud`."""
+    rig, local, vertices = _in_body_frame(hits, profile, setting)
+    box = setting.box - setting.centre
+    cloud = capture.fused_cloud(local, idx, profile, rig, vertices, setting.faces, box, (rngs["noise"], rngs["fly"], rngs["pose"]))
+    return {**cloud, "points": cloud["points"] + setting.centre}
+
+
+#: :attr:`ScannerProfile.kind` -> how the kept hits become a cloud (degradation 4 and beyond).
+_CLOUDS = {"rays": _ray_cloud, "depth": _depth_cloud, "fusion": _fused_cloud}
+
+
+def _dressed(mesh: TriangleMesh, offset: float) -> TriangleMesh:
+    """``mesh`` pushed out along its vertex normals by ``offset`` m (a loose garment); itself at 0."""
+    if offset == 0:
+        return mesh
+    return TriangleMesh(mesh.vertices + offset * vertex_normals(mesh.vertices, mesh.faces), mesh.faces, name=mesh.name)
+
+
 def scan_mesh(
     mesh: TriangleMesh,
     profile: ScannerProfile | str = "body_scanner",
@@ -623,13 +841,16 @@ def scan_mesh(
     verts, faces = mesh.vertices, mesh.faces
     up, front = _body_axes(verts, up, front)
 
-    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(5)]
-    rng_drop, rng_hole, rng_noise, rng_out, rng_sub = streams
+    # The first five streams are those of the original scanner (spawn keys 0-4), so adding
+    # streams for new degradations leaves every existing profile's scans unchanged.
+    streams = [np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(7)]
+    rng_drop, rng_hole, rng_noise, rng_out, rng_sub, rng_fly, rng_pose = streams
 
     lo, hi = verts.min(axis=0), verts.max(axis=0)
     centre = (lo + hi) / 2
     cameras, dirs = _camera_rays(profile, centre, up, front)
-    hits = _cast_rays(o3d, mesh, profile, centre, up, front, cameras, dirs)
+    seen = _dressed(mesh, profile.garment_offset)
+    hits = _cast_rays(o3d, seen, profile, centre, up, front, cameras, dirs)
     _warn_if_cut_off(mesh.name, profile, hits, *dirs.shape[1:3])
 
     # 1-3: grazing dropout, random dropout, missing regions.
@@ -639,8 +860,13 @@ def scan_mesh(
             f"{mesh.name}: no ray of profile {profile.name!r} hit the body; is the mesh in metres "
             f"and about the size of a person? (bounding box {np.round(hi - lo, 3).tolist()})"
         )
-    # 4: depth noise along each ray; 5: outliers, a fraction of the final cloud.
-    cloud = _with_outliers(_measured(hits, idx, profile.noise_sigma, rng_noise), profile, lo, hi, rng_out)
+    # 4: depth noise along each ray (or the depth frames of kinds "depth" and "fusion").
+    setting = _Setting(centre, np.stack([lo, hi]), up, cameras, seen.vertices, faces)
+    cloud = _CLOUDS[profile.kind](hits, idx, profile, setting, {"noise": rng_noise, "fly": rng_fly, "pose": rng_pose})
+    if not len(cloud["points"]):
+        raise ShapeError(f"{mesh.name}: profile {profile.name!r} fused no surface; is the mesh in metres? (or make voxel_size smaller)")
+    # 5: outliers, a fraction of the final cloud.
+    cloud = _with_outliers(cloud, profile, lo, hi, rng_out)
 
     # 6: at most max_points, a uniform subset in the original order.
     if profile.max_points is not None and len(cloud["points"]) > profile.max_points:

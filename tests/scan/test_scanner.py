@@ -313,15 +313,16 @@ def test_bad_profile_values_name_the_field(field, value):
 
 
 def test_profiles_are_valid_and_named():
-    assert set(PROFILES) == {"body_scanner", "depth_camera"}
+    assert set(PROFILES) == {"body_scanner", "depth_camera", "kinect_view", "multi_camera", "kinect_fusion"}
     for name, profile in PROFILES.items():
-        assert profile.name == name and not profile.floor and profile.outlier_fraction == 0
+        assert profile.name == name and profile.outlier_fraction == 0
+        assert profile.floor == (name == "multi_camera")  # the fused multi-camera cloud keeps its floor
     np.testing.assert_allclose(ScannerProfile(n_views=4).azimuths(), [0, 90, 180, 270])
     assert ScannerProfile(n_views=2, azimuths_deg=[0, 30]).azimuths_deg == (0.0, 30.0)
 
 
 def test_bad_arguments(capsule):
-    with pytest.raises(ConfigError, match="allowed: body_scanner, depth_camera"):
+    with pytest.raises(ConfigError, match="allowed: body_scanner, depth_camera, "):
         scan_mesh(capsule, "lidar")
     with pytest.raises(ConfigError, match="outlier_fraction"):
         scan_mesh(capsule, "body_scanner", outliers=1.5)
