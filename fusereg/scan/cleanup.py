@@ -6,7 +6,10 @@
 1. **validate**: (N, 3) finite coordinates, not empty, not all in one spot.
 2. **units**: scale to metres, given or detected from the scan's size.
 3. **floor**: a RANSAC plane that holds enough of the points, has (almost) everything else on
-   one side and spreads wider than the rest is the floor; its points and the points below go.
+   one side and spreads wider than the rest is the floor; its points and the points below go,
+   and around the body the whole floor layer, centimetres thick where several cameras each saw
+   the floor elsewhere (``floor_band``). A cloud of over three times ``target_points`` is then
+   thinned to twice it (a voxel grid), so that the next steps stay quick.
 4. **largest cluster**: DBSCAN; the largest piece stays, with the pieces near it that hold
    enough points (a one-view scan's leg beyond an occlusion gap: ``join_gap``), and a scan
    with several large pieces is refused rather than silently cut.
@@ -65,6 +68,8 @@ DOWNSAMPLE_METHODS = ("voxel", "farthest", "random", "none")
 #: RANSAC iterations of the floor search and points per hypothesis.
 _RANSAC_ITERATIONS = 1000
 _RANSAC_N = 3
+#: Clouds of more than this many times target_points are thinned to twice it before clustering.
+_THIN_FACTOR = 3
 #: Voxel bisection: stop within this share of target_points, or after this many trials.
 _VOXEL_TOLERANCE = 0.02
 _VOXEL_TRIALS = 40
@@ -86,6 +91,9 @@ class CleanupConfig:
             over the floor normal and the principal axis).
         remove_floor: look for a floor plane and remove it with everything below it.
         floor_distance: RANSAC inlier threshold (m): points this close to the plane are floor.
+        floor_band: thickest floor layer (m) looked for around the plane away from the body
+            (cameras calibrated a centimetre or two apart each see the floor elsewhere); the
+            points of that layer are floor too (:func:`_floor_layer`). At most floor_distance: off.
         floor_min_share: share of the points (0-1) a plane must hold to count as a floor.
         floor_max_below: share of the non-floor points (0-1) that may lie on the far side of a
             floor; a plane with more points on both sides is not a floor (it cuts the body).
@@ -139,6 +147,7 @@ class CleanupConfig:
     up_axis: str = "auto"
     remove_floor: bool = True
     floor_distance: float = 0.01
+    floor_band: float = 0.06
     floor_min_share: float = 0.05
     floor_max_below: float = 0.05
     floor_min_area_ratio: float = 0.5
@@ -178,7 +187,7 @@ class CleanupConfig:
                 raise ConfigError(f"cleanup.{key} must be an integer, got {value!r}")
             if value < low:
                 raise ConfigError(f"cleanup.{key} must be >= {low}, got {value}")
-        for key in ("floor_distance", "floor_min_area_ratio", "cluster_eps", "std_ratio", "radius"):
+        for key in ("floor_distance", "floor_band", "floor_min_area_ratio", "cluster_eps", "std_ratio", "radius"):
             value = getattr(self, key)
             if isinstance(value, bool) or not isinstance(value, (int, float)) or not np.isfinite(value) or value <= 0:
                 raise ConfigError(f"cleanup.{key} must be a number > 0, got {value!r}")
@@ -231,7 +240,7 @@ class CleanupReport:
     Attributes:
         name: the scan's name.
         input_points: points given.
-        steps: the point-removing steps that ran, in order ("floor", "largest_cluster",
+        steps: the point-removing steps that ran, in order ("floor", "thin", "largest_cluster",
             "statistical_outliers", "radius_outliers", "downsample"); input_points minus the
             sum of ``removed`` is ``final_points``.
         units: the input's units ("m", "cm" or "mm").
@@ -505,6 +514,13 @@ def clean_scan(
             pts, nrm = _take(pts, nrm, keep)
         record("floor", before, len(pts), t0, "floor_distance (smaller), floor_min_share or floor_min_area_ratio (larger), or set remove_floor false")
 
+    # A dense merged cloud (several cameras, a fusion) is thinned first: clustering 200k points
+    # took half a minute, and the final count is far lower anyway.
+    if config.downsample != "none" and len(pts) > _THIN_FACTOR * config.target_points:
+        t0, before = time.perf_counter(), len(pts)
+        pts, nrm = _downsample(o3d, pts, nrm, dataclasses.replace(config, target_points=2 * config.target_points), rng)
+        record("thin", before, len(pts), t0, "target_points (larger)")
+
     # Largest cluster and outliers.
     for step, on, kept, relax in _clutter_steps(o3d, config, name):
         if on:
@@ -620,8 +636,9 @@ def _cloud(o3d, pts: np.ndarray, nrm: np.ndarray | None = None):
 
 
 def _find_floor(o3d, pts: np.ndarray, config: CleanupConfig, name: str):
-    """(plane or None, keep mask). The RANSAC plane is refitted to its inliers by least squares,
-    then accepted as the floor only when it passes the three tests of :class:`CleanupConfig`."""
+    """(plane or None, keep mask). The RANSAC plane is refitted to its inliers by least squares;
+    the floor layer around it is measured (:func:`_floor_layer`), and the plane is accepted as
+    the floor only when it passes the three tests of :class:`CleanupConfig`."""
     keep_all = np.ones(len(pts), bool)
     if len(pts) < _RANSAC_N:
         return None, keep_all
@@ -633,10 +650,11 @@ def _find_floor(o3d, pts: np.ndarray, config: CleanupConfig, name: str):
     basis = np.linalg.svd(pts[inliers] - centre, full_matrices=False)[2]  # rows: in-plane, in-plane, normal
     normal = basis[2]
     signed = (pts - centre) @ normal
-    on = np.abs(signed) <= config.floor_distance
-    if (signed[~on] < 0).sum() > (signed[~on] > 0).sum():
+    near = np.abs(signed) <= config.floor_distance
+    if (signed[~near] < 0).sum() > (signed[~near] > 0).sum():
         normal, signed = -normal, -signed
-    below = signed < -config.floor_distance
+    on, bottom = _floor_layer(signed, pts @ basis[:2].T, config)
+    below = ~on & (signed < bottom)
     above = ~(on | below)
     share = on.mean()
     below_share = below.sum() / max(len(pts) - on.sum(), 1)
@@ -653,6 +671,34 @@ def _find_floor(o3d, pts: np.ndarray, config: CleanupConfig, name: str):
     plane = (*(float(v) for v in normal), float(-normal @ centre))
     logger.info("%s: floor with %d points removed, %d below it", name, int(on.sum()), int(below.sum()))
     return plane, above
+
+
+def _floor_layer(height: np.ndarray, flat: np.ndarray, config: CleanupConfig, body_height: float = 0.3, cell: float = 0.05) -> tuple[np.ndarray, float]:
+    """The points of the floor layer around a plane, given each point's ``height`` above it (m)
+    and its position ``flat`` (n, 2) on it: ((n,) bool, the layer's bottom height). Cameras
+    calibrated a centimetre or two apart each see the floor elsewhere, so a merged cloud's floor
+    is a layer several centimetres thick, and a 1 cm band around one plane leaves most of it (and
+    reads it as body below a plane that cuts the body). The layer is measured away from the
+    body, outside the footprint of what stands above ``body_height`` (grid cells of ``cell`` m
+    holding 5 or more such points, and their neighbours: stray points do not make a footprint),
+    within ``floor_band`` of the plane: it spans their heights' 1st to 99th percentile. Under
+    the body only the ``floor_distance`` band goes, so that soles stay."""
+    near = np.abs(height) <= config.floor_distance
+    body = height > body_height
+    if config.floor_band <= config.floor_distance or body.mean() < 0.3:
+        return near, -config.floor_distance  # no body stands on this plane (the front of a one-view scan, a wall)
+    cells = np.floor(flat / cell).astype(np.int64)
+    counts: dict = {}
+    for c in map(tuple, cells[body]):
+        counts[c] = counts.get(c, 0) + 1
+    footprint = {(i + di, j + dj) for (i, j), k in counts.items() if k >= 5 for di in (-1, 0, 1) for dj in (-1, 0, 1)}
+    clear = np.array([c not in footprint for c in map(tuple, cells)])
+    around = clear & (np.abs(height) <= config.floor_band)
+    if around.sum() < 100:
+        return near, -config.floor_distance
+    low, high = np.percentile(height[around], [1, 99])
+    low, high = min(low, -config.floor_distance), max(high, config.floor_distance)
+    return near | (clear & (height >= low) & (height <= high)), float(low)
 
 
 def _box_area(pts: np.ndarray, centre: np.ndarray, axes: np.ndarray) -> float:

@@ -341,3 +341,20 @@ def test_a_body_part_beyond_a_gap_stays_and_clutter_does_not(scene):
     hand = rng.normal(chest + [0.0, -0.4, 0.0], 0.025, (150, 3))
     with_hand, _ = clean_scan(np.concatenate([scene["body"], hand]), config=config)
     assert survivors(with_hand.points, hand).mean() > 0.95
+
+
+def test_a_floor_layer_seen_by_misaligned_cameras_goes_and_the_feet_stay():
+    # Four cameras, each seeing the floor 1-2.5 cm off and tilted a degree: a layer 4 cm thick
+    # around any one plane, which a 1 cm band left mostly in place (and called body below it).
+    rng = np.random.default_rng(14)
+    body = ellipsoid_points(8000, BODY_AXES, BODY_CENTRE, rng)
+    layers = []
+    for k, (shift, tilt) in enumerate([(-0.015, 0.01), (0.0, -0.012), (0.012, 0.008), (0.025, -0.015)]):
+        xy = rng.uniform(-1.5, 1.5, (2500, 2))
+        layers.append(np.column_stack([xy, shift + tilt * xy[:, k % 2] + rng.normal(0, 0.002, 2500)]))
+    points = np.concatenate([body, *layers])
+    cleaned, report = clean_scan(points, config=CleanupConfig(units="m", downsample="none", normals=False))
+    assert report.floor_plane is not None
+    floorish = np.abs(cleaned.points[:, 2]) < 0.05
+    assert floorish.sum() < 0.02 * len(cleaned.points)  # nearly all of the layer went
+    assert survivors(cleaned.points, body).mean() > 0.97  # the body (its bottom 5 cm above) stays
