@@ -673,26 +673,25 @@ def _find_floor(o3d, pts: np.ndarray, config: CleanupConfig, name: str):
     return plane, above
 
 
-def _floor_layer(height: np.ndarray, flat: np.ndarray, config: CleanupConfig, body_height: float = 0.3, cell: float = 0.05) -> tuple[np.ndarray, float]:
+def _floor_layer(height: np.ndarray, flat: np.ndarray, config: CleanupConfig, shins: float = 0.3, cell: float = 0.05) -> tuple[np.ndarray, float]:
     """The points of the floor layer around a plane, given each point's ``height`` above it (m)
     and its position ``flat`` (n, 2) on it: ((n,) bool, the layer's bottom height). Cameras
     calibrated a centimetre or two apart each see the floor elsewhere, so a merged cloud's floor
     is a layer several centimetres thick, and a 1 cm band around one plane leaves most of it (and
     reads it as body below a plane that cuts the body). The layer is measured away from the
-    body, outside the footprint of what stands above ``body_height`` (grid cells of ``cell`` m
-    holding 5 or more such points, and their neighbours: stray points do not make a footprint),
-    within ``floor_band`` of the plane: it spans their heights' 1st to 99th percentile. Under
-    the body only the ``floor_distance`` band goes, so that soles stay."""
+    feet, outside the footprint of the points between the layer and ``shins`` m above the plane
+    (grid cells of ``cell`` m holding 3 or more of them: stray points do not make a footprint;
+    arms held out above the floor do not count), within ``floor_band`` of
+    the plane: it spans their heights' 1st to 99th percentile. Within the footprint only the
+    ``floor_distance`` band goes, so that soles stay."""
     near = np.abs(height) <= config.floor_distance
-    body = height > body_height
-    if config.floor_band <= config.floor_distance or body.mean() < 0.3:
+    if config.floor_band <= config.floor_distance or np.mean(height > shins) < 0.3:
         return near, -config.floor_distance  # no body stands on this plane (the front of a one-view scan, a wall)
+    legs = (height > config.floor_band) & (height <= shins)
     cells = np.floor(flat / cell).astype(np.int64)
-    counts: dict = {}
-    for c in map(tuple, cells[body]):
-        counts[c] = counts.get(c, 0) + 1
-    footprint = {(i + di, j + dj) for (i, j), k in counts.items() if k >= 5 for di in (-1, 0, 1) for dj in (-1, 0, 1)}
-    clear = np.array([c not in footprint for c in map(tuple, cells)])
+    found, counts = np.unique(cells[legs], axis=0, return_counts=True)
+    footprint = {(i, j) for (i, j) in found[counts >= 3].tolist()}
+    clear = np.array([c not in footprint for c in map(tuple, cells.tolist())])
     around = clear & (np.abs(height) <= config.floor_band)
     if around.sum() < 100:
         return near, -config.floor_distance
