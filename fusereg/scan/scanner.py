@@ -340,9 +340,11 @@ PROFILES: dict[str, ScannerProfile] = {
     ),
     # A Kinect v2 moved once around the body (36 frames) and fused as Kinect Fusion does: a
     # smooth, blobby vertex cloud, limbs closer than the truncation joined, doubled layers where
-    # the drifting frames disagree. The drift (3 cm, 3 degrees by the last frame) is more than
-    # tracking alone: real captures (a person turning before a fixed sensor) also sway, and their
-    # thickness figures need it.
+    # the drifting frames disagree. The drift (2 cm, 2 degrees by the last frame) is more than
+    # tracking alone (real captures, a person turning before a fixed sensor, also sway): 90th
+    # percentile thickness 14-25 mm on Anny bodies, against 32 mm on a real fused capture whose
+    # person moved; 3 cm matched that, but shifted the whole surface 13-32 mm (90th percentile)
+    # from the body, more than any registration may be judged by.
     "kinect_fusion": ScannerProfile(
         name="kinect_fusion",
         kind="fusion",
@@ -351,8 +353,8 @@ PROFILES: dict[str, ScannerProfile] = {
         distance=2.3,
         **_KINECT,
         flying_pixels=0.02,
-        drift_shift=0.03,
-        drift_angle_deg=3.0,
+        drift_shift=0.02,
+        drift_angle_deg=2.0,
         voxel_size=0.0075,
         tsdf_trunc=0.03,
     ),
