@@ -125,7 +125,7 @@ class AnnyBody(ParametricBody):
     name = "anny"
     up = np.array([0.0, 0.0, 1.0])
     left = np.array([1.0, 0.0, 0.0])
-    arm_joints: ClassVar[dict[str, tuple[str, str]]] = {"L": ("upperarm01.L", "lowerarm01.L"), "R": ("upperarm01.R", "lowerarm01.R")}
+    arm_joints: ClassVar[dict[str, tuple[str, str, str]]] = {"L": ("upperarm01.L", "lowerarm01.L", "wrist.L"), "R": ("upperarm01.R", "lowerarm01.R", "wrist.R")}
     fit_joints = _FIT_JOINTS
     fit_joint_spread = _SPREAD
 

@@ -88,6 +88,10 @@ class FitConfig:
         sigma_start: the scale the ``global`` stage uses and the ``pose`` stage starts from,
             shrinking geometrically to ``sigma`` over its L-BFGS restarts (or Adam steps).
         refine_sigma: the same for the nearest-surface rounds.
+        refine_sigma_start: when set, the nearest-surface rounds' scale shrinks geometrically from
+            it to ``refine_sigma`` (a start far from the scan, e.g. a canonical pose, needs the
+            first rounds to pull limbs from tens of centimetres away); None: ``refine_sigma``
+            throughout.
         pose_prior, shape_prior: weights of the priors (module doc).
         model_to_scan: weight, in the refine rounds, of each model vertex's distance to its
             nearest scan point (0: off), which the scan -> model term alone does not see.
@@ -118,6 +122,7 @@ class FitConfig:
     sigma: float = 0.05
     sigma_start: float = 0.5
     refine_sigma: float = 0.02
+    refine_sigma_start: float | None = None
     pose_prior: float = 0.01
     shape_prior: float = 0.01
     model_to_scan: float = 1.0
@@ -135,6 +140,8 @@ class FitConfig:
         for name in ("lr", "sigma", "sigma_start", "refine_sigma", "landmark_sigma"):
             if not getattr(self, name) > 0:
                 raise ConfigError(f"fit.{name} must be > 0, got {getattr(self, name)}")
+        if self.refine_sigma_start is not None and not self.refine_sigma_start > 0:
+            raise ConfigError(f"fit.refine_sigma_start must be > 0 or None, got {self.refine_sigma_start}")
         for name in ("pose_prior", "shape_prior", "landmark_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"fit.{name} must be >= 0, got {getattr(self, name)}")
@@ -429,7 +436,9 @@ def fit_body(
                     v = posed().numpy()
                 near_tri, near_bary, _ = closest_surface(v, body.faces, x)
                 along = torch.as_tensor(face_normals(v, body.faces[near_tri]), dtype=dt)
-                terms = _Terms(torch.as_tensor(near_tri), torch.as_tensor(near_bary, dtype=dt), config.refine_sigma, along)
+                k = int(name[len("refine") :]) - 1
+                sigma = config.refine_sigma if config.refine_sigma_start is None else _anneal(config.refine_sigma_start, config.refine_sigma, k, config.refine_rounds)
+                terms = _Terms(torch.as_tensor(near_tri), torch.as_tensor(near_bary, dtype=dt), sigma, along)
                 if config.model_to_scan > 0:
                     nearest = scan_tree.query(v)[1]
                     seen = np.ones(len(v), bool) if boundary is None else ~boundary[nearest]  # (fit_body's doc)

@@ -128,6 +128,14 @@ class BodyOutput:
         return TriangleMesh(self.vertices, self.faces, name=name)
 
 
+def _turn(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """(3,) the axis-angle of the smallest rotation taking direction ``a`` to direction ``b``."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    axis = np.cross(a, b)
+    sine = np.linalg.norm(axis)
+    return np.zeros(3) if sine < DIRECTION else axis / sine * np.arctan2(sine, a @ b)
+
+
 def _similarity_torch(rotation, translation, scale):
     """4x4 matrix of x -> scale * R(rotation) x + translation (torch, differentiable)."""
     import roma
@@ -158,7 +166,7 @@ class ParametricBody:
             segments and clavicles barely turn, elbows and knees swing far.
         landmark_indices: :data:`HUMAN_LANDMARKS` name -> vertex index.
         up, left: (3,) unit vectors of the model frame: up, and towards the body's left.
-        arm_joints: side "L"/"R" -> (shoulder joint, elbow joint) names, for the named poses.
+        arm_joints: side "L"/"R" -> (shoulder, elbow, wrist) joint names, for the named poses.
         device: torch device.
     and implement :meth:`_forward_model`.
     """
@@ -175,7 +183,7 @@ class ParametricBody:
     landmark_indices: dict[str, int]
     up: np.ndarray
     left: np.ndarray
-    arm_joints: dict[str, tuple[str, str]]
+    arm_joints: dict[str, tuple[str, str, str]]
     device: str = "cpu"
 
     # -- to implement ---------------------------------------------------------------------------
@@ -276,22 +284,28 @@ class ParametricBody:
         """(J, 3) pose ``"rest"``, ``"T"`` or ``"A"`` (see :data:`NAMED_POSES`)."""
         if name not in NAMED_POSES:
             raise ConfigError(f"unknown pose {name!r}; named poses: {list(NAMED_POSES)}, or a pose JSON file")
-        pose = np.zeros((self.n_joints, 3))
         if name == "rest":
-            return pose
-        below = {"T": 0.0, "A": np.deg2rad(45.0)}[name]
+            return np.zeros((self.n_joints, 3))
+        return self.arms_pose({"T": 0.0, "A": 45.0}[name], straighten=False)
+
+    def arms_pose(self, below_deg: float, straighten: bool = True) -> np.ndarray:
+        """(J, 3) the rest pose with both upper arms turned out to the sides, ``below_deg``
+        degrees below horizontal (0: a T-pose). ``straighten`` first turns each forearm onto its
+        upper arm's line: people hold their elbows straight to be scanned, while the rest pose
+        of some models bends them (Anny's hands then sit 10 cm in front of the hips)."""
+        pose = np.zeros((self.n_joints, 3))
         joints = self.forward(self.params()).joints
         up, left = self.up / np.linalg.norm(self.up), self.left / np.linalg.norm(self.left)
-        for side, (shoulder, elbow) in self.arm_joints.items():
-            s, e = self.joint_index([shoulder, elbow])
-            d = joints[e] - joints[s]
-            d /= np.linalg.norm(d)
+        below = np.deg2rad(below_deg)
+        for side, names in self.arm_joints.items():
+            s, e, w = self.joint_index(names)
+            upper = joints[e] - joints[s]
+            if straighten:
+                # Applied before the shoulder's turn in the rest frame (both models compose
+                # a child's rotation inside its parent's), so the forearm then follows it.
+                pose[e] = _turn(joints[w] - joints[e], upper)
             out = left if side == "L" else -left
-            target = np.cos(below) * out - np.sin(below) * up
-            axis = np.cross(d, target)
-            angle = np.arctan2(np.linalg.norm(axis), d @ target)
-            if np.linalg.norm(axis) > DIRECTION:
-                pose[s] = axis / np.linalg.norm(axis) * angle
+            pose[s] = _turn(upper, np.cos(below) * out - np.sin(below) * up)
         return pose
 
     def load_pose(self, path: str | Path) -> np.ndarray:

@@ -204,7 +204,7 @@ class SMPLXBody(ParametricBody):
     name = "smplx"
     up = np.array([0.0, 1.0, 0.0])
     left = np.array([1.0, 0.0, 0.0])
-    arm_joints: ClassVar[dict[str, tuple[str, str]]] = {"L": ("left_shoulder", "left_elbow"), "R": ("right_shoulder", "right_elbow")}
+    arm_joints: ClassVar[dict[str, tuple[str, str, str]]] = {"L": ("left_shoulder", "left_elbow", "left_wrist"), "R": ("right_shoulder", "right_elbow", "right_wrist")}
     fit_joints = _FIT_JOINTS
     fit_joint_spread = _SPREAD
 

@@ -1,0 +1,101 @@
+"""fusereg.body.start: canonical poses, placements of the standing body in a scan's own frame, and
+coarse-fitted starts that need no landmarks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fusereg.body.plausibility import Verdict, body_regions
+from fusereg.body.start import CANONICAL_POSES, BodyStart, StartConfig, body_starts, canonical_pose, coarse_sample, place_canonical, up_candidates
+from fusereg.errors import ConfigError
+from fusereg.geometry.differential import outward_normals
+
+#: A camera's frame: the model's z up becomes -y (image rows run down), its front (-y) becomes -z.
+CAMERA = Rotation.from_matrix(np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])).as_matrix()
+
+
+def _arm_angles(body, pose):
+    """Each upper arm's angle below horizontal (degrees) and its elbow's bend (degrees)."""
+    joints = body.forward(body.params(pose=pose)).joints
+    out = {}
+    for side, names in body.arm_joints.items():
+        s, e, w = joints[body.joint_index(names)]
+        upper, fore = (e - s) / np.linalg.norm(e - s), (w - e) / np.linalg.norm(w - e)
+        out[side] = (np.degrees(np.arcsin(-upper @ body.up)), np.degrees(np.arccos(np.clip(upper @ fore, -1, 1))))
+    return out
+
+
+@pytest.mark.parametrize("name", list(CANONICAL_POSES))
+def test_canonical_poses_hold_the_arms_out_straight_at_their_angle(anny_body, name):
+    for side, (below, bend) in _arm_angles(anny_body, canonical_pose(anny_body, name)).items():
+        assert below == pytest.approx(CANONICAL_POSES[name], abs=1.0), side
+        assert bend < 2.0, side  # Anny's rest pose bends the elbows; a scanned person holds them straight
+
+
+def test_up_candidates_start_with_the_long_axis():
+    rng = np.random.default_rng(0)
+    points = rng.normal(size=(2000, 3)) * [0.2, 0.9, 0.1]
+    first = up_candidates(points)[0]
+    assert abs(first[1]) > 0.99 and len(up_candidates(points)) == 4
+
+
+def _camera_scan(body, pose_name, seed):
+    """A body in a canonical pose with a seeded phenotype, as a cloud of its vertices in a
+    camera's frame (y down), and its true up and front there."""
+    from fusereg.body import random_body
+
+    phenotype, _ = random_body(seed, body)
+    params = body.params(shape=[phenotype[k] for k in body.shape_labels], pose=canonical_pose(body, pose_name))
+    out = body.forward(params)
+    points = out.vertices @ CAMERA.T + [0.1, -0.2, 2.5]
+    return points, out, CAMERA @ body.up, CAMERA @ np.cross(body.left, body.up)
+
+
+def test_the_best_placement_finds_up_and_front_in_a_camera_frame(anny_body):
+    points, _, up, front = _camera_scan(anny_body, "T", seed=3)
+    rng = np.random.default_rng(1)
+    best = place_canonical(anny_body, points[rng.choice(len(points), 3000, replace=False)])[0]
+    assert best.up @ up > np.cos(np.radians(15))
+    assert best.front @ front > np.cos(np.radians(45))
+    assert best.pose == "T"
+
+
+def test_body_starts_fit_a_body_in_a_camera_frame_without_landmarks(anny_body):
+    from fusereg.shapes import TriangleMesh
+
+    points, truth, _, _ = _camera_scan(anny_body, "A", seed=5)
+    mesh = TriangleMesh(points, anny_body.faces)
+    template = anny_body.template()
+    regions = body_regions(template, anny_body.landmarks(template))
+    starts = body_starts(anny_body, points, outward_normals(mesh), regions, StartConfig(sample_points=1500, max_coarse=2))
+    best = starts[0]
+    assert best.route == "canonical" and best.verdict.ok
+    fitted = anny_body.forward(best.params).vertices
+    assert np.linalg.norm(fitted - points, axis=1).mean() < 0.03  # a coarse fit: centimetres, not decimetres
+    assert [s.score for s in starts if s.verdict.ok] == sorted(s.score for s in starts if s.verdict.ok)
+
+
+def test_a_start_round_trips_through_plain_data(anny_body):
+    verdict = Verdict("failed", ("too far",), {"mean_distance_mm": 20.0, "part_distance_mm": {"head_top": 30.0}})
+    start = BodyStart("canonical", anny_body.params(pose=canonical_pose(anny_body, "T")), verdict, {"pose": "T"})
+    again = BodyStart.from_dict(start.to_dict())
+    assert again.route == "canonical" and again.info == {"pose": "T"} and again.score == start.score == 50.0
+    np.testing.assert_array_equal(again.params.pose, start.params.pose)
+
+
+def test_the_coarse_cloud_is_seeded_and_shared():
+    a, b = coarse_sample(10_000), coarse_sample(10_000)
+    np.testing.assert_array_equal(a, b)
+    assert len(a) == StartConfig().sample_points and np.all(np.diff(a) > 0)
+    np.testing.assert_array_equal(coarse_sample(500), np.arange(500))
+
+
+@pytest.mark.parametrize(
+    "changes, message",
+    [({"poses": ("A", "lotus")}, "start.poses"), ({"sample_points": 10}, "sample_points"), ({"azimuth_step": 0}, "azimuth_step"), ({"max_coarse": 0}, "max_coarse")],
+)
+def test_bad_start_settings_are_refused(changes, message):
+    with pytest.raises(ConfigError, match=message):
+        StartConfig(**changes)
