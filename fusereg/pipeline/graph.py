@@ -128,6 +128,43 @@ class Graph:
                     todo.append(ref.node)
         return False
 
+    def upstream(self, names) -> list[str]:
+        """``names`` and every node they read from, transitively, in dependency order."""
+        keep, todo = set(), list(names)
+        while todo:
+            n = todo.pop()
+            if n in keep:
+                continue
+            if n not in self.nodes:
+                raise ConfigError(f"{self.source}: no node {n!r}; nodes: {list(self.nodes)}")
+            keep.add(n)
+            todo += [r.node for r in self.nodes[n].inputs.values() if r.node is not None]
+        return [n for n in self.nodes if n in keep]
+
+    def rewired(self, replace: dict[str, str]) -> Graph:
+        """The graph with every input that reads output ``A`` (``"NODE.OUTPUT"``) reading ``B``
+        instead, for each ``A: B`` of ``replace``: another producer of the same kind of value
+        (a registration's fit fed by a landmark-free start instead of FUSE's map). The nodes
+        nothing reads any more stay; take :meth:`subgraph` of what is wanted."""
+        refs = {}
+        for old, new in replace.items():
+            a, b = (_parse_ref(t, f"{self.source}: rewiring {old!r}") for t in (old, new))
+            for r, text in ((a, old), (b, new)):
+                if r.node is not None and (r.node not in self.nodes or self.nodes[r.node].stage.output(r.output) is None):
+                    raise ConfigError(f"{self.source}: rewiring: {text!r} is not a node output")
+            refs[a] = b
+        wiring = {n: {p: refs.get(r, r) for p, r in node.inputs.items()} for n, node in self.nodes.items()}
+        order = _topological(wiring, self.source)
+        nodes = {n: dataclasses.replace(self.nodes[n], inputs=wiring[n]) for n in order}
+        for n, node in nodes.items():
+            for port, r in node.inputs.items():
+                if r.node is None:
+                    continue
+                given, taken = self.nodes[r.node].stage.output(r.output), node.stage.input(port)
+                if not any(issubclass(c, taken.classes) for c in given.classes):
+                    raise ConfigError(f"{self.source}: rewiring gives {n}.{port} {given.type_name}, but it takes {taken.type_name}")
+        return dataclasses.replace(self, nodes=nodes)
+
     def subgraph(self, names) -> Graph:
         """The graph restricted to ``names`` (which must include every producer they read from)
         and to the graph inputs those nodes read."""

@@ -526,3 +526,38 @@ def test_sample_configs_load_against_match_meshes(config):
 
 def test_sample_configs_exist():
     assert {p.name for p in SAMPLE_CONFIGS} >= {"preview.yaml", "pure_gfe.yaml", "quality.yaml"}
+
+
+# --- rewiring: another producer of the same kind of value ------------------------------------
+
+
+def test_upstream_lists_what_a_node_reads_in_dependency_order():
+    g = parse_graph(mini(), source=SOURCE)
+    assert g.upstream(["gfe"]) == ["shape", "marks", "gfe"]
+    assert g.upstream(["shape"]) == ["shape"]
+    with pytest.raises(ConfigError, match="no node 'nope'"):
+        g.upstream(["nope"])
+
+
+def test_rewired_feeds_every_reader_from_the_other_producer():
+    data = mini()
+    data["nodes"]["other"] = {"stage": "load_landmarks", "inputs": {"path": "inputs.landmarks", "shape": "shape"}}
+    g = parse_graph(data, source=SOURCE).rewired({"marks.landmarks": "other.landmarks"})
+    assert g.nodes["gfe"].inputs["landmarks"] == Ref("other", "landmarks")
+    assert "marks" not in g.upstream(["flow"]) and "other" in g.upstream(["flow"])
+    assert list(g.nodes).index("other") < list(g.nodes).index("gfe")  # still in dependency order
+
+
+def test_rewiring_to_a_value_of_another_kind_is_refused():
+    with pytest.raises(ConfigError, match="rewiring gives gfe.landmarks"):
+        parse_graph(mini(), source=SOURCE).rewired({"marks.landmarks": "shape.shape"})
+    with pytest.raises(ConfigError, match="not a node output"):
+        parse_graph(mini(), source=SOURCE).rewired({"marks.landmarks": "ghost.landmarks"})
+
+
+def test_the_registration_graph_rewires_to_a_landmark_free_start():
+    from fusereg.jobs.register import GRAPH, START_WIRING
+
+    g = load_graph(GRAPH).rewired(START_WIRING)
+    needed = g.upstream(["summary", "fit_picture", "correspondence_picture"])
+    assert "body_start" in needed and not {"scan_landmarks", "scan_flow", "template_flow", "correspondence"} & set(needed)
