@@ -349,6 +349,9 @@ def cmd_register(args) -> int:
         overrides=tuple(args.set or ()),
         threads=args.threads,
         views_aligned=args.views_aligned,
+        joints=args.joints,
+        time_budget=args.time_budget,
+        routes=tuple(r.strip() for r in args.routes.split(",") if r.strip()),
     )
     from fusereg.jobs.register import FAILED_EXIT_CODE
 
@@ -578,6 +581,22 @@ def _declare_register(commands) -> None:
     p.add_argument("--gender", default="neutral", choices=("neutral", "male", "female"), help="SMPL-X model gender")
     p.add_argument("--pose", default="T", help="target pose: T, A, rest, or a pose JSON file (default T)")
     p.add_argument("--landmarks", help="the scan's landmarks JSON instead of detecting them")
+    p.add_argument(
+        "--joints",
+        help="the capture's 3D joints in the scan's frame and units (Kinect v2 CSV/JSON, OpenPose BODY_25 or COCO-17 JSON): a start and an anchor for the fit",
+    )
+    p.add_argument(
+        "--time-budget",
+        type=float,
+        default=150.0,
+        help="seconds after which no further fit is tried; the best verdict so far is reported (default 150)",
+    )
+    p.add_argument(
+        "--routes",
+        default="fuse,start",
+        help="where fits may start: fuse (FUSE's map under the detected or given landmarks), start (the body stood up in the scan "
+        "in the poses people are scanned in, and posed to --joints); default both, the verdict chooses",
+    )
     _add_settings(p)
     p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
     _add_common(p, engine=False)

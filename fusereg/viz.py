@@ -23,7 +23,7 @@ import numpy as np
 
 from fusereg.tolerances import DIRECTION, TINY
 
-__all__ = ["Picture", "picture_of", "body_view", "correspondence_colors", "pulled_back_colors", "render_correspondence", "render_error", "render_volumes", "LANDMARK_COLORS"]
+__all__ = ["Picture", "picture_of", "body_view", "fitted_view", "correspondence_colors", "pulled_back_colors", "render_correspondence", "render_error", "render_volumes", "LANDMARK_COLORS"]
 
 # VTK's default X11 window fails without a display; EGL renders on the GPU or Mesa headless.
 os.environ.setdefault("VTK_DEFAULT_OPENGL_WINDOW", "vtkEGLRenderWindow")
@@ -107,6 +107,33 @@ def body_view(points: np.ndarray, landmarks) -> tuple[np.ndarray | None, np.ndar
     if np.linalg.norm(front) < DIRECTION:
         return up, None
     return up, front / np.linalg.norm(front)
+
+
+def fitted_view(vertices: np.ndarray, template, template_landmarks) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """(up, front) of a fitted body (``vertices`` (N, 3), the template's topology): the template's
+    :func:`body_view` turned by the rotation that best takes the template onto the fit (Kabsch
+    over every vertex). Unlike the fit's own landmarks, it holds with hands crossed or on the
+    head, and unlike a scan's extents, it knows front from back and any file's up axis."""
+    from fusereg.geometry.alignment import umeyama
+
+    up, front = body_view(template.vertices, template_landmarks)
+    if up is None or front is None:
+        return None, None
+    rotation = umeyama(template.vertices, vertices, with_scale=False).rotation
+    return rotation @ up, rotation @ front
+
+
+def _turned(points: np.ndarray, view: tuple, up: np.ndarray, front: np.ndarray) -> np.ndarray:
+    """``points`` turned so that their own ``view`` (up, front) lies along ``up``, ``front``."""
+
+    def basis(u, f):
+        u = np.asarray(u, dtype=np.float64) / np.linalg.norm(u)
+        f = np.asarray(f, dtype=np.float64) - (np.asarray(f) @ u) * u
+        f = f / np.linalg.norm(f)
+        return np.column_stack([u, f, np.cross(u, f)])
+
+    rotation = basis(up, front) @ basis(*view).T
+    return points @ rotation.T
 
 
 def _frame(points: np.ndarray, up=None, front=None) -> tuple[np.ndarray, np.ndarray]:
@@ -194,6 +221,7 @@ def render_correspondence(
     *,
     up=None,
     front=None,
+    source_view=None,
 ) -> Path:
     """PNG of a map: target coloured by :func:`correspondence_colors`, source by the pulled-back colours.
 
@@ -208,6 +236,8 @@ def render_correspondence(
             arrays, drawn as spheres (the k-th landmark in the same colour on both).
         title: text at the top.
         up, front: optional (3,) view directions (see module doc; for Anny bodies z up and -y front).
+        source_view: optional (up, front) of the source in its own frame: it is turned into the
+            view's, so a scan in its file's frame (y up, a camera's y down) stands beside the target.
     """
     import pyvista as pv
 
@@ -219,6 +249,9 @@ def render_correspondence(
         raise ValueError(f"target_index must lie in [0, {len(tgt)})")
     tgt_colors = correspondence_colors(tgt)
     src_colors = tgt_colors[target_index]
+    if source_view is not None and source_view[0] is not None and source_view[1] is not None:
+        up, front = _frame(tgt, up, front)
+        src = _centered(_turned(src, source_view, up, front))
     up, front = _frame(np.concatenate([src, tgt]), up, front)
     size = max(np.ptp(src, axis=0).max(), np.ptp(tgt, axis=0).max())
     radius = 0.018 * size

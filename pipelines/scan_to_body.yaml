@@ -20,6 +20,7 @@ inputs:
   scan_landmarks: {description: "optional: the scan's landmarks JSON (indices or positions) instead of detecting them", optional: true}
   body_model: {description: "the SMPL-X model file (SMPLX_NEUTRAL.npz) when body=smplx; Anny needs none", optional: true}
   pose_file: {description: "optional: target pose JSON (see fusereg.body.model) instead of the named pose", optional: true}
+  joints: {description: "optional: the capture's 3D joints (Kinect v2 CSV/JSON, OpenPose BODY_25, COCO-17; see fusereg.body.joints), a start and an anchor for the fit", optional: true}
 nodes:
   raw_scan:
     stage: load_scan
@@ -57,6 +58,20 @@ nodes:
     # it halves the scan -> template error on body-scanner scans, but turned the fit of a hard
     # pose (one leg raised) into a silent failure (28 mm off, "ok"); see README, Scans to a template.
     params: {refine: {method: none}}
+  body_starts:
+    # Starts that need no landmarks (fusereg.body.start): the body stood up in the scan in the
+    # poses people are scanned in (and posed to the capture's joints), coarse-fitted and judged.
+    stage: body_starts
+    inputs: {scan: cleaned.scan, template: template.template, template_landmarks: template.landmarks, model_file: inputs.body_model, joints: inputs.joints, cleanup: cleaned.report}
+  body_start:
+    # One of them in the form of FUSE's map; fusereg register rewires the fit to it when that
+    # route wins (README, Real captures).
+    stage: body_start
+    inputs: {scan: cleaned.scan, starts: body_starts, template: template.template, template_landmarks: template.landmarks, model_file: inputs.body_model}
+  coarse_fit:
+    # FUSE's map fitted quickly on the same coarse cloud and judged: ranks it against the starts.
+    stage: coarse_fit
+    inputs: {scan: cleaned.scan, correspondence: correspondence, template: template.template, template_landmarks: template.landmarks, model_file: inputs.body_model}
   body_fit:
     stage: fit_body
     inputs: {scan: cleaned.scan, correspondence: correspondence, model_file: inputs.body_model, scan_landmarks: scan_landmarks.scan_embedding, template_landmarks: scan_landmarks.template_embedding}
@@ -81,13 +96,13 @@ nodes:
     inputs: {scan: cleaned.scan, fit: body_fit, template_landmarks: template.landmarks}
   correspondence_picture:
     stage: render_template_correspondence
-    inputs: {scan: cleaned.scan, template: template.template, correspondence: final_correspondence, scan_landmarks: scan_landmarks.landmarks, template_landmarks: template.landmarks}
+    inputs: {scan: cleaned.scan, template: template.template, correspondence: final_correspondence, scan_landmarks: scan_landmarks.landmarks, template_landmarks: template.landmarks, fit: body_fit}
   fit_picture:
     stage: render_body_fit
-    inputs: {scan: cleaned.scan, fit: body_fit, scan_landmarks: scan_landmarks.landmarks}
+    inputs: {scan: cleaned.scan, fit: body_fit, template: template.template, template_landmarks: template.landmarks}
   residual_picture:
     stage: render_fit_residuals
-    inputs: {scan: cleaned.scan, fit: body_fit, scan_landmarks: scan_landmarks.landmarks}
+    inputs: {scan: cleaned.scan, fit: body_fit, template: template.template, template_landmarks: template.landmarks}
   reposed_picture:
     stage: render_reposed
     inputs: {reposed: reposed_lbs, template: template.template, template_landmarks: template.landmarks}

@@ -46,6 +46,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -59,7 +60,7 @@ from fusereg.pipeline.graph import shipped_graph
 if TYPE_CHECKING:
     from fusereg.pipeline.runner import RunResult
 
-__all__ = ["Registration", "register_scan", "merge_view_files", "write_report", "GRAPH", "FAILED_EXIT_CODE", "ANCHOR_WEIGHT"]
+__all__ = ["Registration", "register_scan", "ROUTES", "merge_view_files", "write_report", "GRAPH", "FAILED_EXIT_CODE", "ANCHOR_WEIGHT"]
 
 log = logging.getLogger(__name__)
 
@@ -67,6 +68,8 @@ log = logging.getLogger(__name__)
 GRAPH = shipped_graph("scan_to_body")
 #: Exit code of ``fusereg register`` when the registration failed its tests (2: bad input).
 FAILED_EXIT_CODE = 3
+#: Where a registration's fits may start (register_scan's ``routes``).
+ROUTES = ("fuse", "start")
 
 _PICTURES = {"correspondence_picture": "correspondence.png", "fit_picture": "fit.png", "residual_picture": "residuals.png", "reposed_picture": "reposed.png"}
 # Node outputs the results are, under readable names: node -> file (as the node wrote it).
@@ -78,21 +81,6 @@ _COPIED = {
     "correspondence": "correspondence_fuse.npz",
     "residuals": "residuals.npy",
 }
-# What an attempt needs to be judged: everything up to the verdict, no pictures, no re-posing.
-_JUDGED = (
-    "raw_scan",
-    "cleaned",
-    "template",
-    "scan_landmarks",
-    "scan_gfe",
-    "template_gfe",
-    "template_flow",
-    "scan_flow",
-    "correspondence",
-    "body_fit",
-    "verdict",
-    "summary",
-)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,6 +132,9 @@ def register_scan(
     arbitration_margin: float = 0.1,
     report: bool = True,
     views_aligned: bool = False,
+    joints: str | Path | None = None,
+    time_budget: float = 150.0,
+    routes: tuple[str, ...] = ROUTES,
 ) -> Registration:
     """Register ``scan`` to a body model and re-pose it (module doc).
 
@@ -163,6 +154,13 @@ def register_scan(
         report: write ``report.md``; a job that adds its own section leaves it to
             :meth:`Registration.write_report`.
         views_aligned: several views are already in one frame (a calibrated rig): merged as they are.
+        joints: the capture's 3D joints file (:mod:`fusereg.body.joints`), in the scan's frame
+            and units: a start posed to them, and an anchor for its fit.
+        time_budget: seconds after which no further fit is started; the best verdict so far is
+            reported (the last fit and the outputs come on top).
+        routes: where fits may start (:data:`ROUTES`): "fuse" (FUSE's map under the landmark
+            labellings), "start" (the landmark-free starts of :mod:`fusereg.body.start`: the
+            canonical poses, and the capture's joints when given).
 
     Returns the :class:`Registration`; ``registration.ok`` is False when it failed (module doc).
     """
@@ -170,6 +168,11 @@ def register_scan(
 
     if max_attempts < 1 or not 0 <= arbitration_margin < 1:
         raise ConfigError(f"max_attempts must be >= 1 and arbitration_margin in [0, 1), got {max_attempts}, {arbitration_margin}")
+    if not time_budget > 0:
+        raise ConfigError(f"time budget must be > 0 seconds, got {time_budget}")
+    routes = tuple(routes)
+    if not routes or any(r not in ROUTES for r in routes):
+        raise ConfigError(f"routes {list(routes)}: choose one or more of {list(ROUTES)}")
     out_dir = Path(out_dir)
     paths = [Path(p) for p in scan] if isinstance(scan, (list, tuple)) else [Path(scan)]
     if not paths:
@@ -191,19 +194,23 @@ def register_scan(
         raise ConfigError(f"pose {str(pose)!r}: neither a named pose {list(NAMED_POSES)} nor a pose file")
     if landmarks is not None:
         inputs["scan_landmarks"] = landmarks
+    if joints is not None:
+        inputs["joints"] = joints
     base = [sets, *overrides]
     load_graph(GRAPH, config, base)  # bad settings are refused before any work
     views = None
     if len(paths) > 1:
         inputs["scan"], views = merge_view_files(paths, out_dir / "views" / "merged.ply", aligned=views_aligned)
 
-    def graph(k: int, anchored: bool):
-        attempt = {"scan_landmarks": {"hypothesis": k}}
-        if anchored:
+    def graph(a: Attempt):
+        if a.route != "fuse":
+            return load_graph(GRAPH, config, [*base, {"body_start": {"hypothesis": a.k}}]).rewired(START_WIRING)
+        attempt = {"scan_landmarks": {"hypothesis": a.k}}
+        if a.anchored:
             attempt["body_fit"] = {"fit": {"landmark_weight": ANCHOR_WEIGHT}}
         return load_graph(GRAPH, config, [*base, attempt])
 
-    return _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin, report, views).register()
+    return _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin, report, views, time_budget, routes).register()
 
 
 def merge_view_files(paths: list[Path], out_path: Path, aligned: bool = False) -> tuple[Path, dict]:
@@ -229,10 +236,48 @@ def merge_view_files(paths: list[Path], out_path: Path, aligned: bool = False) -
 #: Weight of the landmark term in the anchored attempts (module doc).
 ANCHOR_WEIGHT = 1.0
 
+#: A landmark-free start (fusereg.body.start) feeds the fit in place of FUSE's map and labelling.
+START_WIRING = {
+    "correspondence.correspondence": "body_start.correspondence",
+    "scan_landmarks.landmarks": "body_start.landmarks",
+    "scan_landmarks.scan_embedding": "body_start.landmarks",
+    "scan_landmarks.template_embedding": "template.landmarks",
+    "scan_landmarks.report": "body_start.report",
+}
+# What a whole run makes, whatever its route (its start's node is added).
+_MADE = ("summary", "final_correspondence", "fit_landmarks", *(n for n in _COPIED if n != "correspondence"), *_PICTURES)
+
+
+@dataclasses.dataclass(frozen=True)
+class Attempt:
+    """One fit a registration may make: FUSE's map under the ``k``-th landmark labelling (route
+    "fuse"; ``anchored``: with the landmark term), or the ``k``-th landmark-free start (route
+    "canonical" or "joints", :mod:`fusereg.body.start`)."""
+
+    route: str
+    k: int
+    anchored: bool = False
+
+    @property
+    def name(self) -> str:
+        if self.route != "fuse":
+            return f"start{self.k}"
+        return f"h{self.k}" + ("-anchored" if self.anchored else "")
+
+    @property
+    def start_node(self) -> str:
+        return "correspondence" if self.route == "fuse" else "body_start"
+
+    def to_dict(self, summary: dict) -> dict:
+        return {"route": self.route, "hypothesis": self.k, "anchored": self.anchored, "status": summary["status"], "score": summary["check_score"], "reasons": summary["reasons"]}
+
+
+_FIRST = Attempt("fuse", 0)
+
 
 @dataclasses.dataclass
 class _Attempts:
-    """The attempts of one registration (module doc); an attempt is (hypothesis, anchored)."""
+    """The attempts of one registration (module doc)."""
 
     graph: object
     inputs: dict
@@ -242,75 +287,131 @@ class _Attempts:
     margin: float
     report: bool
     views: dict | None = None
+    time_budget: float = 150.0
+    routes: tuple[str, ...] = ("fuse", "start")
+    t0: float = dataclasses.field(default_factory=time.perf_counter)
+    folders: list = dataclasses.field(default_factory=list)
 
-    def folder(self, k: int, anchored: bool = False) -> Path:
-        if k == 0 and not anchored:
-            return self.out_dir / "run"
-        return self.out_dir / "attempts" / (f"h{k}-anchored" if anchored else f"h{k}")
+    def folder(self, a: Attempt) -> Path:
+        return self.out_dir / "run" if a == _FIRST else self.out_dir / "attempts" / a.name
 
-    def judge(self, k: int, anchored: bool = False):
-        """Run an attempt up to its verdict: (run, summary)."""
+    def run(self, a: Attempt, nodes) -> RunResult:
+        """Run the nodes ``nodes`` need of attempt ``a``'s graph in its folder, reading what any
+        earlier attempt already made."""
         from fusereg.pipeline import run_graph
 
-        reuse = tuple(f for f in (self.out_dir / "run", self.folder(k)) if f != self.folder(k, anchored))
-        run = run_graph(self.graph(k, anchored).subgraph(_JUDGED), self.inputs, self.folder(k, anchored), reuse=reuse, report=False, threads=self.threads)
+        graph = self.graph(a)
+        graph = graph.subgraph(graph.upstream(nodes))
+        folder = self.folder(a)
+        reuse = tuple(f for f in [self.out_dir / "run", *self.folders] if f != folder)
+        inputs = {k: v for k, v in self.inputs.items() if k in graph.inputs}  # those these nodes read
+        run = run_graph(graph, inputs, folder, reuse=reuse, report=False, threads=self.threads)
+        if folder not in self.folders:
+            self.folders.append(folder)
+        return run
+
+    def judge(self, a: Attempt):
+        """Run an attempt up to its verdict: (run, summary)."""
+        run = self.run(a, ["summary"])
         return run, run.value("summary")
 
+    def left(self) -> float:
+        return self.time_budget - (time.perf_counter() - self.t0)
+
     def register(self) -> Registration:
-        from fusereg.pipeline import run_graph
+        from fusereg.body.start import BodyStart
         from fusereg.pipeline.runner import NodeError
 
+        tried: list = []  # (attempt, run, summary)
+        ok = lambda: [t for t in tried if t[2]["status"] == "ok"]
+        labelling, no_labelling = None, "the fuse route is off"
         try:
-            first, summary = self.judge(0)
+            if "fuse" in self.routes:
+                labelling = self.run(_FIRST, ["scan_landmarks"]).value("scan_landmarks", "report")
         except NodeError as exc:
-            if isinstance(exc.__cause__, LandmarkError):
-                return self.failed([f"no landmark labelling: {exc.__cause__}"], [], None)
-            raise
-        tried = [((0, False), first, summary)]
-        detected = summary["landmarks"].get("source") == "detected"
-        within = summary["landmarks"].get("alternatives", 0)
-        plausible = lambda: any(s["status"] == "ok" for _, _, s in tried)
-        k = 1
-        while detected and k < self.max_attempts and (k <= within or not plausible()):
-            try:
-                run, s = self.judge(k)
-            except NodeError as exc:  # e.g. fewer hypotheses than asked for
-                log.info("attempt with hypothesis %d: %s", k, exc)
-                break
-            tried.append(((k, False), run, s))
-            k += 1
-        if not plausible():
-            # Touching limbs mix the geodesics and FUSE's map there; the extremities, when right,
-            # still anchor the fit: the two best labellings again, with the landmark term.
-            for (k, _), _, _ in sorted(tried, key=lambda t: t[2]["check_score"])[:2]:
-                run, s = self.judge(k, anchored=True)
-                tried.append(((k, True), run, s))
-        attempts = [{"hypothesis": k, "anchored": a, "status": s["status"], "score": s["check_score"], "reasons": s["reasons"]} for (k, a), _, s in tried]
-        for a in attempts:
-            why = "; " + "; ".join(a["reasons"]) if a["reasons"] else ""
-            log.info("landmark hypothesis %d%s: %s (score %.1f)%s", a["hypothesis"], " (anchored)" if a["anchored"] else "", a["status"], a["score"], why)
+            if not isinstance(exc.__cause__, LandmarkError):
+                raise
+            log.info("no landmark labelling (%s): landmark-free starts only", exc.__cause__)
+            no_labelling = str(exc.__cause__)
+        detected = labelling is not None and labelling.get("source") == "detected"
+        within = labelling.get("alternatives", 0) if labelling else 0
+        # 1. FUSE's map, at once, when the labelling is given or the detector is sure of it.
+        if labelling is not None and (not detected or within == 0):
+            tried.append((_FIRST, *self.judge(_FIRST)))
+        # 2. Otherwise (or when it failed): every route's start fitted coarsely, the best fitted
+        # at full size, in turn, while none is plausible and time is left.
+        if not ok():
+            candidates = []
+            if detected:
+                for k in range(min(self.max_attempts, within + 1)):
+                    a = Attempt("fuse", k)
+                    if any(t[0] == a for t in tried):
+                        continue
+                    try:
+                        coarse = self.run(a, ["coarse_fit"]).value("coarse_fit")
+                    except NodeError as exc:  # e.g. fewer hypotheses than asked for
+                        log.info("landmark hypothesis %d: %s", k, exc)
+                        break
+                    candidates.append((a, BodyStart.from_dict(coarse)))
+            if "start" in self.routes:
+                starts = self.run(_FIRST, ["body_starts"]).value("body_starts")["starts"]
+                candidates += [(Attempt(d["route"], j), BodyStart.from_dict(d)) for j, d in enumerate(starts)]
+            candidates.sort(key=lambda c: (not c[1].verdict.ok, c[1].score))
+            for a, start in candidates:
+                log.info("start %s (%s): coarse fit %s, score %.1f", a.name, start.route, start.verdict.status, start.score)
+            plausible_at = None  # the coarse score of the first start whose full fit passed
+            for a, start in candidates[: self.max_attempts]:
+                if plausible_at is not None and (not start.verdict.ok or start.score > (1 + self.margin) * plausible_at):
+                    break  # else a rival about as good: fitted too, to tell them apart (module doc)
+                if tried and self.left() <= 0:
+                    log.warning("time budget of %.0f s spent after %d fit(s)", self.time_budget, len(tried))
+                    break
+                tried.append((a, *self.judge(a)))
+                if plausible_at is None and tried[-1][2]["status"] == "ok":
+                    plausible_at = start.score
+        # 3. Touching limbs mix the geodesics and FUSE's map there; the extremities, when right,
+        # still anchor the fit: the two best labellings again, with the landmark term.
+        if not ok() and self.left() > 0:
+            fused = sorted((t for t in tried if t[0].route == "fuse"), key=lambda t: t[2]["check_score"])
+            for t in fused[:2]:
+                a = Attempt("fuse", t[0].k, anchored=True)
+                tried.append((a, *self.judge(a)))
+        if not tried:
+            return self.failed([f"no landmark labelling ({no_labelling}) and no other route"], [], None)
+        return self.conclude(tried)
+
+    def conclude(self, tried: list) -> Registration:
+        """The best attempt run whole and exported, or the registration failed (module doc)."""
+        from fusereg.pipeline import run_graph
+
+        attempts = [a.to_dict(s) for a, _, s in tried]
+        for (a, _, s), row in zip(tried, attempts):
+            why = "; " + "; ".join(row["reasons"]) if row["reasons"] else ""
+            log.info("%s: %s (score %.1f)%s", _described(a), row["status"], row["score"], why)
         ok = sorted((t for t in tried if t[2]["status"] == "ok"), key=lambda t: t[2]["check_score"])
         reasons = []
         if not ok:
             best = min(tried, key=lambda t: t[2]["check_score"])
-            (k, a), _, s = best
-            which = f"landmark hypothesis {k}{' anchored' if a else ''}"
-            reasons = [f"no plausible fit among {len(tried)} attempt(s); the best ({which}) failed because:"] + list(s["reasons"])
+            reasons = [f"no plausible fit among {len(tried)} attempt(s); the best ({_described(best[0])}) failed because:"] + list(best[2]["reasons"])
         else:
             best = ok[0]
-            if len(ok) > 1 and ok[1][0][0] != best[0][0] and ok[1][2]["check_score"] < (1 + self.margin) * best[2]["check_score"] and self._differ(best[1], ok[1][1]):
+            if len(ok) > 1 and ok[1][0] != best[0] and ok[1][2]["check_score"] < (1 + self.margin) * best[2]["check_score"] and self._differ(best[1], ok[1][1]):
                 scores = f"scores {best[2]['check_score']:.1f} and {ok[1][2]['check_score']:.1f}"
-                reasons = [f"landmark hypotheses {best[0][0]} and {ok[1][0][0]} fit different bodies equally well ({scores}): the labelling is undecided"]
-        (chosen, anchored) = best[0]
-        reuse = (self.folder(chosen, anchored),) if (chosen, anchored) != (0, False) else ()
-        run = run_graph(self.graph(chosen, anchored), self.inputs, self.out_dir / "run", reuse=reuse, threads=self.threads)
-        summary = run.value("summary") | {"attempts": attempts, "chosen_hypothesis": chosen, "anchored": anchored}
+                reasons = [f"{_described(best[0])} and {_described(ok[1][0])} fit different bodies equally well ({scores}): the labelling is undecided"]
+        chosen = best[0]
+        graph = self.graph(chosen)
+        reuse = tuple(f for f in self.folders if f != self.out_dir / "run")
+        graph = graph.subgraph(graph.upstream([*_MADE, chosen.start_node]))
+        inputs = {k: v for k, v in self.inputs.items() if k in graph.inputs}
+        run = run_graph(graph, inputs, self.out_dir / "run", reuse=reuse, threads=self.threads)
+        summary = run.value("summary") | {"attempts": attempts, "route": chosen.route, "chosen_hypothesis": chosen.k, "anchored": chosen.anchored}
+        summary["seconds"] = round(time.perf_counter() - self.t0, 1)
         if self.views is not None:
             summary["views"] = self.views
         summary["input"] = input_summary(run.value("cleaned", "report"))
         if reasons:
             return self.failed(reasons, attempts, run, summary)
-        return _export(run, self.out_dir, summary, self.report)
+        return _export(run, self.out_dir, summary, self.report, chosen.start_node)
 
     @staticmethod
     def _differ(run_a, run_b, limit: float = 0.03) -> bool:
@@ -321,6 +422,7 @@ class _Attempts:
     def failed(self, reasons: list[str], attempts: list, run, summary: dict | None = None) -> Registration:
         """Write the failure's summary, report and (with a run) its pictures; nothing else."""
         summary = (summary or {}) | {"status": "failed", "reasons": reasons, "attempts": attempts}
+        summary.setdefault("seconds", round(time.perf_counter() - self.t0, 1))
         if self.views is not None:
             summary["views"] = self.views
         log.warning("registration failed: %s", "; ".join(reasons))
@@ -332,6 +434,13 @@ class _Attempts:
         return _done(Registration(self.out_dir, files, summary, run), self.report)
 
 
+def _described(a: Attempt) -> str:
+    """An attempt in words: 'landmark hypothesis 1 (anchored)', 'the canonical start 0'."""
+    if a.route == "fuse":
+        return f"landmark hypothesis {a.k}{' anchored' if a.anchored else ''}"
+    return f"the {a.route} start {a.k}"
+
+
 def _done(registration: Registration, report: bool) -> Registration:
     """The registration, with its ``report.md`` written unless the caller writes its own."""
     if report:
@@ -339,8 +448,9 @@ def _done(registration: Registration, report: bool) -> Registration:
     return registration
 
 
-def _export(run: RunResult, out_dir: Path, summary: dict, report: bool) -> Registration:
-    """Gather the run's results under readable names (module doc)."""
+def _export(run: RunResult, out_dir: Path, summary: dict, report: bool, start_node: str = "correspondence") -> Registration:
+    """Gather the run's results under readable names (module doc); the start's map is
+    ``correspondence_fuse.npz`` from FUSE, ``correspondence_start.npz`` from a body start."""
     from fusereg.shapes import save_shape
 
     fit = run.value("body_fit")
@@ -359,8 +469,10 @@ def _export(run: RunResult, out_dir: Path, summary: dict, report: bool) -> Regis
     )
     files["fitted_body.ply"] = save_shape(fit.mesh(), out_dir / "fitted_body.ply")
     files["landmarks.json"] = write_json(out_dir / "landmarks.json", _landmarks_file(run.value("fit_landmarks"), run.value("cleaned", "report")))
-    for node, name in (_COPIED | _PICTURES).items():
-        files[name] = run.export(node, out_dir / name)
+    copied = {k: v for k, v in _COPIED.items() if k != "correspondence"}
+    copied[start_node] = "correspondence_fuse.npz" if start_node == "correspondence" else "correspondence_start.npz"
+    for node, name in (copied | _PICTURES).items():
+        files[name] = run.export(node, out_dir / name, output="correspondence" if node == start_node else None)
     files["summary.json"] = write_json(out_dir / "summary.json", summary)
     return _done(Registration(out_dir, files, summary, run), report)
 
@@ -404,6 +516,14 @@ def _landmarks_file(fitted: dict, cleanup: dict) -> dict:
     }
 
 
+#: Each route's start, in words (report.md).
+_ROUTES = {
+    "fuse": "FUSE's map onto the template under a landmark labelling",
+    "canonical": "the body stood up in the scan in a pose people are scanned in, no landmarks",
+    "joints": "a pose fitted to the capture's joints",
+}
+
+
 def write_report(path: Path, summary: dict, run: RunResult | None, extra: str = "") -> Path:
     """``report.md``: the status first, then the fit's figures and pictures (when there is a fit)."""
     status = summary.get("status", "ok")
@@ -439,10 +559,13 @@ def write_report(path: Path, summary: dict, run: RunResult | None, extra: str = 
     if lm:
         parts = ", ".join(f"{k} {v:.2f}" for k, v in lm.get("parts", {}).items())
         lines += [f"Landmarks: {lm.get('source')}, confidence {lm.get('confidence', 1.0):.2f}" + (f" ({parts})" if parts else "") + "."]
+        if summary.get("route"):
+            lines.append(f"Route: {summary['route']} (the fit started from {_ROUTES.get(summary['route'], summary['route'])}).")
         for a in summary.get("attempts", []):
             why = f": {'; '.join(a['reasons'])}" if a["reasons"] else ""
             anchored = " (anchored by the landmarks)" if a.get("anchored") else ""
-            lines.append(f"- labelling hypothesis {a['hypothesis']}{anchored}: {a['status']}, score {a['score']:.1f}{why}")
+            what = f"labelling hypothesis {a['hypothesis']}" if a.get("route", "fuse") == "fuse" else f"{a['route']} start {a['hypothesis']}"
+            lines.append(f"- {what}{anchored}: {a['status']}, score {a['score']:.1f}{why}")
         lines.append("")
     lines.append(extra)
     if "scan_to_surface_mm" in summary:

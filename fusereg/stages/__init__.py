@@ -13,7 +13,10 @@ from __future__ import annotations
 from fusereg.stages import body, fuse, scan, volume
 from fusereg.stages.body import (  # noqa: F401  (re-exported: stages are called by name)
     assess_registration,
+    body_start,
+    body_starts,
     body_template,
+    coarse_fit,
     fit_body,
     fit_correspondence,
     fit_distances,
@@ -74,6 +77,9 @@ __all__ = [
     "render_template_correspondence",
     "summarize_template_correspondence",
     "body_template",
+    "body_starts",
+    "body_start",
+    "coarse_fit",
     "fit_body",
     "repose_scan",
     "render_body_fit",

@@ -10,6 +10,7 @@ import numpy as np
 
 from fusereg.body.fit import BodyFit, FitConfig
 from fusereg.body.plausibility import PlausibilityConfig
+from fusereg.body.start import StartConfig
 from fusereg.correspondence.template import TemplateCorrespondence
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.landmarks.format import Landmarks
@@ -83,6 +84,124 @@ def fit_body(
     return body_fit.fit_body(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary, landmarks=pairs, view=view)
 
 
+def body_starts(
+    scan: Surface,
+    template: TriangleMesh,
+    template_landmarks: Landmarks,
+    model_file: Path | None = None,
+    joints: Path | None = None,
+    cleanup: dict | None = None,
+    *,
+    body: BodyName = "anny",
+    gender: Gender = "neutral",
+    start: StartConfig = StartConfig(),
+    checks: PlausibilityConfig = PlausibilityConfig(),
+) -> dict:
+    """Starts for the fit that need no landmarks (:mod:`fusereg.body.start`): the body stood up
+    in the scan in the canonical poses and, with a capture's ``joints`` file (in the scan file's
+    frame and units; ``cleanup``, the cleanup's report, gives the scale to metres), posed to
+    them (:func:`fusereg.body.joints.pose_from_joints`); each coarse-fitted on a coarse cloud
+    and judged, best first: ``{"starts": [BodyStart.to_dict(), ...], "seconds": ...}``."""
+    import time
+
+    from fusereg.body.plausibility import body_regions
+    from fusereg.body.start import body_starts as find
+    from fusereg.geometry.differential import outward_normals
+
+    t0 = time.perf_counter()
+    model = _body(body, model_file, gender)
+    regions = body_regions(template, template_landmarks, checks.part_radius)
+    extra = ()
+    if joints is not None:
+        from fusereg.body.joints import load_joints, pose_from_joints
+
+        captured = load_joints(joints).scaled(float((cleanup or {}).get("scale", 1.0)))
+        params, posed = pose_from_joints(model, captured)
+        if posed.mirrored:
+            log.warning("%s: the joints fit far better with left and right swapped (%.0f against %.0f mm): are the sides mislabelled?", joints, 1000 * posed.mirror_residual, 1000 * posed.mean_residual)
+        info = {"joints": str(joints), "joints_residual_mm": round(1000 * posed.mean_residual, 1), "joints_mirrored": bool(posed.mirrored)}
+        extra = (("joints", params, info),)
+    found = find(model, scan.points, outward_normals(scan), regions, start, checks, extra=extra)
+    return {"starts": [s.to_dict() for s in found], "seconds": round(time.perf_counter() - t0, 2)}
+
+
+def coarse_fit(
+    scan: Surface,
+    correspondence: TemplateCorrespondence,
+    template: TriangleMesh,
+    template_landmarks: Landmarks,
+    model_file: Path | None = None,
+    *,
+    body: BodyName = "anny",
+    gender: Gender = "neutral",
+    start: StartConfig = StartConfig(),
+    checks: PlausibilityConfig = PlausibilityConfig(),
+) -> dict:
+    """A map onto the template (FUSE's) fitted quickly on the coarse cloud of :func:`body_starts`
+    and judged there, so that it ranks against the body starts: ``BodyStart.to_dict()`` (route "fuse")."""
+    import time
+
+    from fusereg.body.plausibility import body_regions
+    from fusereg.body.start import COARSE_FIT, BodyStart, coarse_sample
+    from fusereg.body.start import coarse_fit as fit_coarse
+    from fusereg.geometry.differential import outward_normals
+
+    t0 = time.perf_counter()
+    model = _body(body, model_file, gender)
+    regions = body_regions(template, template_landmarks, checks.part_radius)
+    take = coarse_sample(len(scan.points), start)
+    c = correspondence
+    fit, verdict = fit_coarse(model, scan.points[take], outward_normals(scan)[take], c.triangle[take], c.barycentric[take], c.confidence[take], regions, COARSE_FIT, checks)
+    return BodyStart("fuse", fit.params, verdict, {"seconds": round(time.perf_counter() - t0, 2)}).to_dict()
+
+
+def body_start(
+    scan: Surface,
+    starts: dict,
+    template: TriangleMesh,
+    template_landmarks: Landmarks,
+    model_file: Path | None = None,
+    *,
+    body: BodyName = "anny",
+    gender: Gender = "neutral",
+    hypothesis: int = 0,
+    scale: float = 0.05,
+) -> tuple[TemplateCorrespondence, Landmarks, dict]:
+    """The ``hypothesis``-th of ``starts`` (:func:`body_starts`) as what a fit starts from, in the
+    form FUSE's route gives it: every scan point's closest point on the start's body (its
+    template triangle, barycentric; ``confidence`` ``exp(-(distance / scale)^2 / 2)``), the scan
+    points nearest the start body's landmarks, and a report (route, coarse verdict, pose)."""
+    import time
+
+    from scipy.spatial import cKDTree
+
+    from fusereg.body.fit import closest_surface
+    from fusereg.body.start import BodyStart
+
+    t0 = time.perf_counter()
+    listed = starts.get("starts", [])
+    if not 0 <= hypothesis < len(listed):
+        raise FuseregError(f"body start {hypothesis}: there are {len(listed)} starts")
+    chosen = BodyStart.from_dict(listed[hypothesis])
+    model = _body(body, model_file, gender)
+    vertices = model.forward(model.check_params(chosen.params)).vertices
+    tri, bary, dist = closest_surface(vertices, model.faces, scan.points)
+    correspondence = _on_template(template, tri, bary, dist, scale, f"start_{chosen.route}", t0)
+
+    nearest = cKDTree(scan.points).query(vertices[template_landmarks.indices])[1]
+    landmarks = Landmarks(template_landmarks.names, nearest)
+    ok = [s for s in listed if s["verdict"]["status"] == "ok"]
+    report = {
+        "source": f"body start ({chosen.route})",
+        "route": chosen.route,
+        "chosen": hypothesis,
+        "alternatives": max(len(ok) - 1, 0),
+        "coarse": {"status": chosen.verdict.status, "score": round(chosen.score, 2), "reasons": list(chosen.verdict.reasons)},
+        **chosen.info,
+    }
+    return correspondence, landmarks, report
+
+
 def _rims(scan: Surface, normals: np.ndarray | None = None) -> np.ndarray:
     """(P,) bool: the scan points on a hole's rim (a mesh's boundary edges; a cloud's
     :func:`fusereg.body.fit.scan_boundary`)."""
@@ -151,17 +270,22 @@ def fit_correspondence(scan: Surface, fit: BodyFit, template: TriangleMesh, *, s
     ``exp(-(distance / scale)^2 / 2)``."""
     import time
 
-    from fusereg.shapes import surface_points
-
     t0 = time.perf_counter()
     if len(fit.surface_triangle) != len(scan.points):
         raise FuseregError(f"fit_correspondence: a fit of {len(fit.surface_triangle)} scan points, but the scan {scan.name!r} has {len(scan.points)}")
-    tri, bary, dist = fit.surface_triangle, fit.surface_barycentric, fit.surface_distance
+    return _on_template(template, fit.surface_triangle, fit.surface_barycentric, fit.surface_distance, scale, "fit", t0)
+
+
+def _on_template(template: TriangleMesh, tri, bary, dist, scale: float, method: str, t0: float) -> TemplateCorrespondence:
+    """Closest points on a body of the template's topology as a map onto the template."""
+    import time
+
+    from fusereg.shapes import surface_points
+
     points = surface_points(template.vertices, template.faces, tri, bary)
-    corners = template.faces[tri]
-    vertex = corners[np.arange(len(tri)), np.argmax(bary, axis=1)]
+    vertex = template.faces[tri][np.arange(len(tri)), np.argmax(bary, axis=1)]
     confidence = np.exp(-0.5 * (dist / scale) ** 2)
-    return TemplateCorrespondence(tri, bary, points, vertex, dist, confidence, "fit", time.perf_counter() - t0)
+    return TemplateCorrespondence(tri, bary, points, vertex, dist, confidence, method, time.perf_counter() - t0)
 
 
 def fitted_landmarks(scan: Surface, fit: BodyFit, template_landmarks: Landmarks) -> dict:
@@ -180,24 +304,25 @@ def fitted_landmarks(scan: Surface, fit: BodyFit, template_landmarks: Landmarks)
     }
 
 
-def render_body_fit(scan: Surface, fit: BodyFit, scan_landmarks: Landmarks | None = None) -> Picture:
-    """Picture: the fitted body (grey) with the scan points over it, front and back."""
+def render_body_fit(scan: Surface, fit: BodyFit, template: TriangleMesh, template_landmarks: Landmarks) -> Picture:
+    """Picture: the fitted body (grey) with the scan points over it, front and back, upright in
+    the fitted body's frame (:func:`fusereg.viz.fitted_view`)."""
     from fusereg import viz
 
-    up, front = viz.body_view(scan.points, scan_landmarks)
+    up, front = viz.fitted_view(fit.vertices, template, template_landmarks)
     title = f"{fit.params.model} fit: mean scan-to-surface {1000 * fit.surface_distance.mean():.1f} mm"
     return viz.picture_of(viz.render_overlay, fit.vertices, fit.faces, scan.points, title=title, up=up, front=front)
 
 
-def render_fit_residuals(scan: Surface, fit: BodyFit, scan_landmarks: Landmarks | None = None, *, unseen_gap: float = 0.03) -> Picture:
+def render_fit_residuals(scan: Surface, fit: BodyFit, template: TriangleMesh, template_landmarks: Landmarks, *, unseen_gap: float = 0.03) -> Picture:
     """Heat map on the scan: each point's distance to the fitted surface, in mm, over the fitted
     body drawn translucent, blue where no scan point lies within ``unseen_gap`` m (the model's
-    guess: the far side of a one-view scan, holes)."""
+    guess: the far side of a one-view scan, holes); upright in the fitted body's frame."""
     from scipy.spatial import cKDTree
 
     from fusereg import viz
 
-    up, front = viz.body_view(scan.points, scan_landmarks)
+    up, front = viz.fitted_view(fit.vertices, template, template_landmarks)
     values = 1000 * fit.surface_distance
     unseen = cKDTree(scan.points).query(fit.vertices)[0] > unseen_gap
     title = f"scan to fitted surface (mm): {scan.name}; blue: no scan point within {1000 * unseen_gap:.0f} mm ({unseen.mean():.0%} of the body)"
@@ -266,9 +391,12 @@ STAGES = {
     "body_template": (body_template, ("template", "landmarks"), 1),
     # fit_body: 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads; 4: landmark term; 5: keeps the closest surface points
     "fit_body": (fit_body, ("fit",), 6),  # 6: one view: the model -> scan term on the visible side
+    "body_starts": (body_starts, ("starts",), 1),  # 1: canonical poses and a capture's joints
+    "body_start": (body_start, ("correspondence", "landmarks", "report"), 1),
+    "coarse_fit": (coarse_fit, ("start",), 1),
     "repose_scan": (repose_scan, ("reposed",), 2),
-    "render_body_fit": (render_body_fit, ("picture",), 1),
-    "render_fit_residuals": (render_fit_residuals, ("picture",), 2),  # 2: the unseen part of the fit
+    "render_body_fit": (render_body_fit, ("picture",), 2),  # 2: upright in the fitted body's frame
+    "render_fit_residuals": (render_fit_residuals, ("picture",), 3),  # 2: the unseen part of the fit; 3: upright
     "render_reposed": (render_reposed, ("picture",), 1),
     "summarize_body_fit": (summarize_body_fit, ("summary",), 4),  # 2: status, reasons, landmark margins; 3: scan_unusable; 4: one_view
     "assess_registration": (assess_registration, ("verdict",), 4),  # 2: limbs passing through each other; 3: one-sided scans; 4: judged as one view

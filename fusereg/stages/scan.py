@@ -8,6 +8,7 @@ from typing import Literal
 
 import numpy as np
 
+from fusereg.body.fit import BodyFit
 from fusereg.correspondence.maps import TRANSPORTS
 from fusereg.correspondence.refine import RefineSpec
 from fusereg.correspondence.template import TemplateCorrespondence
@@ -149,11 +150,19 @@ def render_template_correspondence(
     correspondence: TemplateCorrespondence,
     scan_landmarks: Landmarks | None = None,
     template_landmarks: Landmarks | None = None,
+    fit: BodyFit | None = None,
 ) -> Picture:
-    """Picture: the template in its colours, the scan in the colours of its template points."""
+    """Picture: the template in its colours, the scan in the colours of its template points, the
+    scan turned upright beside the template: by its fitted body's frame when there is a ``fit``
+    (:func:`fusereg.viz.fitted_view`), else by its landmarks' (a scan's file frame may have any
+    axis up, a depth camera's y down)."""
     from fusereg import viz
 
     up, front = viz.body_view(template.vertices, template_landmarks)
+    if fit is not None and template_landmarks is not None:
+        own = viz.fitted_view(fit.vertices, template, template_landmarks)
+    else:
+        own = viz.body_view(scan.points, scan_landmarks) if scan_landmarks is not None else None
     return viz.picture_of(
         viz.render_correspondence,
         scan.points,
@@ -166,6 +175,7 @@ def render_template_correspondence(
         title=f"{correspondence.method}: {scan.name} -> template {template.name}",
         up=up,
         front=front,
+        source_view=own,
     )
 
 
@@ -190,6 +200,6 @@ STAGES = {
     "detect_landmarks": (detect_landmarks, ("landmarks", "scan_embedding", "template_embedding", "report"), 4),  # 3: labelling over hypotheses; 4: four when a hand or foot is hidden
     "template_correspondence": (template_correspondence, ("correspondence",), 3),  # 2: optional refinement; 3: auto: knn for one view
     "color_by_template": (color_by_template, ("colored",), 1),
-    "render_template_correspondence": (render_template_correspondence, ("picture",), 1),
+    "render_template_correspondence": (render_template_correspondence, ("picture",), 2),  # 2: the scan upright
     "summarize_template_correspondence": (summarize_template_correspondence, ("summary",), 1),
 }

@@ -198,6 +198,28 @@ def test_landmarks_json_holds_the_fitted_landmarks_and_reads_back(anny_body, tru
     assert lm.names == anny_body.landmarks().names and list(lm.indices) == [data["scan_cleaned_indices"][n] for n in lm.names]
 
 
+def test_without_landmarks_the_body_stood_up_in_the_scan_is_fitted(anny_body, truth, registered, tmp_path):
+    # As on fused captures, whose extremities the detector cannot find: the registration starts
+    # from the canonical poses (fusereg.body.start), the fuse route off here.
+    out = tmp_path / "canonical"
+    shutil.copytree(registered.out_dir / "run", out / "run")
+    reg = register_scan(truth["scan"], out, overrides=(*FAST, "start.max_coarse=2", "start.sample_points=1500"), routes=("start",))
+    assert reg.ok and reg.summary["route"] == "canonical", reg.reasons
+    assert reg.summary["landmarks"]["source"] == "body start (canonical)"
+    assert {a["route"] for a in reg.summary["attempts"]} == {"canonical"}
+    assert (out / "correspondence_start.npz").is_file() and not (out / "correspondence_fuse.npz").exists()
+    fit = reg.run.value("body_fit")
+    assert 1000 * closest_surface(truth["vertices"], anny_body.faces, fit.vertices)[2].mean() < 15.0  # as FUSE's route above
+    assert "Route: canonical" in (out / "report.md").read_text()
+
+
+def test_a_time_budget_and_routes_are_checked(truth, tmp_path):
+    with pytest.raises(ConfigError, match="time budget"):
+        register_scan(truth["scan"], tmp_path / "never", time_budget=0)
+    with pytest.raises(ConfigError, match="routes"):
+        register_scan(truth["scan"], tmp_path / "never", routes=("guess",))
+
+
 def test_an_implausible_fit_fails_loudly_and_writes_no_results(truth, registered, tmp_path, capsys):
     out = tmp_path / "strict"
     shutil.copytree(registered.out_dir / "run", out / "run")  # the nodes before the verdict are reused
@@ -221,7 +243,8 @@ def test_rerun_reuses_every_node(truth, registered):
     assert again.run.executed == []
     assert {r.status for r in again.run.nodes.values()} == {"cached"}
     assert (registered.out_dir / "params.json").read_bytes() == before
-    assert again.summary == registered.summary
+    timeless = lambda s: {k: v for k, v in s.items() if k != "seconds"}  # the wall time of each run
+    assert timeless(again.summary) == timeless(registered.summary)
 
 
 def test_another_target_pose_reruns_only_the_reposing(truth, registered, tmp_path):
