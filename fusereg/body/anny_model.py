@@ -161,10 +161,20 @@ class AnnyBody(ParametricBody):
         # Anny's forward() in parts, without its skinning of every vertex (the caller skins the
         # kept ones): about half the time of a fit's forward and backward pass.
         pose_in, phenotype, local, facial = model.get_tensor_inputs(deltas, shape.to(model.dtype)[None], None, None)
-        rest = model.get_rest_model(model._get_phenotype_blendshape_coefficients(phenotype, local, facial))
+        rest = self._rest(shape, lambda: model.get_rest_model(model._get_phenotype_blendshape_coefficients(phenotype, local, facial)))
         transforms, posed = model.get_bone_transforms(pose_in, rest["rest_bone_poses"])
         ids = torch.as_tensor(self.vertex_ids, device=model.device)
         return rest["rest_vertices"][0][ids], transforms[0], posed[0, :, :3, 3]
+
+    def _rest(self, shape, build):
+        """The shaped body at rest, built by ``build()``; kept while the shape stays the same and
+        needs no gradient (a fit's pose stages: a third of each forward pass, and its backward)."""
+        if shape.requires_grad:
+            return build()
+        key = getattr(self, "_rest_key", None)
+        if key is None or key.shape != shape.shape or key.dtype != shape.dtype or not bool((key == shape).all()):
+            self._rest_key, self._rest_value = shape.detach().clone(), build()
+        return self._rest_value
 
     # -- forward --------------------------------------------------------------------------------
 

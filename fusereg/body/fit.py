@@ -453,6 +453,10 @@ def fit_body(
             value = float("nan")
             if steps == 0:
                 continue
+            for t in (rotation, translation, log_scale, pose, shape):
+                # Only this stage's variables take gradients: the shape's runs through the whole
+                # body's blend shapes, and a fixed one is cached by the model.
+                t.requires_grad_(any(t is v for v in variables))
             if config.optimizer == "lbfgs":
                 # Restarts of at most lbfgs_iter iterations; the shape is clamped between them.
                 starts = list(range(0, steps, config.lbfgs_iter))

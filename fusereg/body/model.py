@@ -240,7 +240,12 @@ class ParametricBody:
 
         cached = getattr(self, "_weights_t", None)
         if cached is None or cached.dtype != dtype:
-            cached = torch.as_tensor(self.weights, dtype=dtype, device=self.device)
+            import warnings
+
+            # Sparse: a vertex has a handful of bones (at most 9 of Anny's 104), see lbs.skin.
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+                cached = torch.as_tensor(self.weights, dtype=dtype, device=self.device).to_sparse_csr()
             self._weights_t = cached
         return cached
 
