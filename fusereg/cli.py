@@ -698,7 +698,12 @@ def _declare_bench_body(commands) -> None:
     p.add_argument("--multi-view", default="", help="also register each Anny body from several depth-camera views of it turning, at these azimuths (e.g. 0,60,120)")
     p.add_argument("--shapes", type=int, default=0, help="use the first N dataset shapes (default all)")
     p.add_argument("--faust", default="scan", help="dataset shapes as: scan (virtual body-scanner scans), mesh (the meshes), or scan,mesh")
-    p.add_argument("--poses", default="random", choices=("random", "hard"), help="hard: also Anny bodies in hard poses (hands on hips, arms crossed, sitting, lying, ...)")
+    p.add_argument(
+        "--poses",
+        default="random",
+        choices=("random", "apose", "hard"),
+        help="apose: the Anny bodies standing in an A-pose instead; hard: also Anny bodies in hard poses (hands on hips, arms crossed, sitting, lying, ...)",
+    )
     p.add_argument("--hard", type=int, default=20, help="number of hard-pose Anny bodies with --poses hard (default 20: two per pose)")
     p.add_argument("--hard-as", default="scan,mesh", help="hard-pose bodies as: scan (body scanner), mesh, or both (default)")
     p.add_argument("--seed", type=int, default=0)

@@ -4,7 +4,9 @@ Cases, each run through :func:`fusereg.jobs.register.register_scan` exactly as a
 (the scan_to_body graph, automatic landmarks, the Anny model, target pose T):
 
 - ``anny``: seeded Anny bodies (:func:`fusereg.body.random_body`: varied phenotypes, elbows,
-  knees, arms and thighs bent) scanned in each profile. Figures: mean distance between fitted and
+  knees, arms and thighs bent; or with ``poses="apose"`` the same phenotypes standing in an
+  A-pose, :func:`fusereg.body.standing_body`) scanned in each profile (also the real-capture
+  profiles ``kinect_view``, ``multi_camera`` and ``kinect_fusion`` of :mod:`fusereg.scan.scanner`). Figures: mean distance between fitted and
   true vertices (one topology), and the mean distance from each re-posed scan point (both
   variants) to the true body in the T-pose.
 - ``hard`` (``poses="hard"``): seeded Anny bodies in the poses that break extremity detection
@@ -77,8 +79,11 @@ log = logging.getLogger(__name__)
 #: Success limits (the issue's targets): scan to fitted surface, and Anny's vertex error (mm).
 SUCCESS_SCAN_MM = 10.0
 SUCCESS_V2V_MM = 15.0
-#: One view: the far side is the model's guess (the single-view issue's target, mm).
+#: One view: the far side is the model's guess (the single-view issue's target, mm); the same for
+#: the real-capture profiles, whose surfaces are centimetres thick or fused (:data:`NOISY_PROFILES`).
 SUCCESS_V2V_ONE_VIEW_MM = 20.0
+#: Profiles judged without the scan-to-fit limit: the surface itself spreads centimetres.
+NOISY_PROFILES = ("kinect_fusion", "multi_camera")
 #: An "ok" fit farther than this from the true Anny body (mean vertex error, mm) is a silent
 #: failure: a wrong result, not an imprecise one (wrong labellings fit 100-500 mm off, right
 #: ones 1-16 mm, in the calibration and the hard poses).
@@ -110,7 +115,9 @@ class BodyBenchOptions:
     Attributes:
         anny_bodies: number of seeded random-pose Anny bodies (seeds ``seed`` .. ``seed + n - 1``).
         profiles: scanner profiles of those Anny cases.
-        poses: "random" (those only) or "hard" (also ``hard_bodies`` hard-pose bodies).
+        poses: "random" (those only), "apose" (the same phenotypes standing in an A-pose,
+            :func:`fusereg.body.standing_body`, as people stand to be scanned: legs close, which
+            a fusion joins) or "hard" (random, and ``hard_bodies`` hard-pose bodies).
         hard_bodies: hard-pose Anny bodies (seeds ``seed + 1000`` on; the pose cycles through
             :data:`fusereg.body.poses.HARD_POSES`).
         hard_inputs: each hard-pose body as a "scan" (body scanner) and/or as its "mesh".
@@ -143,8 +150,8 @@ class BodyBenchOptions:
         bad = [p for p in self.profiles if p not in PROFILES]
         if bad:
             raise ConfigError(f"profiles {bad}; allowed: {', '.join(PROFILES)}")
-        if self.poses not in ("random", "hard"):
-            raise ConfigError(f"poses {self.poses!r}; allowed: random, hard")
+        if self.poses not in ("random", "apose", "hard"):
+            raise ConfigError(f"poses {self.poses!r}; allowed: random, apose, hard")
         bad = [f for f in (*self.faust_inputs, *self.hard_inputs) if f not in ("scan", "mesh")]
         if bad:
             raise ConfigError(f"inputs {bad}; allowed: scan, mesh")
@@ -252,7 +259,7 @@ def run_body_benchmark(
     overrides: tuple[str, ...] = (),
 ) -> dict:
     """Run every case (module doc); returns ``{"cases": [...], "summary": {...}, "options": ...}``."""
-    from fusereg.body import create_body, random_body
+    from fusereg.body import create_body, random_body, standing_body
     from fusereg.body.fit import closest_surface
     from fusereg.jobs.demo import truth_errors
     from fusereg.progress import progress
@@ -321,7 +328,8 @@ def run_body_benchmark(
                     rec["truth_wrong"] = rec["v2v_mm"] > SILENT_V2V_MM
             elif kind in ("anny", "hard"):
                 if kind == "anny":
-                    truth, rec["name"] = body.params_of(*random_body(k, body)), f"anny_{k}"
+                    drawn = standing_body(k, body) if opts.poses == "apose" else random_body(k, body)
+                    truth, rec["name"] = body.params_of(*drawn), f"anny_{k}" + ("_A" if opts.poses == "apose" else "")
                 else:
                     from fusereg.body.poses import hard_body
 
@@ -371,11 +379,12 @@ def run_body_benchmark(
             log.warning("body bench: %s %s raised: %s", rec.get("name", k), profile, rec["reasons"][0], exc_info=isinstance(exc, NodeBug))
         rec["case_s"] = time.perf_counter() - t0
         scan_mm = rec.get("scan_to_fit_mm", rec.get("scan_to_fit_mm_cleaned"))
+        noisy = profile in NOISY_PROFILES  # a thick or fused surface: the verdict's scaled limits judge the distance
         rec["success"] = bool(
             rec["status"] == "ok"
             and scan_mm is not None
-            and scan_mm <= SUCCESS_SCAN_MM
-            and rec.get("v2v_mm", 0.0) <= (SUCCESS_V2V_ONE_VIEW_MM if angle is not None else SUCCESS_V2V_MM)
+            and (noisy or scan_mm <= SUCCESS_SCAN_MM)
+            and rec.get("v2v_mm", 0.0) <= (SUCCESS_V2V_ONE_VIEW_MM if angle is not None or noisy else SUCCESS_V2V_MM)
             and not rec.get("truth_wrong")
         )
         rec["silent_failure"] = bool(rec["status"] == "ok" and rec.get("truth_wrong"))
@@ -429,6 +438,17 @@ def _summary(cases: list[dict]) -> dict:
         "succeeded_faust": share(c for c in cases if c["kind"] == "faust"),
         "silent_failures": sum(c["silent_failure"] for c in cases),
     }
+    for label in sorted({c["profile"] for c in cases if c["kind"] == "anny" and "angle" not in c and c["profile"] != "body_scanner"}):
+        sel = [c for c in cases if c["kind"] == "anny" and c["profile"] == label]
+        out.update(
+            {
+                f"{label}_anny_v2v_mm": _median(of("anny", label, "v2v_mm")),
+                f"{label}_scan_to_fit_mm": _median(of("anny", label, "scan_to_fit_mm_cleaned")),
+                f"{label}_register_s": _median([c["case_s"] for c in sel]),
+                f"{label}_succeeded": share(sel),
+                f"{label}_silent_failures": sum(c["silent_failure"] for c in sel),
+            }
+        )
     views = [c for c in cases if c["kind"] == "multiview"]
     if views:
         out.update(

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import functools
 
-from fusereg.body.anny_model import PHENOTYPE_RANGES, AnnyBody, random_body
+from fusereg.body.anny_model import PHENOTYPE_RANGES, AnnyBody, random_body, standing_body
 from fusereg.body.model import NAMED_POSES, BodyOutput, BodyParams, ParametricBody
 from fusereg.body.poses import HARD_POSES, hard_body, hard_pose
 from fusereg.errors import ConfigError
@@ -23,6 +23,7 @@ __all__ = [
     "NAMED_POSES",
     "AnnyBody",
     "random_body",
+    "standing_body",
     "PHENOTYPE_RANGES",
     "HARD_POSES",
     "hard_body",

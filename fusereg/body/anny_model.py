@@ -38,7 +38,7 @@ from fusereg.geometry.topology import largest_component
 from fusereg.landmarks.format import HUMAN_LANDMARKS
 from fusereg.shapes import TriangleMesh
 
-__all__ = ["AnnyBody", "random_body", "PHENOTYPE_RANGES"]
+__all__ = ["AnnyBody", "random_body", "standing_body", "PHENOTYPE_RANGES"]
 
 log = logging.getLogger(__name__)
 
@@ -336,4 +336,29 @@ def random_body(seed: int, body: AnnyBody | None = None) -> tuple[dict[str, floa
     for joint, most in small.items():
         axis = rng.normal(size=3)
         pose[joint] = axis / np.linalg.norm(axis) * deg(rng.uniform(0, most))
+    return phenotype, pose
+
+
+def standing_body(seed: int, body: AnnyBody | None = None) -> tuple[dict[str, float], dict[str, np.ndarray]]:
+    """A seeded (phenotype, pose) of a person standing for a scan in an A-pose, as
+    :func:`random_body` gives one: the phenotype drawn as there; the arms 35-55 degrees below
+    horizontal and swung -5..15 degrees forwards, the elbows nearly straight (0-15 degrees), the
+    legs close together (each thigh 0-6 degrees in from Anny's rest, the knees 0-8 degrees bent), and the small
+    turns of :func:`random_body` elsewhere. Thighs this close touch on heavy bodies, and a
+    fusion or loose clothes join them, as they do on real captures."""
+    from scipy.spatial.transform import Rotation
+
+    body = body or AnnyBody()
+    phenotype, pose = random_body(seed, body)
+    rng = np.random.default_rng(10_000 + seed)
+    deg = np.deg2rad
+    rest = body.arms_pose(0.0, straighten=False)  # arms out to the sides: the lift below is from there
+    for s in ("L", "R"):
+        shoulder = body.joint_index([f"upperarm01.{s}"])[0]
+        down = Rotation.from_rotvec(-body.abduction_axes[f"upperarm01.{s}"] * deg(rng.uniform(35, 55)))
+        forward = Rotation.from_rotvec(body.flexion_axes[f"upperarm01.{s}"] * deg(rng.uniform(-5, 15)))
+        pose[f"upperarm01.{s}"] = (forward * down * Rotation.from_rotvec(rest[shoulder])).as_rotvec()
+        pose[f"lowerarm01.{s}"] = body.flexion_axes[f"lowerarm01.{s}"] * deg(rng.uniform(0, 15))
+        pose[f"upperleg01.{s}"] = body.abduction_axes[f"upperleg01.{s}"] * deg(rng.uniform(-6, 0))  # Anny's rest stands wider
+        pose[f"lowerleg01.{s}"] = body.flexion_axes[f"lowerleg01.{s}"] * deg(rng.uniform(0, 8))
     return phenotype, pose

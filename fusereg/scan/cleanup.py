@@ -673,21 +673,23 @@ def _find_floor(o3d, pts: np.ndarray, config: CleanupConfig, name: str):
     return plane, above
 
 
-def _floor_layer(height: np.ndarray, flat: np.ndarray, config: CleanupConfig, shins: float = 0.3, cell: float = 0.05) -> tuple[np.ndarray, float]:
+def _floor_layer(height: np.ndarray, flat: np.ndarray, config: CleanupConfig, ankles: float = 0.1, cell: float = 0.03) -> tuple[np.ndarray, float]:
     """The points of the floor layer around a plane, given each point's ``height`` above it (m)
     and its position ``flat`` (n, 2) on it: ((n,) bool, the layer's bottom height). Cameras
     calibrated a centimetre or two apart each see the floor elsewhere, so a merged cloud's floor
     is a layer several centimetres thick, and a 1 cm band around one plane leaves most of it (and
     reads it as body below a plane that cuts the body). The layer is measured away from the
-    feet, outside the footprint of the points between the layer and ``shins`` m above the plane
+    feet, outside the footprint of the points between the layer and ``ankles`` m above the plane
     (grid cells of ``cell`` m holding 3 or more of them: stray points do not make a footprint;
     arms held out above the floor do not count), within ``floor_band`` of
     the plane: it spans their heights' 1st to 99th percentile. Within the footprint only the
-    ``floor_distance`` band goes, so that soles stay."""
+    ``floor_distance`` band goes, so that soles stay; toes lower than the layer's top go with it
+    (the footprint of the shins, 30 cm up in 5 cm cells, left a skirt of floor 10-15 cm around
+    each foot: 2.4-3.2 % of a multi-camera cloud more than 5 cm off the body, 0.8-0.9 % now)."""
     near = np.abs(height) <= config.floor_distance
-    if config.floor_band <= config.floor_distance or np.mean(height > shins) < 0.3:
+    if config.floor_band <= config.floor_distance or np.mean(height > 3 * ankles) < 0.3:
         return near, -config.floor_distance  # no body stands on this plane (the front of a one-view scan, a wall)
-    legs = (height > config.floor_band) & (height <= shins)
+    legs = (height > config.floor_band) & (height <= ankles)
     cells = np.floor(flat / cell).astype(np.int64)
     found, counts = np.unique(cells[legs], axis=0, return_counts=True)
     footprint = {(i, j) for (i, j) in found[counts >= 3].tolist()}
