@@ -58,7 +58,7 @@ import numpy as np
 from fusereg.errors import ConfigError
 from fusereg.geometry.visibility import ONE_VIEW_SHARE, facing_share, visible_vertices
 
-__all__ = ["PlausibilityConfig", "Verdict", "BodyRegions", "assess_fit", "body_regions", "penetration", "one_side_share"]
+__all__ = ["PlausibilityConfig", "Verdict", "BodyRegions", "assess_fit", "body_regions", "noise_limits", "penetration", "one_side_share"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -82,6 +82,12 @@ class PlausibilityConfig:
         free_space_gap: a visible fitted vertex (one view) with no scan point this close is
             where the camera saw nothing (m; holes of the scan are smaller, a lost hand about as long).
         max_free_space_share: largest share of such vertices among the visible ones.
+        noise_reference: the capture's surface spread (90th percentile thickness,
+            :func:`fusereg.scan.noise.capture_noise`) the limits above are for (m); beyond it
+            the distance limits grow (:func:`noise_limits`).
+        mean_noise_gain, far_noise_gain, misplaced_noise_gain, part_noise_gain: metres each limit
+            (``max_mean_distance``, ``far``, ``misplaced_distance``, ``max_part_distance``) grows
+            by per metre of spread beyond ``noise_reference`` (0: that limit stays).
     """
 
     max_mean_distance: float = 0.015
@@ -98,6 +104,11 @@ class PlausibilityConfig:
     one_view_share: float = ONE_VIEW_SHARE
     free_space_gap: float = 0.15
     max_free_space_share: float = 0.02
+    noise_reference: float = 0.010
+    mean_noise_gain: float = 0.5
+    far_noise_gain: float = 1.5
+    misplaced_noise_gain: float = 1.0
+    part_noise_gain: float = 0.3
 
     def __post_init__(self):
         for name in ("max_mean_distance", "far", "misplaced_distance", "max_part_distance", "part_radius", "penetration_depth", "free_space_gap"):
@@ -108,6 +119,9 @@ class PlausibilityConfig:
                 raise ConfigError(f"checks.{name} must lie in [0, 1], got {getattr(self, name)}")
         if self.min_part_points < 1:
             raise ConfigError(f"checks.min_part_points must be >= 1, got {self.min_part_points}")
+        for name in ("noise_reference", "mean_noise_gain", "far_noise_gain", "misplaced_noise_gain", "part_noise_gain"):
+            if not getattr(self, name) >= 0:
+                raise ConfigError(f"checks.{name} must be >= 0, got {getattr(self, name)}")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -156,6 +170,25 @@ class BodyRegions:
     limbs: dict
 
 
+def noise_limits(config: PlausibilityConfig, thickness: float | None) -> PlausibilityConfig:
+    """The limits for a capture whose surface spreads ``thickness`` m (the 90th percentile of
+    :func:`fusereg.scan.noise.capture_noise`'s local thickness): each distance limit grows by its
+    gain times the spread beyond ``noise_reference``. Cameras calibrated apart double the
+    surface, a fusion rounds and inflates it: a right fit then lies centimetres from many scan
+    points. The tests that tell a wrong labelling by its shape, not its distance (limbs through
+    each other, body where a camera saw nothing, the shares), stay as they are."""
+    if thickness is None or not np.isfinite(thickness):
+        return config
+    extra = max(0.0, float(thickness) - config.noise_reference)
+    return dataclasses.replace(
+        config,
+        max_mean_distance=config.max_mean_distance + config.mean_noise_gain * extra,
+        far=config.far + config.far_noise_gain * extra,
+        misplaced_distance=config.misplaced_distance + config.misplaced_noise_gain * extra,
+        max_part_distance=config.max_part_distance + config.part_noise_gain * extra,
+    )
+
+
 def body_regions(template, landmarks, part_radius: float = PlausibilityConfig.part_radius, solver=None) -> BodyRegions:
     """The :class:`BodyRegions` of a template (its HUMAN_LANDMARKS), from heat geodesics."""
     from fusereg.geodesics import HeatGeodesicSolver
@@ -198,6 +231,7 @@ def assess_fit(
     boundary: np.ndarray | None = None,
     config: PlausibilityConfig = PlausibilityConfig(),
     normals: np.ndarray | None = None,
+    thickness: float | None = None,
 ) -> Verdict:
     """Judge a fit (module doc).
 
@@ -210,12 +244,15 @@ def assess_fit(
         config: the limits.
         normals: optional (P, 3) outward normals of the scan (``one_side_share``: without them
             the scan is judged as seen all round).
+        thickness: optional, the capture's surface spread (m, :func:`noise_limits`): the
+            distance limits grow with it; ``figures["limits_mm"]`` says what they were.
     """
     from scipy.spatial import cKDTree
 
     points = np.asarray(points, dtype=np.float64)
     dist = np.asarray(surface_distance, dtype=np.float64)
     mm = lambda v: round(1000.0 * float(v), 2)
+    config = noise_limits(config, thickness)
     _, nearest_vertex = cKDTree(vertices).query(points)
     gap, nearest_point = cKDTree(points).query(vertices)
     seen = np.ones(len(vertices), bool) if boundary is None else ~np.asarray(boundary, bool)[nearest_point]
@@ -237,6 +274,13 @@ def assess_fit(
         "one_view": bool(one_view),
         "unseen_share": round(float(np.mean(gap > config.far)), 4),
         "penetration": {},
+        "thickness_mm": None if thickness is None else mm(thickness),
+        "limits_mm": {
+            "mean_distance": mm(config.max_mean_distance),
+            "far": mm(config.far),
+            "misplaced": mm(config.misplaced_distance),
+            "part_distance": mm(config.max_part_distance),
+        },
     }
     if one_view:
         figures["view"] = [round(float(c), 4) for c in view]

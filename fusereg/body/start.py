@@ -258,12 +258,14 @@ def coarse_fit(
     config: FitConfig = COARSE_FIT,
     checks: PlausibilityConfig = PlausibilityConfig(),
     landmarks: tuple[np.ndarray, np.ndarray] | None = None,
+    thickness: float | None = None,
 ) -> tuple[BodyFit, Verdict]:
     """A quick fit of ``points`` (a coarse cloud) from its template correspondences, and its
-    verdict on that cloud (no hole rims: a coarse cloud's spacing looks like holes everywhere)."""
+    verdict on that cloud (no hole rims: a coarse cloud's spacing looks like holes everywhere;
+    ``thickness``: the whole scan's surface spread, :func:`fusereg.body.plausibility.noise_limits`)."""
     view = None if normals is None else one_view_direction(normals)
     fit = fit_body(body, points, triangle, barycentric, confidence, config, progress=False, normals=normals, landmarks=landmarks, view=view)
-    verdict = assess_fit(points, fit.vertices, fit.faces, fit.surface_distance, regions, None, checks, normals)
+    verdict = assess_fit(points, fit.vertices, fit.faces, fit.surface_distance, regions, None, checks, normals, thickness)
     return fit, verdict
 
 
@@ -293,10 +295,12 @@ def body_starts(
     config: StartConfig = StartConfig(),
     checks: PlausibilityConfig = PlausibilityConfig(),
     extra: tuple[tuple[str, BodyParams, dict], ...] = (),
+    thickness: float | None = None,
 ) -> list[BodyStart]:
     """Coarse-fitted canonical starts of the scan ``points`` (P, 3) with outward ``normals``, best
     first (module doc); ``extra`` (route, params, info) starts (e.g. a pose fitted to a
-    capture's joints) are coarse-fitted first from their own bodies. Canonical placements stop
+    capture's joints) are coarse-fitted first from their own bodies; ``thickness``: the scan's
+    surface spread, for the verdict's limits. Canonical placements stop
     once ``max_coarse`` coarse fits ran, or two facings and a plausible fit were tried."""
     if len(points) < 10:
         raise FuseregError(f"body starts: only {len(points)} scan points")
@@ -307,7 +311,7 @@ def body_starts(
 
     def from_body(vertices: np.ndarray):
         tri, bary, dist = closest_surface(vertices, body.faces, x)
-        return coarse_fit(body, x, n, tri, bary, np.exp(-0.5 * (dist / 0.05) ** 2), regions, COARSE_FIT, checks)
+        return coarse_fit(body, x, n, tri, bary, np.exp(-0.5 * (dist / 0.05) ** 2), regions, COARSE_FIT, checks, thickness=thickness)
 
     starts = []
     for route, params, info in extra:

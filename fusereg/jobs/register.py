@@ -13,26 +13,36 @@ changed setting recomputes only what depends on it) and gathers its results into
                                  distance to the fitted body (m) and confidence
     correspondence_fuse.npz      the FUSE map that started the fit (refined on the eigenfunctions with
                                  ``correspondence.refine.method=shells``; same fields; distance in
-                                 embedding or spectral units)
+                                 embedding or spectral units); ``correspondence_start.npz`` instead
+                                 when a landmark-free start won (each point's closest point on it)
     landmarks.json               the template's landmarks read off the fitted body, as positions in the
                                  scan file's own frame and units (pass it back with --landmarks)
     residuals.npy                each cleaned scan point's distance to the fitted surface (m)
-    correspondence.png, fit.png, residuals.png, reposed.png
+    correspondence.png, fit.png, residuals.png, reposed.png (upright in the fitted body's frame)
     summary.json, report.md
 
-**Never silent.** Every fit is judged (:mod:`fusereg.body.plausibility`), and a landmark labelling in
-doubt is acted on: when the detector's runner-up hypotheses lie within its margins, or the fit
-of the best one fails the tests, the runner-ups are fitted too (up to ``max_attempts``, each in
-``OUT/attempts/hK``, sharing the nodes before the landmarks) and the best plausible fit wins.
-When none is plausible, the two best labellings are fitted once more with the landmark term
+**Routes.** A fit starts from FUSE's map under a landmark labelling (route "fuse"), or from a
+landmark-free start (:mod:`fusereg.body.start`): the body stood up in the scan in the poses people
+are scanned in ("canonical"), or posed to the capture's joints given with ``joints`` ("joints").
+When the labelling is given, or detected and sure (no runner-up within the detector's margins),
+its fit is made at once, as before. Otherwise, or when that fit fails, every labelling up to
+``max_attempts`` and every landmark-free start is fitted coarsely on one coarse cloud of the scan
+and judged there, and the best are fitted at full size in turn (each in ``OUT/attempts/``,
+sharing the nodes before them) until one is plausible, ``max_attempts`` fits were made, or
+``time_budget`` seconds have passed: a fused capture whose extremities cannot be found, or a
+cloud no labelling explains, no longer waits for every hypothesis's full fit. When none is
+plausible, the two best labellings are fitted once more with the landmark term
 (``fit.landmark_weight`` = :data:`ANCHOR_WEIGHT`, in ``OUT/attempts/hK-anchored``): touching
 limbs mix the geodesics and FUSE's map around the contact, while the extremities, when labelled
-right, still say where the hands and feet are. Two plausible fits of different labellings whose
-bodies differ and whose scores lie within ``arbitration_margin`` of each other leave the
-labelling undecided. A registration with no plausible fit, an undecided labelling, or no five
-extremities to label has ``"status": "failed"`` and its ``reasons`` in ``summary.json`` and
-``report.md`` (with the pictures of its best attempt, to see why), writes none of the result
-files above, and ``fusereg register`` exits with code 3.
+right, still say where the hands and feet are. ``summary.json`` says which route won (``route``)
+and lists every attempt.
+
+**Never silent.** Every fit is judged (:mod:`fusereg.body.plausibility`). Two plausible fits of
+different starts whose bodies differ and whose scores lie within ``arbitration_margin`` of each
+other leave the labelling undecided. A registration with no plausible fit, an undecided
+labelling, or no route to a start has ``"status": "failed"`` and its ``reasons`` in
+``summary.json`` and ``report.md`` (with the pictures of its best attempt, to see why), writes
+none of the result files above, and ``fusereg register`` exits with code 3.
 
 **Several views.** Given several scans of one still person (one depth camera, the person
 turning in front of it), each is cleaned on its own, they are aligned rigidly into the first
@@ -553,6 +563,15 @@ def write_report(path: Path, summary: dict, run: RunResult | None, extra: str = 
         lines += [
             f"**One view**: the scan sees the body from one side. {share[0].upper() + share[1:]} has no scan point within 3 cm: "
             "there the body is the model's guess from its shape and pose priors (blue in residuals.png), and the checks judge the side the camera saw.",
+            "",
+        ]
+    noise, limits = summary.get("noise"), summary.get("checks", {}).get("limits_mm")
+    if noise and limits:
+        lines += [
+            f"Capture noise: the surface spreads {1000 * noise['thickness_p90']:.1f} mm (90th percentile of the local thickness; median "
+            f"{1000 * noise['thickness_median']:.1f} mm), plane residual {1000 * noise['plane_rms_median']:.1f} mm. Distance limits for it: mean "
+            f"{limits['mean_distance']:.0f} mm, far {limits['far']:.0f} mm, misplaced {limits['misplaced']:.0f} mm, around an extremity "
+            f"{limits['part_distance']:.0f} mm (15 / 30 / 100 / 25 mm up to a 10 mm spread; the shape tests stay as they are).",
             "",
         ]
     lm = summary.get("landmarks")

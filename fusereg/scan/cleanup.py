@@ -682,7 +682,7 @@ def _floor_layer(height: np.ndarray, flat: np.ndarray, config: CleanupConfig, an
     feet, outside the footprint of the points between the layer and ``ankles`` m above the plane
     (grid cells of ``cell`` m holding 3 or more of them: stray points do not make a footprint;
     arms held out above the floor do not count), within ``floor_band`` of
-    the plane: it spans their heights' 1st to 99th percentile. Within the footprint only the
+    the plane: it spans their heights' 0.5th to 99.5th percentile. Within the footprint only the
     ``floor_distance`` band goes, so that soles stay; toes lower than the layer's top go with it
     (the footprint of the shins, 30 cm up in 5 cm cells, left a skirt of floor 10-15 cm around
     each foot: 2.4-3.2 % of a multi-camera cloud more than 5 cm off the body, 0.8-0.9 % now)."""
@@ -697,7 +697,7 @@ def _floor_layer(height: np.ndarray, flat: np.ndarray, config: CleanupConfig, an
     around = clear & (np.abs(height) <= config.floor_band)
     if around.sum() < 100:
         return near, -config.floor_distance
-    low, high = np.percentile(height[around], [1, 99])
+    low, high = np.percentile(height[around], [0.5, 99.5])
     low, high = min(low, -config.floor_distance), max(high, config.floor_distance)
     return near | (clear & (height >= low) & (height <= high)), float(low)
 

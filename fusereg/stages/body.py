@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from pathlib import Path
 from typing import Literal
@@ -107,6 +108,7 @@ def body_starts(
     from fusereg.body.plausibility import body_regions
     from fusereg.body.start import body_starts as find
     from fusereg.geometry.differential import outward_normals
+    from fusereg.scan.noise import capture_noise
 
     t0 = time.perf_counter()
     model = _body(body, model_file, gender)
@@ -121,7 +123,8 @@ def body_starts(
             log.warning("%s: the joints fit far better with left and right swapped (%.0f against %.0f mm): are the sides mislabelled?", joints, 1000 * posed.mirror_residual, 1000 * posed.mean_residual)
         info = {"joints": str(joints), "joints_residual_mm": round(1000 * posed.mean_residual, 1), "joints_mirrored": bool(posed.mirrored)}
         extra = (("joints", params, info),)
-    found = find(model, scan.points, outward_normals(scan), regions, start, checks, extra=extra)
+    normals = outward_normals(scan)
+    found = find(model, scan.points, normals, regions, start, checks, extra=extra, thickness=capture_noise(scan.points, normals).thickness_p90)
     return {"starts": [s.to_dict() for s in found], "seconds": round(time.perf_counter() - t0, 2)}
 
 
@@ -145,13 +148,15 @@ def coarse_fit(
     from fusereg.body.start import COARSE_FIT, BodyStart, coarse_sample
     from fusereg.body.start import coarse_fit as fit_coarse
     from fusereg.geometry.differential import outward_normals
+    from fusereg.scan.noise import capture_noise
 
     t0 = time.perf_counter()
     model = _body(body, model_file, gender)
     regions = body_regions(template, template_landmarks, checks.part_radius)
     take = coarse_sample(len(scan.points), start)
-    c = correspondence
-    fit, verdict = fit_coarse(model, scan.points[take], outward_normals(scan)[take], c.triangle[take], c.barycentric[take], c.confidence[take], regions, COARSE_FIT, checks)
+    c, normals = correspondence, outward_normals(scan)
+    thickness = capture_noise(scan.points, normals).thickness_p90
+    fit, verdict = fit_coarse(model, scan.points[take], normals[take], c.triangle[take], c.barycentric[take], c.confidence[take], regions, COARSE_FIT, checks, thickness=thickness)
     return BodyStart("fuse", fit.params, verdict, {"seconds": round(time.perf_counter() - t0, 2)}).to_dict()
 
 
@@ -252,14 +257,20 @@ def repose_scan(
 
 def assess_registration(scan: Surface, fit: BodyFit, template: TriangleMesh, template_landmarks: Landmarks, *, checks: PlausibilityConfig = PlausibilityConfig()) -> dict:
     """Is the fit a plausible registration of the scan? The tests and limits of
-    :mod:`fusereg.body.plausibility`; ``status`` "ok" or "failed" with the reasons."""
+    :mod:`fusereg.body.plausibility`, the distance limits grown with the capture's own surface
+    spread (:func:`fusereg.scan.noise.capture_noise`, under ``noise``); ``status`` "ok" or
+    "failed" with the reasons."""
     from fusereg.body.plausibility import assess_fit, body_regions
     from fusereg.geometry.differential import outward_normals
+
+    from fusereg.scan.noise import capture_noise
 
     regions = body_regions(template, template_landmarks, checks.part_radius)
     # A cloud's cleanup already oriented its normals outward (one_side_share normalizes them).
     normals = outward_normals(scan) if isinstance(scan, TriangleMesh) else scan.normals
-    return assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks, normals).to_dict()
+    noise = capture_noise(scan.points, normals)
+    verdict = assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks, normals, noise.thickness_p90)
+    return verdict.to_dict() | {"noise": dataclasses.asdict(noise)}
 
 
 def fit_correspondence(scan: Surface, fit: BodyFit, template: TriangleMesh, *, scale: float = 0.02) -> TemplateCorrespondence:
@@ -362,6 +373,8 @@ def summarize_body_fit(
         # One view: the far side is the model's guess, and says so (fusereg.body.plausibility).
         out["one_view"] = bool(figures.get("one_view", False))
         out["unseen_share"] = figures.get("unseen_share")
+        if "noise" in verdict:
+            out["noise"] = verdict["noise"]
     if landmarks_report is not None:
         keys = ("source", "confidence", "parts", "chosen", "alternatives", "up", "front")
         out["landmarks"] = {k: landmarks_report[k] for k in keys if k in landmarks_report}
@@ -391,15 +404,15 @@ STAGES = {
     "body_template": (body_template, ("template", "landmarks"), 1),
     # fit_body: 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads; 4: landmark term; 5: keeps the closest surface points
     "fit_body": (fit_body, ("fit",), 6),  # 6: one view: the model -> scan term on the visible side
-    "body_starts": (body_starts, ("starts",), 1),  # 1: canonical poses and a capture's joints
+    "body_starts": (body_starts, ("starts",), 2),  # 1: canonical poses and a capture's joints; 2: noise
     "body_start": (body_start, ("correspondence", "landmarks", "report"), 1),
-    "coarse_fit": (coarse_fit, ("start",), 1),
+    "coarse_fit": (coarse_fit, ("start",), 2),  # 2: noise
     "repose_scan": (repose_scan, ("reposed",), 2),
     "render_body_fit": (render_body_fit, ("picture",), 2),  # 2: upright in the fitted body's frame
     "render_fit_residuals": (render_fit_residuals, ("picture",), 3),  # 2: the unseen part of the fit; 3: upright
     "render_reposed": (render_reposed, ("picture",), 1),
-    "summarize_body_fit": (summarize_body_fit, ("summary",), 4),  # 2: status, reasons, landmark margins; 3: scan_unusable; 4: one_view
-    "assess_registration": (assess_registration, ("verdict",), 4),  # 2: limbs passing through each other; 3: one-sided scans; 4: judged as one view
+    "summarize_body_fit": (summarize_body_fit, ("summary",), 5),  # 2: status, reasons, landmark margins; 3: scan_unusable; 4: one_view; 5: noise
+    "assess_registration": (assess_registration, ("verdict",), 5),  # 2: limbs passing through each other; 3: one-sided scans; 4: judged as one view; 5: noise
     "fit_correspondence": (fit_correspondence, ("correspondence",), 1),
     "fitted_landmarks": (fitted_landmarks, ("landmarks",), 1),
     "fit_distances": (fit_distances, ("distances",), 1),

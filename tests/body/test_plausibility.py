@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 import trimesh
 
 from fusereg.body.fit import closest_surface
-from fusereg.body.plausibility import BodyRegions, PlausibilityConfig, Verdict, assess_fit, body_regions, one_side_share, penetration
+from fusereg.body.plausibility import BodyRegions, PlausibilityConfig, Verdict, assess_fit, body_regions, noise_limits, one_side_share, penetration
 from fusereg.errors import ConfigError
 from fusereg.landmarks.format import HUMAN_LANDMARKS, Landmarks
 from fusereg.shapes import TriangleMesh
@@ -216,3 +218,49 @@ def test_limbs_through_each_other_fail_the_fit(body):
 def test_limits_are_validated(key, value):
     with pytest.raises(ConfigError, match=f"checks.{key}"):
         PlausibilityConfig(**{key: value})
+
+
+# --- limits that know the capture's noise ------------------------------------------------------
+
+
+def test_the_distance_limits_grow_with_the_captures_thickness_and_the_shape_tests_stay():
+    base = PlausibilityConfig()
+    assert noise_limits(base, None) == base and noise_limits(base, 0.005) == base  # up to noise_reference: as documented
+    thick = noise_limits(base, 0.040)  # a surface doubled 4 cm apart by misaligned cameras
+    extra = 0.040 - base.noise_reference
+    assert thick.max_mean_distance == pytest.approx(base.max_mean_distance + base.mean_noise_gain * extra)
+    assert thick.far == pytest.approx(base.far + base.far_noise_gain * extra)
+    assert thick.misplaced_distance == pytest.approx(base.misplaced_distance + base.misplaced_noise_gain * extra)
+    assert thick.max_part_distance == pytest.approx(base.max_part_distance + base.part_noise_gain * extra)
+    for name in ("max_far_share", "max_misplaced_share", "max_uncovered_share", "penetration_depth", "max_penetration", "free_space_gap"):
+        assert getattr(thick, name) == getattr(base, name), name
+
+
+def test_a_right_fit_of_a_doubled_surface_passes_only_when_the_thickness_is_known(body):
+    # Two copies of the surface 3.5 cm apart (two cameras calibrated apart): the fit lies in
+    # between, 1.75 cm from every scan point.
+    mesh, _, regions = body
+    rng = np.random.default_rng(5)
+    s = mesh.sample(6000, rng)
+    from fusereg.geometry.differential import vertex_normals
+
+    n = vertex_normals(mesh.vertices, mesh.faces)[_nearest(mesh, s.points)]
+    side = np.where(rng.random(len(s.points)) < 0.5, 1.0, -1.0)[:, None]
+    points = s.points + 0.0175 * side * n + rng.normal(0, 0.003, s.points.shape)
+    dist = closest_surface(mesh.vertices, mesh.faces, points)[2]
+    plain = assess_fit(points, mesh.vertices, mesh.faces, dist, regions)
+    known = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, thickness=0.04)
+    assert not plain.ok and known.ok, (plain.reasons, known.reasons)
+    assert known.figures["limits_mm"]["mean_distance"] > plain.figures["limits_mm"]["mean_distance"] == 15.0
+    assert known.figures["thickness_mm"] == 40.0 and plain.figures["thickness_mm"] is None
+
+
+def test_a_thick_capture_does_not_excuse_limbs_through_each_other(body):
+    _, _, regions = body
+    balls, a, b = _two_balls(-0.08)
+    crossed = BodyRegions(regions.extremities, {"right_foot": a, "left_foot": b})
+    points = _scan(balls, 4000, 0.0)
+    dist = closest_surface(balls.vertices, balls.faces, points)[2]
+    loose = PlausibilityConfig(max_uncovered_share=1.0, max_part_distance=1.0)
+    verdict = assess_fit(points, balls.vertices, balls.faces, dist, crossed, config=loose, thickness=0.06)
+    assert not verdict.ok and any("pass through each other" in r for r in verdict.reasons)

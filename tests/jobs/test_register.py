@@ -150,7 +150,21 @@ def test_the_registration_is_judged_and_says_so(registered):
     assert registered.ok and s["status"] == "ok" and s["reasons"] == [] and registered.reasons == []
     assert s["attempts"][0]["hypothesis"] == 0 and s["chosen_hypothesis"] in [a["hypothesis"] for a in s["attempts"]]
     assert all(a["status"] in ("ok", "failed") for a in s["attempts"])
-    assert set(s["checks"]) == {"mean_distance_mm", "far_share", "misplaced_share", "part_distance_mm", "uncovered_share", "one_side_share", "one_view", "unseen_share", "penetration"}
+    assert set(s["checks"]) == {
+        "mean_distance_mm",
+        "far_share",
+        "misplaced_share",
+        "part_distance_mm",
+        "uncovered_share",
+        "one_side_share",
+        "one_view",
+        "unseen_share",
+        "penetration",
+        "thickness_mm",
+        "limits_mm",
+    }
+    # A clean body scanner's surface is millimetres thick: its limits are the documented ones.
+    assert s["noise"]["thickness_p90"] < 0.01 and s["checks"]["limits_mm"] == {"mean_distance": 15.0, "far": 30.0, "misplaced": 100.0, "part_distance": 25.0}
     assert s["checks"]["misplaced_share"] == 0  # a right fit leaves no scan point 10 cm away
     assert s["checks"]["one_side_share"] < 0.7 and s["one_view"] is False  # a body scanner sees all round
     assert s["unseen_share"] < 0.1 and "One view" not in (registered.out_dir / "report.md").read_text()

@@ -358,3 +358,13 @@ def test_a_floor_layer_seen_by_misaligned_cameras_goes_and_the_feet_stay():
     floorish = np.abs(cleaned.points[:, 2]) < 0.05
     assert floorish.sum() < 0.02 * len(cleaned.points)  # nearly all of the layer went
     assert survivors(cleaned.points, body).mean() > 0.97  # the body (its bottom 5 cm above) stays
+
+
+def test_a_dense_merged_cloud_is_thinned_before_clustering():
+    rng = np.random.default_rng(15)
+    body = ellipsoid_points(70_000, BODY_AXES, BODY_CENTRE, rng)
+    cleaned, report = clean_scan(body, config=CleanupConfig(units="m", remove_floor=False, target_points=20_000, normals=False))
+    assert report.steps[0].name == "thin" and report.steps[0].remaining < 45_000
+    assert abs(len(cleaned.points) - 20_000) < 0.05 * 20_000
+    _, small = clean_scan(body[:30_000], config=CleanupConfig(units="m", remove_floor=False, target_points=20_000, normals=False))
+    assert "thin" not in small.removed  # up to three times the target, the steps see every point
