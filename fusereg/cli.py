@@ -201,6 +201,16 @@ def cmd_bench_pairs(args) -> int:
     return _emit(result, format_pairs_table(result), args.out)
 
 
+def cmd_bench_captures(args) -> int:
+    from fusereg.bench.captures import CapturesBenchOptions, format_captures_table, run_captures_benchmark
+
+    opts = CapturesBenchOptions(with_joints=not args.no_joints, time_budget=args.time_budget)
+    t0 = time.perf_counter()
+    result = run_captures_benchmark(args.dataset, opts, args.work, tuple(args.set or ()))
+    result["wall_s"] = time.perf_counter() - t0
+    return _emit(result, format_captures_table(result), args.out)
+
+
 def cmd_bench_landmarks(args) -> int:
     from fusereg.bench.landmarks import LandmarkBenchOptions, format_landmark_table, run_landmark_benchmark
 
@@ -727,6 +737,18 @@ def _declare_bench_register_pairs(commands) -> None:
     p.set_defaults(func=cmd_bench_pairs, outputs={"out": False, "work": True})
 
 
+def _declare_bench_captures(commands) -> None:
+    p = commands.add_parser("captures", help="fusereg register on every real capture of a folder: registered or refused, route, seconds, joints")
+    p.add_argument("--dataset", required=True, help="folder of captures (e.g. ../shared/data/real); NAME_joints.* beside NAME.* is its joints file")
+    p.add_argument("--no-joints", action="store_true", help="register without the joints files only")
+    p.add_argument("--time-budget", type=float, default=150.0, help="fusereg register's --time-budget (default 150)")
+    p.add_argument("--work", help="keep every registration here (default: a temporary folder)")
+    _add_settings(p, config=False)  # over the scan_to_body graph's settings, as for fusereg register
+    p.add_argument("--out", help="results JSON")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_bench_captures, outputs={"out": False, "work": True})
+
+
 def _declare_bench_landmarks(commands) -> None:
     p = commands.add_parser("landmarks", help="which scorer picks the right landmark labelling (detection only; dataset shapes and Anny bodies)")
     p.add_argument("--dataset", help="folder of meshes with landmarks.json (e.g. ../shared/data/faust)")
@@ -798,6 +820,7 @@ def build_parser() -> argparse.ArgumentParser:
         _declare_bench_scans,
         _declare_bench_body,
         _declare_bench_register_pairs,
+        _declare_bench_captures,
         _declare_bench_landmarks,
         _declare_bench_pipeline,
         _declare_bench_volumes,
