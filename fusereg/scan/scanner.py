@@ -369,9 +369,11 @@ PROFILES: dict[str, ScannerProfile] = {
         **_KINECT,
         flying_pixels=0.02,
     ),
-    # Six fixed depth cameras at 60 degrees, each calibrated a little off: where two or three see
-    # the same surface it is doubled (layers 1-3 cm apart); flying pixels at every silhouette; a
-    # floor. Six rather than four: with four, most of the surface is seen by one camera only.
+    # Six fixed depth cameras at 60 degrees, each calibrated a little off (1.5 cm, 1.5 degrees):
+    # where two or three see the same surface it is doubled (a surface 2-3 cm thick: 90th
+    # percentile thickness 31-35 mm on Anny bodies); flying pixels at every silhouette; a floor.
+    # Six rather than four: with four, most of the surface is seen by one camera only. At 2 cm and
+    # 2 degrees even a fit from the true correspondences was 21-23 mm from the true body.
     "multi_camera": ScannerProfile(
         name="multi_camera",
         kind="depth",
@@ -380,8 +382,8 @@ PROFILES: dict[str, ScannerProfile] = {
         distance=2.3,
         **_KINECT,
         flying_pixels=0.05,
-        calibration_shift=0.02,
-        calibration_angle_deg=2.0,
+        calibration_shift=0.015,
+        calibration_angle_deg=1.5,
         floor=True,
         floor_extent=1.2,
     ),
