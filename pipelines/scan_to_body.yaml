@@ -86,7 +86,7 @@ nodes:
   verdict:
     # Is the fit plausible? (fusereg.body.plausibility: documented tests with limits)
     stage: assess_registration
-    inputs: {scan: cleaned.scan, fit: body_fit, template: template.template, template_landmarks: template.landmarks}
+    inputs: {scan: cleaned.scan, fit: body_fit, template: template.template, template_landmarks: template.landmarks, model_file: inputs.body_model}
   final_correspondence:
     # The correspondence the fit gives: each scan point's closest point on the fitted body.
     stage: fit_correspondence

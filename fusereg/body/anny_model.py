@@ -126,6 +126,7 @@ class AnnyBody(ParametricBody):
     up = np.array([0.0, 0.0, 1.0])
     left = np.array([1.0, 0.0, 0.0])
     arm_joints: ClassVar[dict[str, tuple[str, str, str]]] = {"L": ("upperarm01.L", "lowerarm01.L", "wrist.L"), "R": ("upperarm01.R", "lowerarm01.R", "wrist.R")}
+    leg_joints: ClassVar[dict[str, tuple[str, str, str]]] = {"L": ("upperleg01.L", "lowerleg01.L", "foot.L"), "R": ("upperleg01.R", "lowerleg01.R", "foot.R")}
     fit_joints = _FIT_JOINTS
     fit_joint_spread = _SPREAD
 

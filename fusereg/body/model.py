@@ -167,6 +167,7 @@ class ParametricBody:
         landmark_indices: :data:`HUMAN_LANDMARKS` name -> vertex index.
         up, left: (3,) unit vectors of the model frame: up, and towards the body's left.
         arm_joints: side "L"/"R" -> (shoulder, elbow, wrist) joint names, for the named poses.
+        leg_joints: side "L"/"R" -> (hip, knee, ankle) joint names, for :meth:`limb_twists`.
         device: torch device.
     and implement :meth:`_forward_model`.
     """
@@ -184,6 +185,7 @@ class ParametricBody:
     up: np.ndarray
     left: np.ndarray
     arm_joints: dict[str, tuple[str, str, str]]
+    leg_joints: dict[str, tuple[str, str, str]]
     device: str = "cpu"
 
     # -- to implement ---------------------------------------------------------------------------
@@ -312,6 +314,27 @@ class ParametricBody:
             out = left if side == "L" else -left
             pose[s] = _turn(upper, np.cos(below) * out - np.sin(below) * up)
         return pose
+
+    def limb_twists(self, pose: np.ndarray) -> dict[str, float]:
+        """Each limb joint's turn about its own bone, in degrees (signed, in (-180, 180]): the twist
+        of the swing-twist split of its rotation about the rest direction to its child joint.
+        Keys ``"hip.L"``, ``"knee.L"``, ``"shoulder.L"``, ``"elbow.L"`` and the same ``.R``. Both
+        models turn a joint in axes aligned with the rest pose's (Anny's world axes at the bone,
+        SMPL-X's parent frame, the world's at rest), so the rest direction is the axis."""
+        from scipy.spatial.transform import Rotation
+
+        pose = np.asarray(pose, dtype=np.float64).reshape(self.n_joints, 3)
+        rest = self.forward(self.params()).joints
+        out = {}
+        for side in ("L", "R"):
+            for names, labels in ((self.leg_joints[side], ("hip", "knee")), (self.arm_joints[side], ("shoulder", "elbow"))):
+                ids = self.joint_index(names)
+                for k, label in enumerate(labels):
+                    axis = rest[ids[k + 1]] - rest[ids[k]]
+                    q = Rotation.from_rotvec(pose[ids[k]]).as_quat()  # x, y, z, w
+                    twist = 2.0 * np.degrees(np.arctan2(q[:3] @ axis / np.linalg.norm(axis), q[3]))
+                    out[f"{label}.{side}"] = float((twist + 180.0) % 360.0 - 180.0)
+        return out
 
     def load_pose(self, path: str | Path) -> np.ndarray:
         """(J, 3) pose from a pose JSON file (module doc); errors name the file and the problem."""

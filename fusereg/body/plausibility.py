@@ -85,6 +85,9 @@ class PlausibilityConfig:
         noise_reference: the capture's surface spread (90th percentile thickness,
             :func:`fusereg.scan.noise.capture_noise`) the limits above are for (m); beyond it
             the distance limits grow (:func:`noise_limits`).
+        max_hip_twist, max_knee_twist: largest turn (degrees) of a thigh, of a shin, about its own
+            bone (:meth:`~fusereg.body.model.ParametricBody.limb_twists`): a hip turns its thigh
+            by 45 degrees either way, a knee its shin by less.
         mean_noise_gain, far_noise_gain, misplaced_noise_gain, part_noise_gain: metres each limit
             (``max_mean_distance``, ``far``, ``misplaced_distance``, ``max_part_distance``) grows
             by per metre of spread beyond ``noise_reference`` (0: that limit stays).
@@ -104,6 +107,8 @@ class PlausibilityConfig:
     one_view_share: float = ONE_VIEW_SHARE
     free_space_gap: float = 0.15
     max_free_space_share: float = 0.02
+    max_hip_twist: float = 60.0
+    max_knee_twist: float = 45.0
     noise_reference: float = 0.010
     mean_noise_gain: float = 0.5
     far_noise_gain: float = 1.5
@@ -119,6 +124,9 @@ class PlausibilityConfig:
                 raise ConfigError(f"checks.{name} must lie in [0, 1], got {getattr(self, name)}")
         if self.min_part_points < 1:
             raise ConfigError(f"checks.min_part_points must be >= 1, got {self.min_part_points}")
+        for name in ("max_hip_twist", "max_knee_twist"):
+            if not 0 < getattr(self, name) <= 180:
+                raise ConfigError(f"checks.{name} must lie in (0, 180] degrees, got {getattr(self, name)}")
         for name in ("noise_reference", "mean_noise_gain", "far_noise_gain", "misplaced_noise_gain", "part_noise_gain"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"checks.{name} must be >= 0, got {getattr(self, name)}")
@@ -232,6 +240,7 @@ def assess_fit(
     config: PlausibilityConfig = PlausibilityConfig(),
     normals: np.ndarray | None = None,
     thickness: float | None = None,
+    twists: dict | None = None,
 ) -> Verdict:
     """Judge a fit (module doc).
 
@@ -246,6 +255,8 @@ def assess_fit(
             the scan is judged as seen all round).
         thickness: optional, the capture's surface spread (m, :func:`noise_limits`): the
             distance limits grow with it; ``figures["limits_mm"]`` says what they were.
+        twists: optional, the fitted pose's limb twists in degrees
+            (:meth:`~fusereg.body.model.ParametricBody.limb_twists`).
     """
     from scipy.spatial import cKDTree
 
@@ -325,6 +336,16 @@ def assess_fit(
             f"{figures['free_space_share']:.0%} of the fitted body's side facing the camera lies where the camera saw nothing (no scan point within "
             f"{1000 * config.free_space_gap:.0f} mm; limit {config.max_free_space_share:.0%}): a limb placed in empty space, a wrong labelling"
         )
+    if twists is not None:
+        figures["twist_deg"] = {k: round(float(v), 1) for k, v in twists.items()}
+        limit = {"hip": config.max_hip_twist, "knee": config.max_knee_twist}
+        turned = {k: v for k, v in twists.items() if k.split(".")[0] in limit and abs(v) > limit[k.split(".")[0]]}
+        if turned:
+            listed = ", ".join(f"{'thigh' if k.startswith('hip') else 'shin'} {'left' if k.endswith('L') else 'right'} {abs(v):.0f} degrees" for k, v in turned.items())
+            reasons.append(
+                f"a leg is turned about its own bone beyond what the joint allows ({listed}; limits {config.max_hip_twist:.0f} degrees at the hip, "
+                f"{config.max_knee_twist:.0f} at the knee): a body facing the wrong way, its legs twisted round to fit"
+            )
     crossed = {k: v for k, v in figures["penetration"].items() if v > config.max_penetration}
     if crossed:
         listed = ", ".join(f"{k} {v:.1%}" for k, v in crossed.items())

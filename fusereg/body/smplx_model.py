@@ -205,6 +205,7 @@ class SMPLXBody(ParametricBody):
     up = np.array([0.0, 1.0, 0.0])
     left = np.array([1.0, 0.0, 0.0])
     arm_joints: ClassVar[dict[str, tuple[str, str, str]]] = {"L": ("left_shoulder", "left_elbow", "left_wrist"), "R": ("right_shoulder", "right_elbow", "right_wrist")}
+    leg_joints: ClassVar[dict[str, tuple[str, str, str]]] = {"L": ("left_hip", "left_knee", "left_ankle"), "R": ("right_hip", "right_knee", "right_ankle")}
     fit_joints = _FIT_JOINTS
     fit_joint_spread = _SPREAD
 

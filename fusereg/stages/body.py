@@ -255,11 +255,21 @@ def repose_scan(
     return ColoredShape(shape, colors)
 
 
-def assess_registration(scan: Surface, fit: BodyFit, template: TriangleMesh, template_landmarks: Landmarks, *, checks: PlausibilityConfig = PlausibilityConfig()) -> dict:
+def assess_registration(
+    scan: Surface,
+    fit: BodyFit,
+    template: TriangleMesh,
+    template_landmarks: Landmarks,
+    model_file: Path | None = None,
+    *,
+    body: BodyName = "anny",
+    gender: Gender = "neutral",
+    checks: PlausibilityConfig = PlausibilityConfig(),
+) -> dict:
     """Is the fit a plausible registration of the scan? The tests and limits of
     :mod:`fusereg.body.plausibility`, the distance limits grown with the capture's own surface
-    spread (:func:`fusereg.scan.noise.capture_noise`, under ``noise``); ``status`` "ok" or
-    "failed" with the reasons."""
+    spread (:func:`fusereg.scan.noise.capture_noise`, under ``noise``), the legs' twists judged
+    (the model's, ``model_file`` for SMPL-X); ``status`` "ok" or "failed" with the reasons."""
     from fusereg.body.plausibility import assess_fit, body_regions
     from fusereg.geometry.differential import outward_normals
 
@@ -269,7 +279,8 @@ def assess_registration(scan: Surface, fit: BodyFit, template: TriangleMesh, tem
     # A cloud's cleanup already oriented its normals outward (one_side_share normalizes them).
     normals = outward_normals(scan) if isinstance(scan, TriangleMesh) else scan.normals
     noise = capture_noise(scan.points, normals)
-    verdict = assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks, normals, noise.thickness_p90)
+    twists = _body(body, model_file, gender).limb_twists(fit.params.pose)
+    verdict = assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks, normals, noise.thickness_p90, twists)
     return verdict.to_dict() | {"noise": dataclasses.asdict(noise)}
 
 
@@ -412,7 +423,7 @@ STAGES = {
     "render_fit_residuals": (render_fit_residuals, ("picture",), 3),  # 2: the unseen part of the fit; 3: upright
     "render_reposed": (render_reposed, ("picture",), 1),
     "summarize_body_fit": (summarize_body_fit, ("summary",), 5),  # 2: status, reasons, landmark margins; 3: scan_unusable; 4: one_view; 5: noise
-    "assess_registration": (assess_registration, ("verdict",), 5),  # 2: limbs passing through each other; 3: one-sided scans; 4: judged as one view; 5: noise
+    "assess_registration": (assess_registration, ("verdict",), 6),  # 2: limbs through each other; 3: one-sided scans; 4: one view; 5: noise; 6: leg twists
     "fit_correspondence": (fit_correspondence, ("correspondence",), 1),
     "fitted_landmarks": (fitted_landmarks, ("landmarks",), 1),
     "fit_distances": (fit_distances, ("distances",), 1),

@@ -187,3 +187,16 @@ def test_random_bodies_turn_the_small_joints_a_little(anny_body):
     angles = np.array([[np.rad2deg(np.linalg.norm(random_body(seed, anny_body)[1][j])) for j in small] for seed in range(10)])
     assert (angles > 0).all() and (angles.max(axis=0) <= [3, 3, 5, 10, 5, 15, 10]).all()
     assert angles[:, small.index("wrist.R")].max() > 5
+
+
+def test_limb_twists_read_a_turn_about_the_bone_and_not_a_swing(anny_body):
+    body = anny_body
+    rest = body.forward(body.params()).joints
+    hip, knee = body.joint_index(["upperleg01.L", "lowerleg01.L"])
+    axis = (rest[knee] - rest[hip]) / np.linalg.norm(rest[knee] - rest[hip])
+    pose = np.zeros((body.n_joints, 3))
+    pose[hip] = np.radians(70.0) * axis  # the thigh turned about itself: its knee stays put
+    assert body.limb_twists(pose)["hip.L"] == pytest.approx(70.0, abs=0.5)
+    pose[hip] = np.radians(40.0) * body.flexion_axes["upperleg01.L"]  # swung forwards
+    assert abs(body.limb_twists(pose)["hip.L"]) < 5.0
+    assert set(body.limb_twists(np.zeros((body.n_joints, 3)))) == {f"{j}.{s}" for j in ("hip", "knee", "shoulder", "elbow") for s in "LR"}

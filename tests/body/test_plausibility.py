@@ -264,3 +264,14 @@ def test_a_thick_capture_does_not_excuse_limbs_through_each_other(body):
     loose = PlausibilityConfig(max_uncovered_share=1.0, max_part_distance=1.0)
     verdict = assess_fit(points, balls.vertices, balls.faces, dist, crossed, config=loose, thickness=0.06)
     assert not verdict.ok and any("pass through each other" in r for r in verdict.reasons)
+
+
+def test_legs_turned_about_their_bones_fail_the_fit_and_arms_do_not(body):
+    mesh, _, regions = body
+    points = _scan(mesh)
+    dist = closest_surface(mesh.vertices, mesh.faces, points)[2]
+    calm = {"hip.L": 5.0, "knee.L": -3.0, "shoulder.L": 99.0, "elbow.L": 75.0, "hip.R": -2.0, "knee.R": 1.0, "shoulder.R": -80.0, "elbow.R": 0.0}
+    ok = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, twists=calm)
+    assert ok.ok and ok.figures["twist_deg"]["shoulder.L"] == 99.0  # a hand on the head turns the upper arm that far
+    twisted = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, twists=calm | {"hip.R": 105.0})
+    assert not twisted.ok and any("thigh right 105 degrees" in r for r in twisted.reasons)
