@@ -110,8 +110,8 @@ class PlausibilityConfig:
     max_hip_twist: float = 60.0
     max_knee_twist: float = 45.0
     noise_reference: float = 0.010
-    mean_noise_gain: float = 0.5
-    far_noise_gain: float = 1.5
+    mean_noise_gain: float = 0.25
+    far_noise_gain: float = 0.5
     misplaced_noise_gain: float = 1.0
     part_noise_gain: float = 0.3
 
