@@ -135,3 +135,26 @@ def test_body_view_faces_the_way_the_body_does():
     swapped[[1, 4]] = swapped[[4, 1]]
     assert body_view(swapped, lm)[1] @ [0, 0, 1] < -0.99
     assert body_view(points, Landmarks(("a", "b"), [0, 1])) == (None, None)
+
+
+def test_a_fitted_body_shows_its_own_up_and_front_whatever_the_files_axes():
+    from scipy.spatial.transform import Rotation
+
+    from fusereg.landmarks.format import HUMAN_LANDMARKS, Landmarks
+    from fusereg.shapes import TriangleMesh
+    from fusereg.viz import _turned, body_view, fitted_view
+
+    # A template body: z up, facing -y (Anny's frame), its five landmarks and a few more points.
+    rng = np.random.default_rng(0)
+    marks = np.array([(0, 0, 1.7), (-0.7, -0.05, 1.0), (-0.1, -0.1, 0), (0.1, -0.1, 0), (0.7, -0.05, 1.0)], dtype=float)
+    points = np.vstack([marks, rng.normal(0, 0.2, (50, 3)) + [0, 0, 0.9]])
+    template = TriangleMesh(points, np.array([[5, 6, 7]]))
+    lm = Landmarks(HUMAN_LANDMARKS, np.arange(5))
+    camera = Rotation.from_euler("x", 90, degrees=True).as_matrix()  # a camera's frame: up along -y
+    fitted = points @ camera.T + [0.3, 1.0, 2.0]
+    up, front = fitted_view(fitted, template, lm)
+    np.testing.assert_allclose(up, camera @ body_view(points, lm)[0], atol=1e-6)
+    np.testing.assert_allclose(front, camera @ body_view(points, lm)[1], atol=1e-6)
+    # Turned by its own view into the template's, the fitted body stands like the template.
+    back = _turned(fitted - fitted.mean(axis=0), (up, front), *body_view(points, lm))
+    np.testing.assert_allclose(back, points - points.mean(axis=0), atol=1e-6)
