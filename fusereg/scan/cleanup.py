@@ -68,6 +68,8 @@ DOWNSAMPLE_METHODS = ("voxel", "farthest", "random", "none")
 #: RANSAC iterations of the floor search and points per hypothesis.
 _RANSAC_ITERATIONS = 1000
 _RANSAC_N = 3
+#: A foot stands on the floor layer when it has points within this height (m) above the layer's top.
+_FLOOR_BRIDGE = 0.015
 #: Clouds of more than this many times target_points are thinned to twice it before clustering.
 _THIN_FACTOR = 3
 #: Voxel bisection: stop within this share of target_points, or after this many trials.
@@ -683,7 +685,8 @@ def _floor_layer(height: np.ndarray, flat: np.ndarray, config: CleanupConfig, an
     (grid cells of ``cell`` m holding 3 or more of them: stray points do not make a footprint;
     arms held out above the floor do not count), within ``floor_band`` of
     the plane: it spans their heights' 0.5th to 99.5th percentile. Within the footprint only the
-    ``floor_distance`` band goes, so that soles stay; toes lower than the layer's top go with it
+    ``floor_distance`` band goes, so that soles stay (unless the cell has no point just above the
+    layer: floor seen under a raised foot); toes lower than the layer's top go with it
     (the footprint of the shins, 30 cm up in 5 cm cells, left a skirt of floor 10-15 cm around
     each foot: 2.4-3.2 % of a multi-camera cloud more than 5 cm off the body, 0.8-0.9 % now)."""
     near = np.abs(height) <= config.floor_distance
@@ -699,7 +702,12 @@ def _floor_layer(height: np.ndarray, flat: np.ndarray, config: CleanupConfig, an
         return near, -config.floor_distance
     low, high = np.percentile(height[around], [0.5, 99.5])
     low, high = min(low, -config.floor_distance), max(high, config.floor_distance)
-    return near | (clear & (height >= low) & (height <= high)), float(low)
+    layer = (height >= low) & (height <= high)
+    # Under a raised foot (a heel lifted, a knee bent) the floor shows below it with a gap: a
+    # footprint cell with no point just above the layer holds floor, not a foot standing on it.
+    bridge = {c for c in map(tuple, cells[(height > high) & (height <= high + _FLOOR_BRIDGE)].tolist())}
+    loose = np.array([c not in bridge for c in map(tuple, cells.tolist())])
+    return near | (layer & (clear | loose)), float(low)
 
 
 def _box_area(pts: np.ndarray, centre: np.ndarray, axes: np.ndarray) -> float:
