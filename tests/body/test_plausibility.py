@@ -186,13 +186,17 @@ def test_penetration_counts_limbs_deep_in_each_other_not_touching_ones():
     assert penetration(apart.vertices, apart.faces, a, b, 0.02) == 0.0
 
 
-def test_limbs_through_each_other_fail_the_fit(body):
-    _, _, regions = body
+def _crossed_legs(regions, **kwargs) -> Verdict:
+    """The verdict on two balls 8 cm inside each other taken for the legs (``kwargs`` to assess_fit)."""
     balls, a, b = _two_balls(-0.08)
     crossed = BodyRegions(regions.extremities, {"right_foot": a, "left_foot": b})
     points = _scan(balls, 4000, 0.0)
     dist = closest_surface(balls.vertices, balls.faces, points)[2]
-    verdict = assess_fit(points, balls.vertices, balls.faces, dist, crossed, config=PlausibilityConfig(max_uncovered_share=1.0, max_part_distance=1.0))
+    return assess_fit(points, balls.vertices, balls.faces, dist, crossed, config=PlausibilityConfig(max_uncovered_share=1.0, max_part_distance=1.0), **kwargs)
+
+
+def test_limbs_through_each_other_fail_the_fit(body):
+    verdict = _crossed_legs(body[2])
     assert verdict.figures["penetration"]["legs"] > 0.05 and "arms" not in verdict.figures["penetration"]
     assert not verdict.ok and any("pass through each other" in r for r in verdict.reasons)
 
@@ -256,13 +260,7 @@ def test_a_right_fit_of_a_doubled_surface_passes_only_when_the_thickness_is_know
 
 
 def test_a_thick_capture_does_not_excuse_limbs_through_each_other(body):
-    _, _, regions = body
-    balls, a, b = _two_balls(-0.08)
-    crossed = BodyRegions(regions.extremities, {"right_foot": a, "left_foot": b})
-    points = _scan(balls, 4000, 0.0)
-    dist = closest_surface(balls.vertices, balls.faces, points)[2]
-    loose = PlausibilityConfig(max_uncovered_share=1.0, max_part_distance=1.0)
-    verdict = assess_fit(points, balls.vertices, balls.faces, dist, crossed, config=loose, thickness=0.06)
+    verdict = _crossed_legs(body[2], thickness=0.06)
     assert not verdict.ok and any("pass through each other" in r for r in verdict.reasons)
 
 
