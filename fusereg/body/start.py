@@ -60,8 +60,9 @@ log = logging.getLogger(__name__)
 CANONICAL_POSES = {"A": 45.0, "T": 0.0, "down": 75.0}
 
 #: The coarse fits' settings: about a third of a full fit's iterations, the nearest-surface rounds
-#: reaching out from 20 cm (module doc). On this project's 2-core machine about 8 s each.
-COARSE_FIT = FitConfig(orient_steps=20, global_steps=10, pose_steps=30, shape_steps=10, refine_rounds=8, refine_steps=10, refine_sigma_start=0.2)
+#: reaching out from 20 cm (module doc). On this project's 2-core machine 5-8 s each. From a body's
+#: own correspondences: 16 mm from it with 30 shape steps, 23 with 10.
+COARSE_FIT = FitConfig(orient_steps=20, global_steps=10, pose_steps=30, shape_steps=30, refine_rounds=8, refine_steps=10, refine_sigma_start=0.2)
 
 # Joint-name fragments of the arms (Anny and SMPL-X): their vertices stay out of the placement.
 _ARM_WORDS = ("arm", "wrist", "hand", "finger", "metacarpal", "shoulder", "elbow", "thumb", "index", "middle", "ring", "pinky")
@@ -259,13 +260,17 @@ def coarse_fit(
     checks: PlausibilityConfig = PlausibilityConfig(),
     landmarks: tuple[np.ndarray, np.ndarray] | None = None,
     thickness: float | None = None,
+    scan: tuple[np.ndarray, np.ndarray | None] | None = None,
 ) -> tuple[BodyFit, Verdict]:
     """A quick fit of ``points`` (a coarse cloud) from its template correspondences, and its
-    verdict on that cloud (no hole rims: a coarse cloud's spacing looks like holes everywhere;
-    ``thickness``: the whole scan's surface spread, :func:`fusereg.body.plausibility.noise_limits`)."""
+    verdict on the whole scan ``scan`` (its points and normals; default: the coarse cloud, whose
+    spacing of 2-3 cm leaves a tenth of a right fit's body "3 cm from any scan point"), without
+    hole rims; ``thickness``: the scan's surface spread (:func:`fusereg.body.plausibility.noise_limits`)."""
     view = None if normals is None else one_view_direction(normals)
     fit = fit_body(body, points, triangle, barycentric, confidence, config, progress=False, normals=normals, landmarks=landmarks, view=view)
-    verdict = assess_fit(points, fit.vertices, fit.faces, fit.surface_distance, regions, None, checks, normals, thickness)
+    judged, judged_normals = (points, normals) if scan is None else scan
+    distance = fit.surface_distance if scan is None else closest_surface(fit.vertices, fit.faces, judged)[2]
+    verdict = assess_fit(judged, fit.vertices, fit.faces, distance, regions, None, checks, judged_normals, thickness)
     return fit, verdict
 
 
@@ -311,7 +316,8 @@ def body_starts(
 
     def from_body(vertices: np.ndarray):
         tri, bary, dist = closest_surface(vertices, body.faces, x)
-        return coarse_fit(body, x, n, tri, bary, np.exp(-0.5 * (dist / 0.05) ** 2), regions, COARSE_FIT, checks, thickness=thickness)
+        scan = (np.asarray(points, dtype=np.float64), None if normals is None else np.asarray(normals, dtype=np.float64))
+        return coarse_fit(body, x, n, tri, bary, np.exp(-0.5 * (dist / 0.05) ** 2), regions, COARSE_FIT, checks, thickness=thickness, scan=scan)
 
     starts = []
     for route, params, info in extra:

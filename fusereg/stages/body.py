@@ -156,7 +156,8 @@ def coarse_fit(
     take = coarse_sample(len(scan.points), start)
     c, normals = correspondence, outward_normals(scan)
     thickness = capture_noise(scan.points, normals).thickness_p90
-    fit, verdict = fit_coarse(model, scan.points[take], normals[take], c.triangle[take], c.barycentric[take], c.confidence[take], regions, COARSE_FIT, checks, thickness=thickness)
+    coarse = (scan.points[take], normals[take], c.triangle[take], c.barycentric[take], c.confidence[take])
+    fit, verdict = fit_coarse(model, *coarse, regions, COARSE_FIT, checks, thickness=thickness, scan=(scan.points, normals))
     return BodyStart("fuse", fit.params, verdict, {"seconds": round(time.perf_counter() - t0, 2)}).to_dict()
 
 
@@ -415,9 +416,9 @@ STAGES = {
     "body_template": (body_template, ("template", "landmarks"), 1),
     # fit_body: 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads; 4: landmark term; 5: keeps the closest surface points
     "fit_body": (fit_body, ("fit",), 6),  # 6: one view: the model -> scan term on the visible side
-    "body_starts": (body_starts, ("starts",), 2),  # 1: canonical poses and a capture's joints; 2: noise
+    "body_starts": (body_starts, ("starts",), 3),  # 1: canonical poses and a capture's joints; 2: noise; 3: judged on the whole scan
     "body_start": (body_start, ("correspondence", "landmarks", "report"), 1),
-    "coarse_fit": (coarse_fit, ("start",), 2),  # 2: noise
+    "coarse_fit": (coarse_fit, ("start",), 3),  # 2: noise; 3: judged on the whole scan
     "repose_scan": (repose_scan, ("reposed",), 2),
     "render_body_fit": (render_body_fit, ("picture",), 2),  # 2: upright in the fitted body's frame
     "render_fit_residuals": (render_fit_residuals, ("picture",), 3),  # 2: the unseen part of the fit; 3: upright

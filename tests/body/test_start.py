@@ -10,7 +10,6 @@ from scipy.spatial.transform import Rotation
 from fusereg.body.plausibility import Verdict, body_regions
 from fusereg.body.start import CANONICAL_POSES, BodyStart, StartConfig, body_starts, canonical_pose, coarse_sample, place_canonical, up_candidates
 from fusereg.errors import ConfigError
-from fusereg.geometry.differential import outward_normals
 
 #: A camera's frame: the model's z up becomes -y (image rows run down), its front (-y) becomes -z.
 CAMERA = Rotation.from_matrix(np.array([[1.0, 0.0, 0.0], [0.0, 0.0, 1.0], [0.0, -1.0, 0.0]])).as_matrix()
@@ -41,39 +40,40 @@ def test_up_candidates_start_with_the_long_axis():
     assert abs(first[1]) > 0.99 and len(up_candidates(points)) == 4
 
 
-def _camera_scan(body, pose_name, seed):
-    """A body in a canonical pose with a seeded phenotype, as a cloud of its vertices in a
-    camera's frame (y down), and its true up and front there."""
+def _camera_scan(body, pose_name, seed, n=8000):
+    """A body in a canonical pose with a seeded phenotype, as ``n`` area-uniform points of its
+    surface (and their outward normals) in a camera's frame (y down), and its true up and front there."""
     from fusereg.body import random_body
+    from fusereg.geometry.differential import face_normals
 
     phenotype, _ = random_body(seed, body)
     params = body.params(shape=[phenotype[k] for k in body.shape_labels], pose=canonical_pose(body, pose_name))
     out = body.forward(params)
-    points = out.vertices @ CAMERA.T + [0.1, -0.2, 2.5]
-    return points, out, CAMERA @ body.up, CAMERA @ np.cross(body.left, body.up)
+    samples = out.mesh().sample(n, np.random.default_rng(seed))
+    points = samples.points @ CAMERA.T + [0.1, -0.2, 2.5]
+    normals = face_normals(out.vertices, out.faces[samples.face_ids]) @ CAMERA.T
+    return points, normals, CAMERA @ body.up, CAMERA @ np.cross(body.left, body.up)
 
 
 def test_the_best_placement_finds_up_and_front_in_a_camera_frame(anny_body):
-    points, _, up, front = _camera_scan(anny_body, "T", seed=3)
-    rng = np.random.default_rng(1)
-    best = place_canonical(anny_body, points[rng.choice(len(points), 3000, replace=False)])[0]
+    points, _, up, front = _camera_scan(anny_body, "T", seed=3, n=3000)
+    best = place_canonical(anny_body, points)[0]
     assert best.up @ up > np.cos(np.radians(15))
     assert best.front @ front > np.cos(np.radians(45))
     assert best.pose == "T"
 
 
 def test_body_starts_fit_a_body_in_a_camera_frame_without_landmarks(anny_body):
-    from fusereg.shapes import TriangleMesh
+    from fusereg.body.fit import closest_surface
 
-    points, truth, _, _ = _camera_scan(anny_body, "A", seed=5)
-    mesh = TriangleMesh(points, anny_body.faces)
+    points, normals, _, _ = _camera_scan(anny_body, "A", seed=5)
     template = anny_body.template()
     regions = body_regions(template, anny_body.landmarks(template))
-    starts = body_starts(anny_body, points, outward_normals(mesh), regions, StartConfig(sample_points=1500, max_coarse=2))
+    starts = body_starts(anny_body, points, normals, regions, StartConfig(sample_points=1500, max_coarse=2))
     best = starts[0]
     assert best.route == "canonical" and best.verdict.ok
-    fitted = anny_body.forward(best.params).vertices
-    assert np.linalg.norm(fitted - points, axis=1).mean() < 0.03  # a coarse fit: centimetres, not decimetres
+    fitted = anny_body.forward(best.params)
+    assert closest_surface(fitted.vertices, fitted.faces, points)[2].mean() < 0.015  # a coarse fit: millimetres, not decimetres
     assert [s.score for s in starts if s.verdict.ok] == sorted(s.score for s in starts if s.verdict.ok)
 
 
@@ -99,3 +99,21 @@ def test_the_coarse_cloud_is_seeded_and_shared():
 def test_bad_start_settings_are_refused(changes, message):
     with pytest.raises(ConfigError, match=message):
         StartConfig(**changes)
+
+
+def test_a_start_posed_to_a_captures_joints_is_coarse_fitted_and_kept(anny_body):
+    from fusereg.geometry.alignment import umeyama
+
+    points, normals, _, _ = _camera_scan(anny_body, "A", seed=6)
+    template = anny_body.template()
+    regions = body_regions(template, anny_body.landmarks(template))
+    # The body posed to the joints, in the scan's frame: the truth's own pose, placed there.
+    from fusereg.body import random_body
+
+    posed = anny_body.params_of(*random_body(6, anny_body)).replace(pose=canonical_pose(anny_body, "A"))
+    fit = umeyama(anny_body.forward(posed).vertices, anny_body.forward(posed).vertices @ CAMERA.T + [0.1, -0.2, 2.5], with_scale=False)
+    placed = posed.replace(rotation=Rotation.from_matrix(fit.rotation).as_rotvec(), translation=fit.translation)
+    starts = body_starts(anny_body, points, normals, regions, StartConfig(sample_points=1500, max_coarse=1), extra=(("joints", placed, {"joints": "file"}),))
+    joints = [s for s in starts if s.route == "joints"]
+    assert len(joints) == 1 and joints[0].info["joints"] == "file" and joints[0].verdict.ok
+    assert starts[0].route == "joints" and {s.route for s in starts} == {"joints", "canonical"}
