@@ -294,6 +294,7 @@ def fit_body(
     boundary: np.ndarray | None = None,
     landmarks: tuple[np.ndarray, np.ndarray] | None = None,
     view: np.ndarray | None = None,
+    start: BodyParams | None = None,
 ) -> BodyFit:
     """Fit ``body`` to scan ``points`` given their template surface points (module doc).
 
@@ -317,6 +318,9 @@ def fit_body(
             holds only the model vertices visible along it in each refine round, since the far
             side has no scan points to be near (on exact correspondences of a scan of an Anny
             body's back, the hidden front 40.7 mm off without it, 23.5 mm with it).
+        start: optional body parameters to start from instead of steps 1 and 1b (a coarse fit
+            of a landmark-free start, :mod:`fusereg.body.start`, whose correspondences are its
+            own closest points: from the rest pose they led a T-pose's fit astray).
     """
     import torch
     from scipy.spatial import cKDTree
@@ -350,12 +354,20 @@ def fit_body(
     init = umeyama(surface_points(template.vertices, body.faces, tri, bary), x, conf, with_scale=config.fit_scale)
 
     fit_idx = torch.as_tensor(body.joint_index(body.fit_joints))
-    parts = _part_axes(body, template, tri, bary, x, conf) if config.orient_steps else []
-    rotation = torch.tensor(Rotation.from_matrix(init.rotation).as_rotvec(), dtype=dt, requires_grad=True)
-    translation = torch.tensor(init.translation, dtype=dt, requires_grad=True)
-    log_scale = torch.tensor(np.log(init.scale), dtype=dt, requires_grad=True)
-    pose = torch.zeros(len(fit_idx), 3, dtype=dt, requires_grad=True)
-    shape = torch.tensor(body.shape_default, dtype=dt, requires_grad=True)
+    parts = _part_axes(body, template, tri, bary, x, conf) if config.orient_steps and start is None else []
+    if start is None:
+        rotation = torch.tensor(Rotation.from_matrix(init.rotation).as_rotvec(), dtype=dt, requires_grad=True)
+        translation = torch.tensor(init.translation, dtype=dt, requires_grad=True)
+        log_scale = torch.tensor(np.log(init.scale), dtype=dt, requires_grad=True)
+        pose = torch.zeros(len(fit_idx), 3, dtype=dt, requires_grad=True)
+        shape = torch.tensor(body.shape_default, dtype=dt, requires_grad=True)
+    else:
+        start = body.check_params(start)
+        rotation = torch.tensor(start.rotation, dtype=dt, requires_grad=True)
+        translation = torch.tensor(start.translation, dtype=dt, requires_grad=True)
+        log_scale = torch.tensor(np.log(start.scale), dtype=dt, requires_grad=True)
+        pose = torch.tensor(start.pose[fit_idx.numpy()], dtype=dt, requires_grad=True)
+        shape = torch.tensor(start.shape, dtype=dt, requires_grad=True)
     lo, hi = (torch.as_tensor(b, dtype=dt) for b in body.shape_bounds)
     span = torch.clamp(hi - lo, min=1e-6)
     mean_shape = torch.as_tensor(body.shape_default, dtype=dt)

@@ -285,7 +285,7 @@ def assess_fit(
         "one_view": bool(one_view),
         "unseen_share": round(float(np.mean(gap > config.far)), 4),
         "penetration": {},
-        "thickness_mm": None if thickness is None else mm(thickness),
+        "thickness_mm": None if thickness is None or not np.isfinite(thickness) else mm(thickness),
         "limits_mm": {
             "mean_distance": mm(config.max_mean_distance),
             "far": mm(config.far),

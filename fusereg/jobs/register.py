@@ -253,6 +253,7 @@ START_WIRING = {
     "scan_landmarks.scan_embedding": "body_start.landmarks",
     "scan_landmarks.template_embedding": "template.landmarks",
     "scan_landmarks.report": "body_start.report",
+    "body_fit:start": "body_start.start",  # the fit starts from the start's body, not from rest
 }
 # What a whole run makes, whatever its route (its start's node is added).
 _MADE = ("summary", "final_correspondence", "fit_landmarks", *(n for n in _COPIED if n != "correspondence"), *_PICTURES)
@@ -566,7 +567,9 @@ def write_report(path: Path, summary: dict, run: RunResult | None, extra: str = 
             "",
         ]
     noise, limits = summary.get("noise"), summary.get("checks", {}).get("limits_mm")
-    if noise and limits:
+    if noise and limits and noise.get("thickness_p90") is None:
+        lines += ["Capture noise: not measured (the cleaned scan is too sparse: fewer than a dozen points within 2 cm); the documented distance limits apply.", ""]
+    elif noise and limits:
         lines += [
             f"Capture noise: the surface spreads {1000 * noise['thickness_p90']:.1f} mm (90th percentile of the local thickness; median "
             f"{1000 * noise['thickness_median']:.1f} mm), plane residual {1000 * noise['plane_rms_median']:.1f} mm. Distance limits for it: mean "

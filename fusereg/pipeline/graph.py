@@ -144,16 +144,27 @@ class Graph:
     def rewired(self, replace: dict[str, str]) -> Graph:
         """The graph with every input that reads output ``A`` (``"NODE.OUTPUT"``) reading ``B``
         instead, for each ``A: B`` of ``replace``: another producer of the same kind of value
-        (a registration's fit fed by a landmark-free start instead of FUSE's map). The nodes
-        nothing reads any more stay; take :meth:`subgraph` of what is wanted."""
-        refs = {}
+        (a registration's fit fed by a landmark-free start instead of FUSE's map); an ``A`` of
+        the form ``"NODE:PORT"`` feeds that one input (connected or optional and free) from ``B``.
+        The nodes nothing reads any more stay; take :meth:`subgraph` of what is wanted."""
+        refs, ports = {}, {}
         for old, new in replace.items():
-            a, b = (_parse_ref(t, f"{self.source}: rewiring {old!r}") for t in (old, new))
-            for r, text in ((a, old), (b, new)):
-                if r.node is not None and (r.node not in self.nodes or self.nodes[r.node].stage.output(r.output) is None):
-                    raise ConfigError(f"{self.source}: rewiring: {text!r} is not a node output")
+            b = _parse_ref(new, f"{self.source}: rewiring {old!r}")
+            if b.node is not None and (b.node not in self.nodes or self.nodes[b.node].stage.output(b.output) is None):
+                raise ConfigError(f"{self.source}: rewiring: {new!r} is not a node output")
+            node, colon, port = old.partition(":")
+            if colon:  # NODE:PORT, an input of one node (connected or not) fed by B
+                if node not in self.nodes or self.nodes[node].stage.input(port) is None:
+                    raise ConfigError(f"{self.source}: rewiring: {old!r} is not a node's input")
+                ports[(node, port)] = b
+                continue
+            a = _parse_ref(old, f"{self.source}: rewiring {old!r}")
+            if a.node is not None and (a.node not in self.nodes or self.nodes[a.node].stage.output(a.output) is None):
+                raise ConfigError(f"{self.source}: rewiring: {old!r} is not a node output")
             refs[a] = b
         wiring = {n: {p: refs.get(r, r) for p, r in node.inputs.items()} for n, node in self.nodes.items()}
+        for (n, port), b in ports.items():
+            wiring[n][port] = b
         order = _topological(wiring, self.source)
         nodes = {n: dataclasses.replace(self.nodes[n], inputs=wiring[n]) for n in order}
         for n, node in nodes.items():

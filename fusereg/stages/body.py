@@ -55,6 +55,7 @@ def fit_body(
     model_file: Path | None = None,
     scan_landmarks: Landmarks | None = None,
     template_landmarks: Landmarks | None = None,
+    start: dict | None = None,
     *,
     body: BodyName = "anny",
     gender: Gender = "neutral",
@@ -68,6 +69,7 @@ def fit_body(
     triangle) the body parts the scanner did not see. With ``fit.landmark_weight`` > 0, the
     scan's landmarks (indices into its points) pull the template's (model vertices) of the same
     names: the graph gives the extremities both embeddings are built on, whose definitions agree.
+    ``start`` (:func:`body_start`'s): the landmark-free start's body, which the fit starts from.
     """
     from fusereg.body import fit as body_fit
     from fusereg.geometry.differential import outward_normals
@@ -82,7 +84,12 @@ def fit_body(
     if fit.landmark_weight > 0 and scan_landmarks is not None and template_landmarks is not None:
         names = [n for n in template_landmarks.names if n in scan_landmarks.names]
         pairs = (template_landmarks.reorder(names).indices, scan.points[scan_landmarks.reorder(names).indices])
-    return body_fit.fit_body(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary, landmarks=pairs, view=view)
+    params = None
+    if start is not None:
+        from fusereg.body.start import BodyStart
+
+        params = BodyStart.from_dict(start).params
+    return body_fit.fit_body(model, scan.points, c.triangle, c.barycentric, c.confidence, fit, normals=normals, boundary=boundary, landmarks=pairs, view=view, start=params)
 
 
 def body_starts(
@@ -172,11 +179,12 @@ def body_start(
     gender: Gender = "neutral",
     hypothesis: int = 0,
     scale: float = 0.05,
-) -> tuple[TemplateCorrespondence, Landmarks, dict]:
+) -> tuple[TemplateCorrespondence, Landmarks, dict, dict]:
     """The ``hypothesis``-th of ``starts`` (:func:`body_starts`) as what a fit starts from, in the
     form FUSE's route gives it: every scan point's closest point on the start's body (its
     template triangle, barycentric; ``confidence`` ``exp(-(distance / scale)^2 / 2)``), the scan
-    points nearest the start body's landmarks, and a report (route, coarse verdict, pose)."""
+    points nearest the start body's landmarks, a report (route, coarse verdict, pose), and the
+    start itself (``BodyStart.to_dict()``) for the fit to start from."""
     import time
 
     from scipy.spatial import cKDTree
@@ -205,7 +213,7 @@ def body_start(
         "coarse": {"status": chosen.verdict.status, "score": round(chosen.score, 2), "reasons": list(chosen.verdict.reasons)},
         **chosen.info,
     }
-    return correspondence, landmarks, report
+    return correspondence, landmarks, report, listed[hypothesis]
 
 
 def _rims(scan: Surface, normals: np.ndarray | None = None) -> np.ndarray:
@@ -282,7 +290,9 @@ def assess_registration(
     noise = capture_noise(scan.points, normals)
     twists = _body(body, model_file, gender).limb_twists(fit.params.pose)
     verdict = assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks, normals, noise.thickness_p90, twists)
-    return verdict.to_dict() | {"noise": dataclasses.asdict(noise)}
+    # A cloud too sparse to measure (fewer than a dozen points within 2 cm) reads NaN: None in JSON.
+    measured = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in dataclasses.asdict(noise).items()}
+    return verdict.to_dict() | {"noise": measured}
 
 
 def fit_correspondence(scan: Surface, fit: BodyFit, template: TriangleMesh, *, scale: float = 0.02) -> TemplateCorrespondence:
@@ -415,9 +425,9 @@ def fit_distances(fit: BodyFit) -> np.ndarray:
 STAGES = {
     "body_template": (body_template, ("template", "landmarks"), 1),
     # fit_body: 2: GFE-guided refine rounds; 3: point-to-plane rounds, joint spreads; 4: landmark term; 5: keeps the closest surface points
-    "fit_body": (fit_body, ("fit",), 6),  # 6: one view: the model -> scan term on the visible side
+    "fit_body": (fit_body, ("fit",), 7),  # 6: one view: the model -> scan term on the visible side; 7: a start
     "body_starts": (body_starts, ("starts",), 3),  # 1: canonical poses and a capture's joints; 2: noise; 3: judged on the whole scan
-    "body_start": (body_start, ("correspondence", "landmarks", "report"), 1),
+    "body_start": (body_start, ("correspondence", "landmarks", "report", "start"), 2),  # 2: the start itself
     "coarse_fit": (coarse_fit, ("start",), 3),  # 2: noise; 3: judged on the whole scan
     "repose_scan": (repose_scan, ("reposed",), 2),
     "render_body_fit": (render_body_fit, ("picture",), 2),  # 2: upright in the fitted body's frame

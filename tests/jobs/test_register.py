@@ -162,9 +162,13 @@ def test_the_registration_is_judged_and_says_so(registered):
         "penetration",
         "thickness_mm",
         "limits_mm",
+        "twist_deg",
     }
-    # A clean body scanner's surface is millimetres thick: its limits are the documented ones.
-    assert s["noise"]["thickness_p90"] < 0.01 and s["checks"]["limits_mm"] == {"mean_distance": 15.0, "far": 30.0, "misplaced": 100.0, "part_distance": 25.0}
+    assert all(abs(s["checks"]["twist_deg"][f"{j}.{side}"]) < 45 for j in ("hip", "knee") for side in "LR")  # a right fit's legs are not turned round
+    # A clean body scanner's surface is millimetres thick (this low-resolution one too sparse to
+    # measure at 2 cm): its limits are the documented ones.
+    assert s["noise"]["thickness_p90"] is None or s["noise"]["thickness_p90"] < 0.01
+    assert s["checks"]["limits_mm"] == {"mean_distance": 15.0, "far": 30.0, "misplaced": 100.0, "part_distance": 25.0}
     assert s["checks"]["misplaced_share"] == 0  # a right fit leaves no scan point 10 cm away
     assert s["checks"]["one_side_share"] < 0.7 and s["one_view"] is False  # a body scanner sees all round
     assert s["unseen_share"] < 0.1 and "One view" not in (registered.out_dir / "report.md").read_text()

@@ -561,3 +561,12 @@ def test_the_registration_graph_rewires_to_a_landmark_free_start():
     g = load_graph(GRAPH).rewired(START_WIRING)
     needed = g.upstream(["summary", "fit_picture", "correspondence_picture"])
     assert "body_start" in needed and not {"scan_landmarks", "scan_flow", "template_flow", "correspondence"} & set(needed)
+
+
+def test_rewiring_feeds_a_free_optional_input():
+    data = mini()
+    data["nodes"]["init"] = {"stage": "train_flow", "inputs": {"shape": "shape", "gfe": "gfe"}}
+    g = parse_graph(data, source=SOURCE).rewired({"flow:init": "init.flow"})
+    assert g.nodes["flow"].inputs["init"] == Ref("init", "flow") and "init" in g.upstream(["flow"])
+    with pytest.raises(ConfigError, match="is not a node's input"):
+        parse_graph(data, source=SOURCE).rewired({"flow:nope": "init.flow"})
