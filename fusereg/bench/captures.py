@@ -4,7 +4,7 @@ Real sensor captures (a fused Kinect scan, a depth view in a camera's frame, a T
 come with no registration, so what is measured is what a user meets: whether each capture
 registers or is refused with its reasons, by which route, in how many seconds, and never a crash
 (status "error", exit code 1). A capture ``NAME.EXT`` with a joints file ``NAME_joints.*`` beside
-it (:func:`fusereg.body.joints.load_joints`: Kinect v2 CSV or JSON, OpenPose, COCO) is registered
+it (:func:`fusereg.landmarks.joints.load_joints`: Kinect v2 CSV or JSON, OpenPose, COCO) is registered
 twice, without and with ``--joints``, and the fitted body is compared with those joints (the only
 reference such a capture has): each hand and foot to the capture's hand and foot of the same side,
 the fitted head top to the capture's head (for a failed registration, its best attempt's body).
@@ -64,7 +64,8 @@ def _captures(folder: Path) -> list[tuple[Path, Path | None]]:
 def joint_distances(fit, body, joints_file: Path, scale: float) -> dict:
     """Distances (mm) from the fitted body to the capture's joints (module doc): hands and feet
     of the same side, and the fitted head top to the capture's head; ``within`` by the limits."""
-    from fusereg.body.joints import load_joints, model_joints
+    from fusereg.body.joints import model_joints
+    from fusereg.landmarks.joints import load_joints
 
     captured = load_joints(joints_file).scaled(scale)
     fitted = model_joints(body, body.forward(fit.params))

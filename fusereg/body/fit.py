@@ -65,7 +65,7 @@ from fusereg.geometry.differential import face_normals
 from fusereg.geometry.visibility import visible_vertices
 from fusereg.shapes import TriangleMesh, surface_points
 
-__all__ = ["FitConfig", "BodyFit", "fit_body", "closest_surface"]
+__all__ = ["FitConfig", "BodyFit", "fit_body", "closest_surface", "anneal"]
 
 log = logging.getLogger(__name__)
 
@@ -191,7 +191,7 @@ class BodyFit:
         return TriangleMesh(self.vertices, self.faces, name=name)
 
 
-def _anneal(start: float, end: float, k: int, n: int) -> float:
+def anneal(start: float, end: float, k: int, n: int) -> float:
     """Step k of n on a geometric schedule from ``start`` to ``end`` (``start`` when n is 1)."""
     return start if n <= 1 else start * (end / start) ** (k / (n - 1))
 
@@ -449,7 +449,7 @@ def fit_body(
                 near_tri, near_bary, _ = closest_surface(v, body.faces, x)
                 along = torch.as_tensor(face_normals(v, body.faces[near_tri]), dtype=dt)
                 k = int(name[len("refine") :]) - 1
-                sigma = config.refine_sigma if config.refine_sigma_start is None else _anneal(config.refine_sigma_start, config.refine_sigma, k, config.refine_rounds)
+                sigma = config.refine_sigma if config.refine_sigma_start is None else anneal(config.refine_sigma_start, config.refine_sigma, k, config.refine_rounds)
                 terms = _Terms(torch.as_tensor(near_tri), torch.as_tensor(near_bary, dtype=dt), sigma, along)
                 if config.model_to_scan > 0:
                     nearest = scan_tree.query(v)[1]
@@ -477,7 +477,7 @@ def fit_body(
                     if name in ("global", "pose"):
                         # Graduated non-convexity: a wide kernel first, so that limbs far from
                         # their scan points (arms raised, the template's down) still pull.
-                        terms = dataclasses.replace(terms, sigma=_anneal(config.sigma_start, config.sigma, r, len(starts) if name == "pose" else 1))
+                        terms = dataclasses.replace(terms, sigma=anneal(config.sigma_start, config.sigma, r, len(starts) if name == "pose" else 1))
                     opt = torch.optim.LBFGS(variables, lr=1.0, max_iter=n, history_size=20, line_search_fn="strong_wolfe")
 
                     def closure(opt=opt, terms=terms, name=name):
@@ -494,7 +494,7 @@ def fit_body(
                 opt = torch.optim.Adam(variables, lr=config.lr)
                 for k in range(steps):
                     if name in ("global", "pose"):
-                        terms = dataclasses.replace(terms, sigma=_anneal(config.sigma_start, config.sigma, k, steps if name == "pose" else 1))
+                        terms = dataclasses.replace(terms, sigma=anneal(config.sigma_start, config.sigma, k, steps if name == "pose" else 1))
                     opt.zero_grad()
                     loss = objective(name, terms)
                     loss.backward()

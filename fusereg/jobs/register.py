@@ -164,7 +164,7 @@ def register_scan(
         report: write ``report.md``; a job that adds its own section leaves it to
             :meth:`Registration.write_report`.
         views_aligned: several views are already in one frame (a calibrated rig): merged as they are.
-        joints: the capture's 3D joints file (:mod:`fusereg.body.joints`), in the scan's frame
+        joints: the capture's 3D joints file (:mod:`fusereg.landmarks.joints`), in the scan's frame
             and units: a start posed to them, and an anchor for its fit.
         time_budget: seconds after which no further fit is started; the best verdict so far is
             reported (the last fit and the outputs come on top).

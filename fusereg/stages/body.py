@@ -108,7 +108,7 @@ def body_starts(
     """Starts for the fit that need no landmarks (:mod:`fusereg.body.start`): the body stood up
     in the scan in the canonical poses and, with a capture's ``joints`` file (in the scan file's
     frame and units; ``cleanup``, the cleanup's report, gives the scale to metres), posed to
-    them (:func:`fusereg.body.joints.pose_from_joints`); each coarse-fitted on a coarse cloud
+    them (:func:`fusereg.body.joints.pose_from_joints`; formats: :mod:`fusereg.landmarks.joints`); each coarse-fitted on a coarse cloud
     and judged, best first: ``{"starts": [BodyStart.to_dict(), ...], "seconds": ...}``."""
     import time
 
@@ -122,7 +122,8 @@ def body_starts(
     regions = body_regions(template, template_landmarks, checks.part_radius)
     extra = ()
     if joints is not None:
-        from fusereg.body.joints import load_joints, pose_from_joints
+        from fusereg.body.joints import pose_from_joints
+        from fusereg.landmarks.joints import load_joints
 
         captured = load_joints(joints).scaled(float((cleanup or {}).get("scale", 1.0)))
         params, posed = pose_from_joints(model, captured)

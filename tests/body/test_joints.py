@@ -1,5 +1,6 @@
-"""fusereg.body.joints: capture joint files in every format, their errors, the model tables, and
-an Anny body posed to the joints of a known Anny body (inverse kinematics round trip)."""
+"""fusereg.landmarks.joints and fusereg.body.joints: capture joint files in every format, their
+errors, the model tables, and an Anny body posed to the joints of a known Anny body (inverse
+kinematics round trip)."""
 
 from __future__ import annotations
 
@@ -11,18 +12,9 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fusereg.body import random_body
-from fusereg.body.joints import (
-    ANNY_JOINTS,
-    CANONICAL_JOINTS,
-    JOINT_FORMATS,
-    KINECT_V2_NAMES,
-    CaptureJoints,
-    joint_map,
-    load_joints,
-    model_joints,
-    pose_from_joints,
-)
+from fusereg.body.joints import ANNY_JOINTS, joint_map, model_joints, pose_from_joints
 from fusereg.errors import ConfigError, LandmarkError
+from fusereg.landmarks.joints import CANONICAL_JOINTS, JOINT_FORMATS, KINECT_V2_NAMES, CaptureJoints, load_joints
 
 # Real captures live outside the repository, beside it (as FAUST: tests/conftest.py).
 REAL_DIR = Path(__file__).resolve().parents[2] / ".." / "shared" / "data" / "real"
