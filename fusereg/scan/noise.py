@@ -14,7 +14,10 @@ The residual and the thickness are measured around a seeded subsample of the poi
         neighbours in a cylinder about it (radius ``thickness_radius``, half-height
         ``thickness_depth``; a cylinder rather than a ball, so that a far layer counts as much as
         a near one), from their least-squares quadric height field. The normal is the plane's
-        above (or the given one). The quadric takes out curvature (a plane would read a 5 cm limb
+        above (or the given one). With oriented normals given, neighbours facing against the
+        sample's (cosine below ``facing``) are left out: they lie on another part of the body
+        that touches or nears this one (a thigh under the belly, fingers side by side), not on a
+        second copy of this surface, whose normals agree. The quadric takes out curvature (a plane would read a 5 cm limb
         as ~5 mm thick) but not a second layer: two copies of a surface d apart read 1-1.3 d (the
         quadric tilts towards the layer with more points), up to ``thickness_depth``. Residuals
         are scaled by sqrt(n / (n - 6)) for the quadric's six coefficients, so that Gaussian
@@ -34,8 +37,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from fusereg.errors import ConfigError, ShapeError
+from fusereg.shapes import TriangleMesh, blend
 
-__all__ = ["CaptureNoise", "capture_noise"]
+__all__ = ["CaptureNoise", "capture_noise", "surface_noise"]
 
 #: Fewest neighbours (the point itself included) for a plane or quadric fit to count: well above
 #: the quadric's 6 coefficients, which would otherwise fit the noise away.
@@ -191,14 +195,15 @@ def _isolated_share(tree: cKDTree, points: np.ndarray, k: int, factor: float) ->
 
 
 def _thinned(points: np.ndarray, tree: cKDTree, centres: np.ndarray, reach: float, budget: int, rng) -> tuple[np.ndarray, cKDTree]:
-    """The cloud the neighbourhoods are drawn from, and its tree: ``points`` itself, or a seeded
-    uniform subset where the balls of radius ``reach`` about ``centres`` would hold more than
-    ``budget`` points on average (a very dense cloud: the figures need no more)."""
+    """The indices of the points the neighbourhoods are drawn from, and their tree: all of
+    ``points``, or a seeded uniform subset where the balls of radius ``reach`` about ``centres``
+    would hold more than ``budget`` points on average (a very dense cloud: the figures need no
+    more)."""
     mean = float(np.mean(tree.query_ball_point(centres, reach, return_length=True)))
     if mean <= budget:
-        return points, tree
-    subset = points[rng.random(len(points)) < budget / mean]
-    return subset, cKDTree(subset)
+        return np.arange(len(points)), tree
+    subset = np.flatnonzero(rng.random(len(points)) < budget / mean)
+    return subset, cKDTree(points[subset])
 
 
 def _percentile(values: np.ndarray, q: float) -> float:
@@ -216,14 +221,17 @@ def capture_noise(
     max_neighbours: int = 192,
     isolation_k: int = 8,
     isolation_factor: float = 3.0,
+    facing: float = 0.0,
     seed: int = 0,
 ) -> CaptureNoise:
     """Noise figures of a captured point cloud (module doc); deterministic under ``seed``.
 
     Args:
         points: (N, 3) the capture, in metres.
-        normals: optional (N, 3) normals; where given (non-zero) the sample's normal is the axis
-            of its thickness cylinder, otherwise its neighbours' least-squares plane's normal.
+        normals: optional (N, 3) normals, oriented consistently (outward); where given
+            (non-zero) the sample's normal is the axis of its thickness cylinder, otherwise its
+            neighbours' least-squares plane's normal, and neighbours facing against it are left
+            out of the thickness (``facing``).
         n_samples: points sampled (without replacement, seeded) to measure around.
         plane_radius: neighbourhood radius of the plane residual and the normal (m).
         thickness_radius: radius of the thickness cylinder about the normal (m).
@@ -233,6 +241,8 @@ def capture_noise(
             subset beyond; caps the cost on dense clouds).
         isolation_k: the neighbour whose distance tells an isolated point.
         isolation_factor: a point is isolated when that distance exceeds this times its median.
+        facing: with normals, a neighbour whose normal's cosine to the sample's is below this
+            is on another surface and left out of the thickness (-1 keeps all).
         seed: seeds the subsample.
 
     Returns:
@@ -252,17 +262,20 @@ def capture_noise(
             "isolation_factor": isolation_factor,
         },
     )
+    if isinstance(facing, bool) or not isinstance(facing, (int, float, np.integer, np.floating)) or not -1.0 <= facing <= 1.0:
+        raise ConfigError(f"capture_noise: facing must be a cosine in [-1, 1], got {facing!r}")
     tree = cKDTree(points)
     isolated, spacing = _isolated_share(tree, points, int(isolation_k), float(isolation_factor))
 
     rng = np.random.default_rng(seed)
     sample = np.sort(rng.choice(len(points), size=min(int(n_samples), len(points)), replace=False))
     reach = max(plane_radius, math.hypot(thickness_radius, thickness_depth))
-    neighbours, tree = _thinned(points, tree, points[sample], reach, NEIGHBOUR_BUDGET * int(max_neighbours), rng)
+    subset, tree = _thinned(points, tree, points[sample], reach, NEIGHBOUR_BUDGET * int(max_neighbours), rng)
     lists = tree.query_ball_point(points[sample], reach, return_sorted=False)
     lengths = np.fromiter((len(x) for x in lists), dtype=np.int64, count=len(lists))
     owner = np.repeat(np.arange(len(sample)), lengths)
-    offsets = neighbours[np.concatenate(lists).astype(np.int64)] - points[sample][owner]
+    neighbour = subset[np.concatenate(lists).astype(np.int64)]
+    offsets = points[neighbour] - points[sample][owner]
 
     near = np.einsum("pd,pd->p", offsets, offsets) <= plane_radius**2
     count, rms, axis = _plane_fits(owner[near], offsets[near], len(sample))
@@ -273,6 +286,10 @@ def capture_noise(
 
     local = np.einsum("pab,pb->pa", _frames(axis)[owner], offsets)
     in_cylinder = enough[owner] & (np.hypot(local[:, 0], local[:, 1]) <= thickness_radius) & (np.abs(local[:, 2]) <= thickness_depth)
+    if normals is not None:
+        own = normals[sample][owner]
+        given = (np.linalg.norm(own, axis=1) > 0.5) & (np.linalg.norm(normals[neighbour], axis=1) > 0.5)
+        in_cylinder &= ~given | (np.einsum("pd,pd->p", own, normals[neighbour]) >= facing)
     rows, weight = _padded(owner[in_cylinder], local[in_cylinder], len(sample), int(max_neighbours), rng)
     fit = weight.sum(axis=1) >= MIN_NEIGHBOURS
     thickness = _masked_spread(_quadric_residuals(rows[fit], weight[fit]), weight[fit])
@@ -288,3 +305,20 @@ def capture_noise(
         n_points=len(points),
         n_samples=int(enough.sum()),
     )
+
+
+def surface_noise(surface, normals=None, *, mesh_samples: int = 30000, seed: int = 0, **settings) -> CaptureNoise:
+    """:func:`capture_noise` of a scan as the pipeline holds it, a cloud or a mesh.
+
+    A cloud is measured at its points. A mesh is measured at ``mesh_samples`` area-uniform
+    points (seeded), its ``normals`` (per vertex, outward) blended there: a body model's or an
+    artist's vertices crowd where the detail is (face, ears, fingers), and measured at the
+    vertices that detail would read as a thick surface (20-40 mm on clean Anny meshes).
+    ``settings`` go to :func:`capture_noise`."""
+    if not isinstance(surface, TriangleMesh):
+        return capture_noise(surface.points, normals, seed=seed, **settings)
+    samples = surface.sample(int(mesh_samples), np.random.default_rng(seed))
+    at = None
+    if normals is not None:
+        at = blend(np.asarray(normals, dtype=np.float64), samples.vertex_ids, samples.weights)
+    return capture_noise(samples.points, at, seed=seed, **settings)

@@ -115,7 +115,7 @@ def body_starts(
     from fusereg.body.plausibility import body_regions
     from fusereg.body.start import body_starts as find
     from fusereg.geometry.differential import outward_normals
-    from fusereg.scan.noise import capture_noise
+    from fusereg.scan.noise import surface_noise
 
     t0 = time.perf_counter()
     model = _body(body, model_file, gender)
@@ -132,7 +132,7 @@ def body_starts(
         info = {"joints": str(joints), "joints_residual_mm": round(1000 * posed.mean_residual, 1), "joints_mirrored": bool(posed.mirrored)}
         extra = (("joints", params, info),)
     normals = outward_normals(scan)
-    found = find(model, scan.points, normals, regions, start, checks, extra=extra, thickness=capture_noise(scan.points, normals).thickness_p90)
+    found = find(model, scan.points, normals, regions, start, checks, extra=extra, thickness=surface_noise(scan, normals).thickness_p90)
     return {"starts": [s.to_dict() for s in found], "seconds": round(time.perf_counter() - t0, 2)}
 
 
@@ -156,14 +156,14 @@ def coarse_fit(
     from fusereg.body.start import COARSE_FIT, BodyStart, coarse_sample
     from fusereg.body.start import coarse_fit as fit_coarse
     from fusereg.geometry.differential import outward_normals
-    from fusereg.scan.noise import capture_noise
+    from fusereg.scan.noise import surface_noise
 
     t0 = time.perf_counter()
     model = _body(body, model_file, gender)
     regions = body_regions(template, template_landmarks, checks.part_radius)
     take = coarse_sample(len(scan.points), start)
     c, normals = correspondence, outward_normals(scan)
-    thickness = capture_noise(scan.points, normals).thickness_p90
+    thickness = surface_noise(scan, normals).thickness_p90
     coarse = (scan.points[take], normals[take], c.triangle[take], c.barycentric[take], c.confidence[take])
     fit, verdict = fit_coarse(model, *coarse, regions, COARSE_FIT, checks, thickness=thickness, scan=(scan.points, normals))
     return BodyStart("fuse", fit.params, verdict, {"seconds": round(time.perf_counter() - t0, 2)}).to_dict()
@@ -282,13 +282,12 @@ def assess_registration(
     (the model's, ``model_file`` for SMPL-X); ``status`` "ok" or "failed" with the reasons."""
     from fusereg.body.plausibility import assess_fit, body_regions
     from fusereg.geometry.differential import outward_normals
-
-    from fusereg.scan.noise import capture_noise
+    from fusereg.scan.noise import surface_noise
 
     regions = body_regions(template, template_landmarks, checks.part_radius)
     # A cloud's cleanup already oriented its normals outward (one_side_share normalizes them).
     normals = outward_normals(scan) if isinstance(scan, TriangleMesh) else scan.normals
-    noise = capture_noise(scan.points, normals)
+    noise = surface_noise(scan, normals)
     twists = _body(body, model_file, gender).limb_twists(fit.params.pose)
     verdict = assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks, normals, noise.thickness_p90, twists)
     # A cloud too sparse to measure (fewer than a dozen points within 2 cm) reads NaN: None in JSON.

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fusereg.errors import ConfigError, ShapeError
-from fusereg.scan.noise import CaptureNoise, capture_noise
+from fusereg.scan.noise import CaptureNoise, capture_noise, surface_noise
 
 RADIUS = 0.3  # a sphere about a torso's size
 
@@ -51,6 +51,45 @@ def test_a_doubled_surface_reads_its_gap(clean, gap):
     # A little more than the gap: the quadric tilts towards whichever layer has more points.
     assert gap <= noise.thickness_median < 1.35 * gap
     assert noise.thickness_median > 20 * clean.thickness_median
+
+
+def sheets(gap: float, facing_each_other: bool, n: int = 10_000) -> tuple[np.ndarray, np.ndarray]:
+    """Two 0.5 m square sheets ``gap`` apart, and their normals: both +z (one surface seen twice,
+    as misaligned cameras give it) or towards each other (two parts of a body that near)."""
+    rng = np.random.default_rng(5)
+    xy = rng.uniform(0, 0.5, size=(2 * n, 2))
+    points = np.column_stack([xy, np.r_[np.zeros(n), np.full(n, gap)]])
+    normals = np.zeros_like(points)
+    normals[:, 2] = 1.0
+    if facing_each_other:
+        normals[n:, 2] = -1.0
+    return points, normals
+
+
+def test_a_part_facing_this_one_is_not_thickness():
+    gap = 0.015
+    same = capture_noise(*sheets(gap, facing_each_other=False))
+    facing = capture_noise(*sheets(gap, facing_each_other=True))
+    assert gap <= same.thickness_median < 1.35 * gap  # one surface twice: its spread
+    assert facing.thickness_p90 < 0.001  # a thigh under the belly: each surface on its own
+    everything = capture_noise(*sheets(gap, facing_each_other=True), facing=-1.0)
+    assert everything.thickness_median >= gap
+    with pytest.raises(ConfigError, match="facing"):
+        capture_noise(*sheets(gap, False, 100), facing=1.5)
+
+
+def test_a_clean_mesh_reads_thin_however_its_vertices_crowd(anny_body):
+    """A body model's vertices crowd at the face and the fingers; at the vertices that detail
+    reads as a thick surface, over the area the mesh reads as clean as it is."""
+    from fusereg.body.poses import hard_body
+    from fusereg.geometry.differential import outward_normals
+
+    mesh = anny_body.forward(hard_body(6, "sitting", body=anny_body)[1]).mesh("sitting")
+    normals = outward_normals(mesh)
+    assert capture_noise(mesh.vertices, normals).thickness_median > 0.01
+    noise = surface_noise(mesh, normals)
+    assert noise.thickness_p90 < 0.01 and noise.n_points == 30_000
+    assert noise == surface_noise(mesh, normals)  # seeded
 
 
 def test_stray_points_are_isolated(clean):
