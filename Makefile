@@ -1,4 +1,5 @@
-# fusereg: `make demo` runs the FUSE demo on two generated Anny bodies, `make test` the tests.
+# fusereg: `make demo` runs the FUSE demo on two generated Anny bodies, `make test` the tests
+# (under 10 minutes: the slow ones left out), `make test-slow` the slow ones (.ci/run runs both).
 # `make setup` (run by both) creates .venv once; it reruns only when pyproject.toml changes.
 
 VENV   := .venv
@@ -7,7 +8,7 @@ PIP    := $(VENV)/bin/pip
 # The stamp's name carries a hash of pyproject.toml, so editing dependencies triggers a reinstall.
 STAMP  := $(VENV)/.setup-$(shell (sha256sum pyproject.toml 2>/dev/null || shasum -a 256 pyproject.toml) | cut -c1-16)
 
-.PHONY: setup demo test clean-setup
+.PHONY: setup demo test test-slow clean-setup
 
 setup: $(STAMP)
 
@@ -30,7 +31,10 @@ demo: setup
 	$(VENV)/bin/fusereg demo --out out/demo
 
 test: setup
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m "not slow"
+
+test-slow: setup
+	$(PY) -m pytest -q -m slow
 
 clean-setup:
 	rm -f $(VENV)/.setup-*

@@ -46,6 +46,7 @@ def _run(installed: Path, cwd: Path, *args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "fusereg.cli", *args], cwd=cwd, env=env, capture_output=True, text=True)
 
 
+@pytest.mark.slow
 def test_an_installed_fusereg_finds_its_graphs_outside_the_checkout(installed, tmp_path, capsule_dataset):
     code = "import fusereg, fusereg.jobs.register as r; print(fusereg.__file__); print(r.GRAPH)"
     env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"} | {"PYTHONPATH": str(installed)}
@@ -64,6 +65,7 @@ def test_an_installed_fusereg_finds_its_graphs_outside_the_checkout(installed, t
     assert (tmp_path / "out" / "nodes" / "map" / "correspondence.npz").is_file()
 
 
+@pytest.mark.slow
 def test_an_installed_fusereg_registers_a_scan_outside_the_checkout(installed, tmp_path, anny_body):
     # The body, scan and fast settings of tests/jobs/test_register.py (registers "ok" there).
     FAST = ("train.steps=300", "cleaned.cleanup.target_points=3000", "fit.refine_rounds=1")

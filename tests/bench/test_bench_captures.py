@@ -32,6 +32,7 @@ def captures(anny_body, tmp_path_factory):
     return folder
 
 
+@pytest.mark.slow
 def test_each_capture_registers_with_and_without_its_joints(captures, tmp_path):
     result = run_captures_benchmark(captures, work_dir=tmp_path, overrides=FAST)
     cases = result["cases"]

@@ -33,6 +33,7 @@ def small_result(faust_dir):
     return run_scan_benchmark(load_dataset(faust_dir), faust_dir / "tr_reg_000.off", config, opts=opts, show_progress=False)
 
 
+@pytest.mark.slow
 def test_summary_has_every_figure(small_result):
     s = small_result["summary"]
     for key in SUMMARY_KEYS:
@@ -50,6 +51,7 @@ def test_summary_has_every_figure(small_result):
     assert "scanner" in table and "depth90" in table
 
 
+@pytest.mark.slow
 def test_the_template_scanned_maps_close_to_itself(small_result):
     """The template's own body-scanner scan: every point should land near its true place."""
     (rec,) = [r for r in small_result["scans"] if r["shape"] == "tr_reg_000" and r["profile"] == "body_scanner"]

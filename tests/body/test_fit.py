@@ -193,6 +193,7 @@ def test_body_fit_kind_round_trips_exactly(tmp_path, fitted):
     assert file_hash(again) == file_hash(path)
 
 
+@pytest.mark.slow
 def test_point_to_plane_rounds_undo_a_slide_along_the_surface(anny_body, known):
     # Correspondences all slid 4 cm up the template's surface: the correspondence stages land the
     # body on the scan's surface but slid along it. Point-to-plane refine rounds let it slide
@@ -230,6 +231,7 @@ def test_scan_boundary_finds_the_rim_of_a_hole():
     assert not rim[points[:, 2] < 0.6].any()
 
 
+@pytest.mark.slow
 def test_fit_ignores_body_parts_over_a_hole(anny_body, known):
     # The top 5 cm of the head cut from the scan, as a scanner that cannot see it: without the
     # rim mask, the model -> scan term pulls the head's top down to the rim of the hole.
@@ -284,6 +286,7 @@ def test_orient_stage_turns_the_limbs_the_way_their_points_lie(anny_body):
     assert fit.losses["orient"] < fit.losses.get("global", np.inf)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("seen_from", ["front", "back"])
 def test_a_one_view_fit_holds_only_the_side_the_camera_saw_to_the_scan(anny_body, known, seen_from):
     # One side of the body only, as a depth camera sees it. Without the view, the model -> scan

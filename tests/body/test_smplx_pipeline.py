@@ -132,6 +132,7 @@ def test_truth_is_posed(body, truth):
     assert truth["vertices"][hand, 1] - rest[hand, 1] > 0.1  # the lifted arm raises it
 
 
+@pytest.mark.slow
 def test_register_smplx_scan(body, truth, registered):
     out = registered.out_dir
     params = json.loads((out / "params.json").read_text())
@@ -159,6 +160,7 @@ def test_register_smplx_scan(body, truth, registered):
         assert 1000 * closest_surface(t_body.vertices, body.faces, points)[2].mean() < 20.0, method
 
 
+@pytest.mark.slow
 def test_cli_register_smplx_reuses_the_run(model_dir, truth, registered, capsys):
     """``fusereg register --body smplx`` on the same scan and folder: every node comes from the cache."""
     out = registered.out_dir

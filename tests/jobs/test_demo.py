@@ -14,6 +14,9 @@ from fusereg.body import BodyParams
 from fusereg.cli import main
 from fusereg.shapes import load_shape
 
+# A whole registration, about 100 s: run by .ci/run, left out of make test.
+pytestmark = pytest.mark.slow
+
 FAST = ["--set", "train.steps=300", "--set", "cleaned.cleanup.target_points=3000", "--set", "fit.refine_rounds=1"]
 
 

@@ -3,6 +3,7 @@
 import json
 
 import numpy as np
+import pytest
 
 from fusereg.cli import main
 from fusereg.shapes import load_shape
@@ -10,6 +11,7 @@ from fusereg.shapes import load_shape
 TINY = ["--set", "train.steps=50", "--set", "train.pool_size=20000"]
 
 
+@pytest.mark.slow
 def test_demo_writes_its_report(anny_body, tmp_path, capsys):
     out = tmp_path / "demo"
     code = main(["demo", "--match", "--out", str(out), "--seed", "1", "--cache", str(tmp_path / "cache"), "-q", *TINY])

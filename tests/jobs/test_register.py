@@ -216,6 +216,7 @@ def test_landmarks_json_holds_the_fitted_landmarks_and_reads_back(anny_body, tru
     assert lm.names == anny_body.landmarks().names and list(lm.indices) == [data["scan_cleaned_indices"][n] for n in lm.names]
 
 
+@pytest.mark.slow
 def test_without_landmarks_the_body_stood_up_in_the_scan_is_fitted(anny_body, truth, registered, tmp_path):
     # As on fused captures, whose extremities the detector cannot find: the registration starts
     # from the canonical poses (fusereg.body.start), the fuse route off here.
@@ -238,6 +239,7 @@ def test_a_time_budget_and_routes_are_checked(truth, tmp_path):
         register_scan(truth["scan"], tmp_path / "never", routes=("guess",))
 
 
+@pytest.mark.slow
 def test_an_implausible_fit_fails_loudly_and_writes_no_results(truth, registered, tmp_path, capsys):
     out = tmp_path / "strict"
     shutil.copytree(registered.out_dir / "run", out / "run")  # the nodes before the verdict are reused

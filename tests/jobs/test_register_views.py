@@ -22,6 +22,7 @@ def truth(anny_body, tmp_path_factory):
     return {"vertices": mesh.vertices, "mesh": mesh, "views": turning_views(mesh, 1, 3.2, (0.0, 60.0, 120.0), folder)}
 
 
+@pytest.mark.slow
 def test_views_of_a_turning_person_give_one_body(truth, tmp_path):
     reg = register_scan(truth["views"], tmp_path / "out", overrides=FAST)
     views = reg.summary["views"]
