@@ -221,7 +221,7 @@ def capture_noise(
     max_neighbours: int = 192,
     isolation_k: int = 8,
     isolation_factor: float = 3.0,
-    facing: float = 0.0,
+    facing: float = 0.5,
     seed: int = 0,
 ) -> CaptureNoise:
     """Noise figures of a captured point cloud (module doc); deterministic under ``seed``.
@@ -242,7 +242,9 @@ def capture_noise(
         isolation_k: the neighbour whose distance tells an isolated point.
         isolation_factor: a point is isolated when that distance exceeds this times its median.
         facing: with normals, a neighbour whose normal's cosine to the sample's is below this
-            is on another surface and left out of the thickness (-1 keeps all).
+            is on another surface and left out of the thickness (-1 keeps all). 0.5 (60
+            degrees): a clean squatting body's calves on its thighs read 21 mm, not 29 at 0,
+            while a virtual multi-camera cloud's layers keep 96 % of their spread.
         seed: seeds the subsample.
 
     Returns:

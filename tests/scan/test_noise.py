@@ -86,7 +86,7 @@ def test_a_clean_mesh_reads_thin_however_its_vertices_crowd(anny_body):
 
     mesh = anny_body.forward(hard_body(6, "sitting", body=anny_body)[1]).mesh("sitting")
     normals = outward_normals(mesh)
-    assert capture_noise(mesh.vertices, normals).thickness_median > 0.01
+    assert capture_noise(mesh.vertices, normals).thickness_p90 > 0.02
     noise = surface_noise(mesh, normals)
     assert noise.thickness_p90 < 0.01 and noise.n_points == 30_000
     assert noise == surface_noise(mesh, normals)  # seeded
