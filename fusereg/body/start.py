@@ -319,11 +319,12 @@ def body_starts(
         scan = (np.asarray(points, dtype=np.float64), None if normals is None else np.asarray(normals, dtype=np.float64))
         return coarse_fit(body, x, n, tri, bary, np.exp(-0.5 * (dist / 0.05) ** 2), regions, COARSE_FIT, checks, thickness=thickness, scan=scan)
 
-    starts = []
+    starts, bodies = [], []
     for route, params, info in extra:
         t = time.perf_counter()
         fit, verdict = from_body(body.forward(params).vertices)
         starts.append(BodyStart(route, fit.params, verdict, info | {"seconds": round(time.perf_counter() - t, 2)}))
+        bodies.append(fit.vertices)
     placements = place_canonical(body, x, config)
     log.info("body starts: %d placements in %.1f s", len(placements), time.perf_counter() - t0)
     tried = 0
@@ -335,7 +336,25 @@ def body_starts(
         fit, verdict = from_body(p.scale * vertices @ p.rotation.T + p.translation)
         info = p.describe() | {"seconds": round(time.perf_counter() - t, 2)}
         starts.append(BodyStart("canonical", fit.params, verdict, info))
+        bodies.append(fit.vertices)
         log.info("body start %s: %s, score %.1f (%.1f s)", info, verdict.status, verdict.score, info["seconds"])
         tried += 1
-    starts.sort(key=lambda s: (not s.verdict.ok, s.score))
-    return starts
+    return _distinct(starts, bodies)
+
+
+#: Coarse bodies closer than this (mean vertex distance, m) are one start: a front and a back
+#: placement often converge to the same body, and its full fit would only be made twice.
+SAME_BODY = 0.03
+
+
+def _distinct(starts: list[BodyStart], bodies: list[np.ndarray]) -> list[BodyStart]:
+    """``starts`` best first, each dropped whose coarse body (``bodies``, vertices) lies within
+    :data:`SAME_BODY` of a better one's."""
+    order = sorted(range(len(starts)), key=lambda i: (not starts[i].verdict.ok, starts[i].score))
+    kept: list[int] = []
+    for i in order:
+        if all(np.linalg.norm(bodies[i] - bodies[j], axis=1).mean() > SAME_BODY for j in kept):
+            kept.append(i)
+        else:
+            log.info("body start %s: the same body as a better one, dropped", starts[i].info)
+    return [starts[i] for i in kept]

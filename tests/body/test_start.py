@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fusereg.body.plausibility import Verdict, body_regions
-from fusereg.body.start import CANONICAL_POSES, BodyStart, StartConfig, body_starts, canonical_pose, coarse_sample, place_canonical, up_candidates
+from fusereg.body.start import CANONICAL_POSES, SAME_BODY, BodyStart, StartConfig, body_starts, canonical_pose, coarse_sample, place_canonical, up_candidates
 from fusereg.errors import ConfigError
 
 #: A camera's frame: the model's z up becomes -y (image rows run down), its front (-y) becomes -z.
@@ -75,6 +75,11 @@ def test_body_starts_fit_a_body_in_a_camera_frame_without_landmarks(anny_body):
     fitted = anny_body.forward(best.params)
     assert closest_surface(fitted.vertices, fitted.faces, points)[2].mean() < 0.015  # a coarse fit: millimetres, not decimetres
     assert [s.score for s in starts if s.verdict.ok] == sorted(s.score for s in starts if s.verdict.ok)
+    # A start whose coarse body a better one already holds is not offered for a second full fit.
+    bodies = [anny_body.forward(s.params).vertices for s in starts]
+    for i in range(len(bodies)):
+        for j in range(i):
+            assert np.linalg.norm(bodies[i] - bodies[j], axis=1).mean() > SAME_BODY
 
 
 def test_a_start_round_trips_through_plain_data(anny_body):
@@ -116,4 +121,5 @@ def test_a_start_posed_to_a_captures_joints_is_coarse_fitted_and_kept(anny_body)
     starts = body_starts(anny_body, points, normals, regions, StartConfig(sample_points=1500, max_coarse=1), extra=(("joints", placed, {"joints": "file"}),))
     joints = [s for s in starts if s.route == "joints"]
     assert len(joints) == 1 and joints[0].info["joints"] == "file" and joints[0].verdict.ok
-    assert starts[0].route == "joints" and {s.route for s in starts} == {"joints", "canonical"}
+    # The canonical start is kept only where its coarse body is another one than the joints'.
+    assert starts[0].route == "joints" and {s.route for s in starts} <= {"joints", "canonical"}
