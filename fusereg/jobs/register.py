@@ -29,7 +29,7 @@ its fit is made at once, as before. Otherwise, or when that fit fails, every lab
 ``max_attempts`` and every landmark-free start is fitted coarsely on one coarse cloud of the scan
 and judged there, and the best are fitted at full size in turn (each in ``OUT/attempts/``,
 sharing the nodes before them) until one is plausible, ``max_attempts`` fits were made, or
-``time_budget`` seconds have passed: a fused capture whose extremities cannot be found, or a
+another would end past ``time_budget`` seconds (by the longest full fit so far): a fused capture whose extremities cannot be found, or a
 cloud no labelling explains, no longer waits for every hypothesis's full fit. When none is
 plausible, the two best labellings are fitted once more with the landmark term
 (``fit.landmark_weight`` = :data:`ANCHOR_WEIGHT`, in ``OUT/attempts/hK-anchored``): touching
@@ -166,8 +166,9 @@ def register_scan(
         views_aligned: several views are already in one frame (a calibrated rig): merged as they are.
         joints: the capture's 3D joints file (:mod:`fusereg.landmarks.joints`), in the scan's frame
             and units: a start posed to them, and an anchor for its fit.
-        time_budget: seconds after which no further fit is started; the best verdict so far is
-            reported (the last fit and the outputs come on top).
+        time_budget: seconds within which fits are made: after the first full fit, another is
+            begun only while more time is left than the longest full fit so far took; then the
+            best verdict so far is reported (the outputs come on top).
         routes: where fits may start (:data:`ROUTES`): "fuse" (FUSE's map under the landmark
             labellings), "start" (the landmark-free starts of :mod:`fusereg.body.start`: the
             canonical poses, and the capture's joints when given).
@@ -302,6 +303,7 @@ class _Attempts:
     routes: tuple[str, ...] = ("fuse", "start")
     t0: float = dataclasses.field(default_factory=time.perf_counter)
     folders: list = dataclasses.field(default_factory=list)
+    fit_seconds: list = dataclasses.field(default_factory=list)  # of the full fits after the first run
 
     def folder(self, a: Attempt) -> Path:
         return self.out_dir / "run" if a == _FIRST else self.out_dir / "attempts" / a.name
@@ -323,11 +325,18 @@ class _Attempts:
 
     def judge(self, a: Attempt):
         """Run an attempt up to its verdict: (run, summary)."""
+        t = time.perf_counter()
         run = self.run(a, ["summary"])
+        if a != _FIRST:  # the first run holds the cleanup, the geodesics and the flows too
+            self.fit_seconds.append(time.perf_counter() - t)
         return run, run.value("summary")
 
     def left(self) -> float:
         return self.time_budget - (time.perf_counter() - self.t0)
+
+    def room(self) -> bool:
+        """Whether another full fit would end within the budget, by the longest one so far."""
+        return self.left() > max(self.fit_seconds, default=0.0)
 
     def register(self) -> Registration:
         from fusereg.body.start import BodyStart
@@ -374,7 +383,7 @@ class _Attempts:
             for a, start in candidates[: self.max_attempts]:
                 if plausible_at is not None and (not start.verdict.ok or start.score > (1 + self.margin) * plausible_at):
                     break  # else a rival about as good: fitted too, to tell them apart (module doc)
-                if tried and self.left() <= 0:
+                if tried and not self.room():
                     log.warning("time budget of %.0f s spent after %d fit(s)", self.time_budget, len(tried))
                     break
                 tried.append((a, *self.judge(a)))
@@ -382,9 +391,11 @@ class _Attempts:
                     plausible_at = start.score
         # 3. Touching limbs mix the geodesics and FUSE's map there; the extremities, when right,
         # still anchor the fit: the two best labellings again, with the landmark term.
-        if not ok() and self.left() > 0:
+        if not ok() and self.room():
             fused = sorted((t for t in tried if t[0].route == "fuse"), key=lambda t: t[2]["check_score"])
             for t in fused[:2]:
+                if not self.room():
+                    break
                 a = Attempt("fuse", t[0].k, anchored=True)
                 tried.append((a, *self.judge(a)))
         if not tried:

@@ -239,6 +239,21 @@ def test_a_time_budget_and_routes_are_checked(truth, tmp_path):
         register_scan(truth["scan"], tmp_path / "never", routes=("guess",))
 
 
+def test_no_fit_is_begun_that_would_end_past_the_budget(tmp_path):
+    """A budget of 150 s with 100 s spent: a second fit as long as a 60 s first would end past
+    it, so the best verdict so far is reported instead; after a 30 s fit there is room."""
+    import time
+
+    from fusereg.jobs.register import _Attempts
+
+    attempts = _Attempts(None, {}, tmp_path, 1, 3, 0.1, False, None, time_budget=150.0, t0=time.perf_counter() - 100.0)
+    assert attempts.room()  # no full fit yet: the first is always made
+    attempts.fit_seconds.append(60.0)
+    assert not attempts.room()
+    attempts.fit_seconds[:] = [30.0]
+    assert attempts.room()
+
+
 @pytest.mark.slow
 def test_an_implausible_fit_fails_loudly_and_writes_no_results(truth, registered, tmp_path, capsys):
     out = tmp_path / "strict"
