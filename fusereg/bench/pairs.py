@@ -10,7 +10,8 @@ folder shared with it reuses its registrations). Then, for every unordered pair 
   barycentric weights of the body model), to the same body point on B's fitted body, and to
   the nearest point of B;
 - ``fuse``: the direct FUSE map between the two registrations' own embeddings and flows (the
-  same landmarks, no fit).
+  same landmarks, no fit); none where a registration's fit came from a landmark-free start,
+  whose run holds no embedding.
 
 The points are the registrations' cleaned points (a clean mesh's vertices; a scan's points after
 cleanup, each taking the truth of the raw hit nearest to it). The error of a mapped point is the
@@ -122,6 +123,8 @@ def _register(mesh, lm_true, k: int, opts: PairsBenchOptions, path: Path, work: 
     rec["scan_to_fit_mm"] = float(1000 * fit.surface_distance.mean())
     rec["landmarks_agree"] = landmarks_agree(fit.vertices[body.landmarks().indices], lm_true)
     rec["silent_failure"] = bool(rec["status"] == "ok" and not rec["landmarks_agree"])
+    if "scan_gfe" not in reg.run.nodes:  # a landmark-free route's fit: no FUSE map of its own
+        return _Registered(rec, mesh, points, truth_ids, truth_w, fit, None, None)
     return _Registered(rec, mesh, points, truth_ids, truth_w, fit, reg.run.value("scan_gfe"), reg.run.value("scan_flow"))
 
 
@@ -183,8 +186,10 @@ def run_pairs_benchmark(
         pred = _via_fit(ra, rb, cKDTree(rb.points))
         rec["via_fit_s"] = time.perf_counter() - t0
         rec["via_fit_eucl"] = float(np.linalg.norm(b_true[pred] - true_on_b, axis=1).mean() / extent[b])
-        corr = match(Embedded(ra.gfe.values, ra.flow, a), Embedded(rb.gfe.values, rb.flow, b))
-        rec["fuse_eucl"] = float(np.linalg.norm(b_true[corr.target_index] - true_on_b, axis=1).mean() / extent[b])
+        rec["fuse_eucl"] = None
+        if ra.gfe is not None and rb.gfe is not None:
+            corr = match(Embedded(ra.gfe.values, ra.flow, a), Embedded(rb.gfe.values, rb.flow, b))
+            rec["fuse_eucl"] = float(np.linalg.norm(b_true[corr.target_index] - true_on_b, axis=1).mean() / extent[b])
         pairs.append(rec)
     if tmp is not None:
         tmp.cleanup()

@@ -97,7 +97,8 @@ def run_scan_demo(
         reposed = {m: run.value(f"reposed_{m}").shape.points for m in ("lbs", "offsets")}
         errors = truth_errors(body, true_params, fit.vertices, reposed, body.pose(pose))
         cleaned = run.value("cleaned", "scan")
-        found = run.value("scan_landmarks", "landmarks")
+        # A landmark-free route's labelling is its start's (its run has no FUSE landmarks).
+        found = run.value("scan_landmarks" if "scan_landmarks" in run.nodes else "body_start", "landmarks")
         true_lm = truth_mesh.vertices[body.landmarks().indices]
         lm_err = np.linalg.norm(cleaned.points[found.reorder(body.landmarks().names).indices] - true_lm, axis=1)
         errors["landmark_error_mm"] = {n: round(float(1000 * e), 1) for n, e in zip(body.landmarks().names, lm_err)}
