@@ -29,8 +29,9 @@ its fit is made at once, as before. Otherwise, or when that fit fails, every lab
 ``max_attempts`` and every landmark-free start is fitted coarsely on one coarse cloud of the scan
 and judged there, and the best are fitted at full size in turn (each in ``OUT/attempts/``,
 sharing the nodes before them) until one is plausible, ``max_attempts`` fits were made, or
-another would end past ``time_budget`` seconds (by the longest full fit so far): a fused capture whose extremities cannot be found, or a
-cloud no labelling explains, no longer waits for every hypothesis's full fit. When none is
+another would end past ``time_budget`` seconds (by the longest full fit so far): a fused
+capture whose extremities cannot be found, or a cloud no labelling explains, no longer waits
+for every hypothesis's full fit. When none is
 plausible, the two best labellings are fitted once more with the landmark term
 (``fit.landmark_weight`` = :data:`ANCHOR_WEIGHT`, in ``OUT/attempts/hK-anchored``): touching
 limbs mix the geodesics and FUSE's map around the contact, while the extremities, when labelled

@@ -16,9 +16,9 @@ The residual and the thickness are measured around a seeded subsample of the poi
         a near one), from their least-squares quadric height field. The normal is the plane's
         above (or the given one). With oriented normals given, neighbours facing against the
         sample's (cosine below ``facing``) are left out: they lie on another part of the body
-        that touches or nears this one (a thigh under the belly, fingers side by side), not on a
-        second copy of this surface, whose normals agree. The quadric takes out curvature (a plane would read a 5 cm limb
-        as ~5 mm thick) but not a second layer: two copies of a surface d apart read 1-1.3 d (the
+        that touches or nears this one (a thigh under the belly, fingers side by side), not on
+        a second copy of this surface, whose normals agree. The quadric takes out curvature (a
+        plane would read a 5 cm limb as ~5 mm thick) but not a second layer: two copies of a surface d apart read 1-1.3 d (the
         quadric tilts towards the layer with more points), up to ``thickness_depth``. Residuals
         are scaled by sqrt(n / (n - 6)) for the quadric's six coefficients, so that Gaussian
         noise of sigma reads about 2.56 sigma however dense the cloud.
