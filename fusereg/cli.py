@@ -258,8 +258,14 @@ def cmd_match(args) -> int:
         target_landmarks=args.target_landmarks or args.landmarks,
         cache=_cache(args),
         render=not args.no_render,
+        keep_failed=args.keep_failed,
     )
     _print_summary(summary, Path(args.out))
+    if summary["status"] != "ok":
+        from fusereg.errors import FAILED_EXIT_CODE
+
+        print("match: the map FAILED its verdict: " + "; ".join(summary["reasons"]), file=sys.stderr)
+        return FAILED_EXIT_CODE
     return 0
 
 
@@ -521,13 +527,16 @@ def _add_common(p: argparse.ArgumentParser, engine: bool = True) -> None:
 
 
 def _declare_match(commands) -> None:
-    p = commands.add_parser("match", help="match two shapes (meshes, point clouds or signed distance fields) with FUSE")
+    p = commands.add_parser(
+        "match", help="match two shapes (meshes, point clouds or signed distance fields) with FUSE; exit code 3 when the map fails its verdict"
+    )
     p.add_argument("source", help="mesh (.ply .obj .off .stl), point cloud (.ply .pcd .xyz .npy) or signed distance field (.npz .vti)")
     p.add_argument("target", help="as the source")
     p.add_argument("--landmarks", required=True, help="landmarks JSON of the source (and target, unless --target-landmarks)")
     p.add_argument("--target-landmarks", help="landmarks JSON of the target")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--no-render", action="store_true", help="skip the picture")
+    p.add_argument("--keep-failed", action="store_true", help="write correspondence.npz even when the map fails its verdict")
     p.add_argument(
         "--refine",
         choices=_refine_choices(),

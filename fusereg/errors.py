@@ -1,6 +1,9 @@
 """Errors raised at fusereg's public boundaries. Each message names the file or key and the problem."""
 
-__all__ = ["FuseregError", "ShapeError", "LandmarkError", "CheckpointError", "ConfigError"]
+__all__ = ["FuseregError", "ShapeError", "LandmarkError", "CheckpointError", "ConfigError", "FAILED_EXIT_CODE"]
+
+#: Exit code of a command whose result was made but judged implausible (a wrong map or fit).
+FAILED_EXIT_CODE = 3
 
 
 class FuseregError(ValueError):

@@ -14,6 +14,7 @@ import time
 
 from fusereg.correspondence.maps import Embedded
 from fusereg.correspondence.refine import RefineSpec
+from fusereg.correspondence.verdict import VerdictConfig
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
 from fusereg.flow.cache import FlowCache, load_or_train_flow
 from fusereg.flow.config import ArchConfig, ODEConfig, TrainConfig
@@ -36,6 +37,8 @@ class FuseConfig:
         train: flow-matching training.
         ode: integration used by the maps.
         refine: the refinement after the map (``refine.method: none`` keeps the map as made).
+        verdict: the limits of the map's verdict (:mod:`fusereg.correspondence.verdict`); they
+            change the map's status, not the map.
     """
 
     embedding: EmbeddingSpec = dataclasses.field(default_factory=EmbeddingSpec)
@@ -43,6 +46,7 @@ class FuseConfig:
     train: TrainConfig = dataclasses.field(default_factory=TrainConfig)
     ode: ODEConfig = dataclasses.field(default_factory=ODEConfig)
     refine: RefineSpec = dataclasses.field(default_factory=RefineSpec)
+    verdict: VerdictConfig = dataclasses.field(default_factory=VerdictConfig)
 
     def to_dict(self) -> dict:
         return {
@@ -51,6 +55,7 @@ class FuseConfig:
             "train": dataclasses.asdict(self.train),
             "ode": dataclasses.asdict(self.ode),
             "refine": dataclasses.asdict(self.refine),
+            "verdict": dataclasses.asdict(self.verdict),
         }
 
     @classmethod
@@ -59,7 +64,7 @@ class FuseConfig:
         from fusereg.config import build_dataclass
         from fusereg.errors import ConfigError
 
-        sections = {"embedding": EmbeddingSpec, "arch": ArchConfig, "train": TrainConfig, "ode": ODEConfig, "refine": RefineSpec}
+        sections = {"embedding": EmbeddingSpec, "arch": ArchConfig, "train": TrainConfig, "ode": ODEConfig, "refine": RefineSpec, "verdict": VerdictConfig}
         if not isinstance(d, dict):
             raise ConfigError(f"config: expected a mapping with sections {sorted(sections)}, got {type(d).__name__}")
         unknown = sorted(set(d) - set(sections))

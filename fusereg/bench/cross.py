@@ -51,7 +51,7 @@ from fusereg.landmarks.format import Landmarks
 from fusereg.progress import progress
 from fusereg.shapes import PointCloud, TriangleMesh
 
-__all__ = ["REPRESENTATIONS", "DEFAULT_REPRESENTATIONS", "CrossOptions", "Represented", "represent", "run_cross_benchmark", "format_cross_table"]
+__all__ = ["REPRESENTATIONS", "DEFAULT_REPRESENTATIONS", "CrossOptions", "Represented", "represent", "prepare_represented", "run_cross_benchmark", "format_cross_table"]
 
 log = logging.getLogger(__name__)
 
@@ -165,7 +165,7 @@ def _select_pairs(dataset: Dataset, names: list[str], opts: CrossOptions) -> lis
     return pairs
 
 
-def _prepare(meshes: dict, opts: CrossOptions, config: FuseConfig, cache: FlowCache | None, show_progress: bool):
+def prepare_represented(meshes: dict, opts: CrossOptions, config: FuseConfig, cache: FlowCache | None, show_progress: bool):
     """Every shape in every representation, embedded (flows from the cache or trained), with
     eigenfunctions when a refined method runs: (represented, prepared, bases, timings) keyed by
     (name, representation)."""
@@ -282,7 +282,7 @@ def run_cross_benchmark(
             raise ConfigError(f"{dataset.root}: {name} is not a mesh; bench cross builds the cloud and the SDF from each shape's mesh")
         meshes[name] = (shape, lm)
     log.info("%d pairs over %d shapes, %s, torch threads %d", len(pairs), len(needed), ", ".join(opts.representations), torch.get_num_threads())
-    represented, prepared, bases, timings = _prepare(meshes, opts, config, cache, show_progress)
+    represented, prepared, bases, timings = prepare_represented(meshes, opts, config, cache, show_progress)
     rows = _score(dataset, meshes, pairs, represented, prepared, bases, opts, config, show_progress)
     return {
         "dataset": str(dataset.root),

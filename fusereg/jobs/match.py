@@ -8,7 +8,15 @@ and their landmarks, calls it, and writes into one folder (every file atomically
                          FUSE map before refinement)
     source_colored.ply   the source painted with its matched target colours
     correspondence.png   source and target side by side (see fusereg.viz)
-    summary.json         counts, timings, the resolved config and the versions
+    report.md            the verdict first, then the figures
+    summary.json         ``status`` ("ok" or "failed") and ``reasons``, the verdict's figures,
+                         counts, timings, the resolved config and the versions
+
+Every map is judged without truth (:func:`fusereg.correspondence.verdict.judge_map`: orientation
+kept, embedding residual, landmarks carried); a failed map writes no correspondence.npz or
+source_colored.ply unless ``keep_failed``, and ``fusereg match`` exits with
+:data:`fusereg.errors.FAILED_EXIT_CODE`. Two shapes whose sizes differ by more than
+:data:`MAX_SCALE_RATIO` are refused before any work: they are in different units.
 """
 
 from __future__ import annotations
@@ -24,13 +32,19 @@ import numpy as np
 from fusereg.correspondence.maps import Correspondence, match
 from fusereg.correspondence.refine import refine_between
 from fusereg.correspondence.spectral import SpectralCache
+from fusereg.correspondence.verdict import MapVerdict, judge_map
+from fusereg.errors import ShapeError
 from fusereg.flow.cache import FlowCache
 from fusereg.fuse import FuseConfig, PreparedShape, embed_shape
 from fusereg.landmarks.format import Landmarks, load_landmarks
 
-__all__ = ["MatchResult", "match_shapes", "match_files", "software_versions"]
+__all__ = ["MatchResult", "match_shapes", "match_files", "software_versions", "check_same_scale", "MAX_SCALE_RATIO"]
 
 log = logging.getLogger(__name__)
+
+#: Largest ratio of two shapes' sizes that ``match`` takes as one unit: a child and an adult
+#: differ by 2, centimetres and millimetres by 10.
+MAX_SCALE_RATIO = 4.0
 
 _VERSIONED = ("numpy", "scipy", "torch", "potpourri3d", "trimesh", "pyvista", "anny")
 
@@ -59,6 +73,7 @@ class MatchResult:
         correspondence: the map source -> target (refined unless the config says ``none``).
         initial: the FUSE map before refinement (``correspondence`` itself when not refined).
         refinement: what the refinement did (refiner, bases' seconds; ``{"method": "none"}``).
+        verdict: whether the map is plausible, judged without truth (None when not judged).
     """
 
     source: PreparedShape
@@ -66,6 +81,11 @@ class MatchResult:
     correspondence: Correspondence
     initial: Correspondence | None = None
     refinement: dict = dataclasses.field(default_factory=lambda: {"method": "none"})
+    verdict: MapVerdict | None = None
+
+    @property
+    def ok(self) -> bool:
+        return self.verdict is None or self.verdict.plausible
 
 
 def match_shapes(
@@ -96,7 +116,22 @@ def match_shapes(
     refined, info = refine_between(corr, src.shape, tgt.shape, config.refine, source_gfe=src.gfe.values, target_gfe=tgt.gfe.values, cache=spectral_cache)
     if config.refine.enabled:
         log.info("refined by %s in %.2fs (bases %.1fs + %.1fs)", info["method"], info["refine_s"], info["basis_source_s"], info["basis_target_s"])
-    return MatchResult(src, tgt, refined, corr, info)
+    verdict = judge_map(src.shape, tgt.shape, refined.target_index, src.gfe, tgt.gfe, src.landmarks, tgt.landmarks, config.verdict)
+    log.info("verdict: %s", verdict.status if verdict.plausible else "failed: " + "; ".join(verdict.reasons))
+    return MatchResult(src, tgt, refined, corr, info, verdict)
+
+
+def check_same_scale(source, target, source_name: str = "source", target_name: str = "target") -> None:
+    """Refuse two shapes whose sizes (largest side of the bounding box) differ by more than
+    :data:`MAX_SCALE_RATIO`: the GFE is scale-free, so the map would look fine, but the
+    refinement and every figure in the target's units would not."""
+    sizes = [float(np.ptp(s.points, axis=0).max()) for s in (source, target)]
+    ratio = max(sizes) / min(sizes)
+    if ratio > MAX_SCALE_RATIO:
+        raise ShapeError(
+            f"{source_name} is {sizes[0]:.4g} units across and {target_name} {sizes[1]:.4g} ({ratio:.3g} times the size): "
+            "the two are likely in different units (millimetres and metres?); convert one so both are in the same units"
+        )
 
 
 def _landmarks(spec, shape, stem: str) -> Landmarks:
@@ -147,6 +182,7 @@ def match_files(
     cache: FlowCache | None = None,
     render: bool = True,
     show_progress: bool = True,
+    keep_failed: bool = False,
 ) -> dict:
     """FUSE map between two shape files, written into ``out_dir`` (see module doc).
 
@@ -161,12 +197,13 @@ def match_files(
         cache: flow cache (None: always train, store nothing).
         render: also write ``correspondence.png``.
         show_progress: show training progress bars.
+        keep_failed: write the map files even when the verdict fails it.
 
     Returns:
         The summary also written to ``summary.json``.
     """
     from fusereg.correspondence.metrics import coverage
-    from fusereg.io import check_output_path, write_json
+    from fusereg.io import atomic_path, check_output_path, write_json
     from fusereg.shapes import load_shape
 
     if source_landmarks is None:
@@ -179,27 +216,33 @@ def match_files(
     source, target = load_shape(source_path), load_shape(target_path)
     src_lm = _landmarks(source_landmarks, source, source_path.stem)
     tgt_lm = _landmarks(target_landmarks, target, target_path.stem)
+    check_same_scale(source, target, str(source_path), str(target_path))
     load_s = time.perf_counter() - t_start
 
     result = match_shapes(source, src_lm, target, tgt_lm, config, cache, show_progress)
     corr = result.correspondence
 
     t0 = time.perf_counter()
-    outputs = _write_map(out_dir, source, target, corr, result.initial)
+    outputs = _write_map(out_dir, source, target, corr, result.initial) if result.ok or keep_failed else {}
+    out_dir.mkdir(parents=True, exist_ok=True)
     write_s = time.perf_counter() - t0
 
     render_s = 0.0
     if render:
         t0 = time.perf_counter()
         order = config.embedding.landmarks
-        title = f"{corr.method}: {source_path.name} -> {target_path.name}"
+        title = f"{'' if result.ok else 'FAILED: '}{corr.method}: {source_path.name} -> {target_path.name}"
         outputs["picture"] = _picture(out_dir / "correspondence.png", source, target, corr, src_lm.reorder(order), tgt_lm.reorder(order), title)
         render_s = time.perf_counter() - t0
 
+    verdict = result.verdict.to_dict()
     summary = {
+        "status": verdict.pop("status"),
+        "reasons": verdict.pop("reasons"),
         "source": str(source_path),
         "target": str(target_path),
         "method": corr.method,
+        "verdict": verdict,
         "n_source": len(source.points),
         "n_target": len(target.points),
         "source_kind": type(source).__name__,
@@ -223,10 +266,34 @@ def match_files(
             "render": render_s,
             "total": time.perf_counter() - t_start,
         },
-        "outputs": {**{k: str(v) for k, v in outputs.items()}, "summary": str(out_dir / "summary.json")},
+        "outputs": {**{k: str(v) for k, v in outputs.items()}, "report": str(out_dir / "report.md"), "summary": str(out_dir / "summary.json")},
         "config": config.to_dict(),
         "versions": software_versions(),
     }
+    with atomic_path(out_dir / "report.md") as tmp:
+        Path(tmp).write_text(match_report(summary))
     write_json(out_dir / "summary.json", summary)
     log.info("wrote %s", out_dir)
     return summary
+
+
+def match_report(summary: dict) -> str:
+    """report.md of a map: the verdict first (what failed and what to check), then the figures."""
+    v = summary["verdict"]
+    if summary["status"] == "ok":
+        head = "**Verdict: plausible** (checked without truth: orientation kept, embedding residual, landmarks carried).\n"
+    else:
+        kept = "" if "correspondence" in summary["outputs"] else " (no correspondence.npz written; --keep-failed writes it)"
+        head = f"**Verdict: FAILED**{kept}:\n\n" + "".join(f"- {r}\n" for r in summary["reasons"])
+    lines = [
+        f"# {summary['method']}: {summary['source']} -> {summary['target']}",
+        "",
+        head,
+        f"- points: {summary['n_source']} -> {summary['n_target']} ({summary['source_kind']} -> {summary['target_kind']})",
+        f"- orientation reversed in {v['flipped_share']:.1%} of the surface neighbourhoods",
+        f"- embedding residual {v['residual']:.3f}" if v.get("residual") is not None else "- embedding residual: not measured",
+        f"- coverage of the target {summary['coverage']:.2f} (before refinement {summary['initial_coverage']:.2f})",
+        f"- landmarks carried (distance / target extent): " + ", ".join(f"{k} {e:.3f}" for k, e in v["landmark_errors"].items()),
+        f"- total {summary['timings_s']['total']:.1f} s",
+    ]
+    return "\n".join(lines) + "\n"

@@ -5,7 +5,15 @@ land near their namesakes."""
 import numpy as np
 import pytest
 
-from fusereg.correspondence.verdict import VerdictConfig, judge_volume_map, orientation_flips
+from fusereg.correspondence.verdict import (
+    VerdictConfig,
+    embedding_residual,
+    judge_map,
+    judge_volume_map,
+    orientation_flips,
+    tangent_orientation_flips,
+)
+from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
 from fusereg.errors import ConfigError
 from fusereg.landmarks.format import Landmarks
 
@@ -71,3 +79,98 @@ def test_judge_checks_that_landmarks_land_on_their_namesakes():
 def test_bad_thresholds_are_refused(bad):
     with pytest.raises(ConfigError, match="verdict"):
         VerdictConfig(**bad)
+
+
+# --- surface maps --------------------------------------------------------------------------
+
+
+def _ellipsoid_surface(n=3000, seed=0):
+    # Points on an ellipsoid with outward normals: a closed surface, mirror-symmetric in x.
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(n, 3))
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    axes = np.array([0.5, 0.3, 0.2])
+    points = u * axes
+    normals = points / axes**2
+    return points, normals / np.linalg.norm(normals, axis=1, keepdims=True)
+
+
+def test_surface_orientation_kept_by_a_rigid_motion_and_reversed_by_a_mirror():
+    p, n = _ellipsoid_surface()
+    c, s = np.cos(0.7), np.sin(0.7)
+    r = np.array([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+    assert tangent_orientation_flips(p, n, p @ r.T + 1.0, n @ r.T) == 0.0
+    # The mirror image of each point on the same surface, with that point's outward normal: a
+    # left/right swap, which keeps every normal outward and reverses every tangent plane.
+    mirrored, mirrored_n = p * [-1, 1, 1], n * [-1, 1, 1]
+    assert tangent_orientation_flips(p, n, mirrored, mirrored_n) > 0.95
+
+
+def test_surface_orientation_is_not_fooled_by_a_collapsed_or_noisy_map():
+    p, n = _ellipsoid_surface()
+    rng = np.random.default_rng(2)
+    assert tangent_orientation_flips(p, n, np.zeros_like(p), n) == 0.0
+    noisy = p + rng.normal(scale=0.005, size=p.shape)
+    assert tangent_orientation_flips(p, n, noisy, n) < 0.05
+
+
+def test_embedding_residual_is_the_mean_of_the_worst_channel():
+    s = np.array([[0.0, 0.0], [1.0, 1.0]])
+    t = np.array([[0.0, 0.5], [1.0, 0.0]])
+    assert embedding_residual(s, t, np.array([0, 0])) == pytest.approx((0.5 + 1.0) / 2)
+    assert embedding_residual(s, s, np.array([0, 1])) == 0.0
+
+
+def test_judge_map_fails_a_mirrored_surface_map_and_a_map_far_in_the_embedding():
+    from fusereg.shapes import PointCloud
+
+    p, n = _ellipsoid_surface()
+    cloud = PointCloud(p, n, name="ellipsoid")
+    ids = np.arange(len(p))
+    spec = EmbeddingSpec(landmarks=("a", "b"), orientation_weight=0.0)
+    values = np.column_stack([np.linalg.norm(p - p[0], axis=1), np.linalg.norm(p - p[1], axis=1)])
+    gfe = GeodesicEmbedding(values, 1.0, spec)
+    ok = judge_map(cloud, cloud, ids, gfe, gfe)
+    assert ok.plausible and ok.residual == 0.0 and ok.coverage == 1.0 and ok.chirality == {}  # not a person
+    mirror = np.argmin(np.linalg.norm(p[:, None] * [-1, 1, 1] - p[None], axis=2), axis=1)
+    bad = judge_map(cloud, cloud, mirror)
+    assert not bad.plausible and "left and right" in bad.reasons[0]
+    far = judge_map(cloud, cloud, ids, gfe, GeodesicEmbedding(values + 0.5, 1.0, spec))
+    assert not far.plausible and "embedding" in far.reasons[0] and far.to_dict()["residual"] == 0.5
+
+
+def test_judge_map_refuses_a_collapsed_map_when_asked_for_coverage():
+    from fusereg.shapes import PointCloud
+
+    p, n = _ellipsoid_surface()
+    cloud = PointCloud(p, n)
+    found = judge_map(cloud, cloud, np.zeros(len(p), dtype=int), config=VerdictConfig(min_coverage=0.1))
+    assert not found.plausible and "collapsed" in found.reasons[-1]
+
+
+def _relabelled(lm, swap):
+    where = dict(zip(lm.names, lm.indices))
+    return Landmarks(lm.names, [where[swap.get(n, n)] for n in lm.names])
+
+
+@pytest.mark.parametrize("seed", [6, 8])  # sitting; standing on one leg, a foot at the other knee
+def test_a_persons_labelling_has_a_handedness_and_a_mirrored_one_the_other(anny_body, seed):
+    from fusereg.body.poses import hard_body
+    from fusereg.geometry.differential import outward_normals
+
+    name, params = hard_body(seed, body=anny_body)
+    mesh = anny_body.forward(params).mesh(name)
+    lm = anny_body.landmarks(mesh)
+    normals = outward_normals(mesh)
+    spec = EmbeddingSpec()
+    right = judge_map(mesh, mesh, np.arange(len(mesh.points)), *(compute_gfe(mesh, lm, spec),) * 2, lm, lm)
+    assert right.plausible and right.chirality["source"] > 0.3, right.reasons
+    hands = {"left_hand": "right_hand", "right_hand": "left_hand"}
+    for swap in (hands, {**hands, "left_foot": "right_foot", "right_foot": "left_foot"}):
+        wrong = _relabelled(lm, swap)
+        found = judge_map(mesh, mesh, np.arange(len(mesh.points)), compute_gfe(mesh, lm, spec), compute_gfe(mesh, wrong, spec), lm, wrong, source_normals=normals, target_normals=normals)
+        assert not found.plausible and found.chirality["target"] < -0.3
+        assert any("opposite handedness" in r and "check the target's landmark file" in r for r in found.reasons)
+        # Both mirrored alike: the map between them is right.
+        both = compute_gfe(mesh, wrong, spec)
+        assert judge_map(mesh, mesh, np.arange(len(mesh.points)), both, both, wrong, wrong, source_normals=normals, target_normals=normals).plausible

@@ -47,7 +47,9 @@ def test_match_a_point_cloud_file_to_a_mesh_file(ellipsoid, tiny_fuse_config, tm
     assert summary["n_source"] == summary["n_target"] == 642
     assert summary["flows_cached"] == {"source": False, "target": False}
     assert json.loads((out / "summary.json").read_text()) == json.loads(json.dumps(summary))
-    assert sorted(p.name for p in out.iterdir()) == ["correspondence.npz", "source_colored.ply", "summary.json"]
+    assert sorted(p.name for p in out.iterdir()) == ["correspondence.npz", "report.md", "source_colored.ply", "summary.json"]
+    assert summary["status"] == "ok" and summary["reasons"] == []
+    assert (out / "report.md").read_text().splitlines()[2].startswith("**Verdict: plausible**")
     with np.load(out / "correspondence.npz") as z:
         idx = z["target_index"]
     assert euclidean_errors(idx, np.arange(642), mesh.vertices).mean() < 0.05
@@ -102,3 +104,59 @@ def test_match_files_checks_its_folder_first(capsule_dataset, tmp_path, monkeypa
     file.write_text("")
     with pytest.raises(FuseregError, match=f"output folder {file} is an existing file, not a folder"):
         match.match_files(capsule_dataset / "capsule_0.off", capsule_dataset / "capsule_1.off", file, source_landmarks=capsule_dataset / "landmarks.json")
+
+
+def _mirrored(lm):
+    """The labelling a user makes who reads left and right from the shape's own point of view."""
+    from fusereg.landmarks.format import Landmarks
+
+    swap = {"left_hand": "right_hand", "right_hand": "left_hand", "left_foot": "right_foot", "right_foot": "left_foot"}
+    where = dict(zip(lm.names, lm.indices))
+    return Landmarks(lm.names, [where[swap.get(n, n)] for n in lm.names])
+
+
+def test_a_map_from_a_mirrored_labelling_fails_writes_no_map_and_exits_3(anny_body, tiny_fuse_config, tmp_path):
+    from fusereg.body.poses import hard_body
+    from fusereg.cli import main
+    from fusereg.shapes import save_shape
+
+    files = []
+    for seed in (0, 4):  # hands on hips, arms up
+        name, params = hard_body(seed, body=anny_body)
+        files.append(save_shape(anny_body.forward(params).mesh(name), tmp_path / f"{name}.ply"))
+    src, tgt = files
+    lm = anny_body.landmarks()
+    (tmp_path / "right.json").write_text(json.dumps(lm.to_json()))
+    (tmp_path / "mirrored.json").write_text(json.dumps(_mirrored(lm).to_json()))
+    # Unrefined maps: the verdict is the point, and the refinement's bases on two bodies are slow.
+    config = dataclasses.replace(tiny_fuse_config, refine=RefineSpec(method="none"))
+    cache = FlowCache(tmp_path / "flows")
+    run = lambda out, target_lm: match_files(src, tgt, tmp_path / out, config, lm, target_lm, cache, render=False, show_progress=False)
+    summary = run("bad", _mirrored(lm))
+    assert summary["status"] == "failed" and any("check the target's landmark file" in r for r in summary["reasons"])
+    assert summary["verdict"]["chirality"]["target"] < 0 < summary["verdict"]["chirality"]["source"]
+    assert sorted(p.name for p in (tmp_path / "bad").iterdir()) == ["report.md", "summary.json"]
+    assert "**Verdict: FAILED** (no correspondence.npz written" in (tmp_path / "bad" / "report.md").read_text()
+    assert run("right", lm)["status"] == "ok"
+    # The command says so and exits with 3; --keep-failed writes the map all the same.
+    sets = ["train.steps=300", "train.batch_size=256", "train.lr=5e-3", "train.pool_size=5000", "train.ema=0.99", "refine.method=none"]
+    sets += [f"arch.{k}={v}" for k, v in dataclasses.asdict(config.arch).items()]
+    argv = ["match", str(src), str(tgt), "--landmarks", str(tmp_path / "right.json"), "--target-landmarks", str(tmp_path / "mirrored.json")]
+    argv += ["--no-render", "--cache", str(tmp_path / "flows"), "-q", *(a for s in sets for a in ("--set", s))]
+    assert main([*argv, "--out", str(tmp_path / "cli")]) == 3 and not (tmp_path / "cli" / "correspondence.npz").exists()
+    assert main([*argv, "--out", str(tmp_path / "kept"), "--keep-failed"]) == 3 and (tmp_path / "kept" / "correspondence.npz").is_file()
+
+
+def test_shapes_in_different_units_are_refused_before_any_work(capsule_dataset, capsule_landmarks, tmp_path, monkeypatch):
+    import trimesh
+
+    from fusereg.errors import ShapeError
+    from fusereg.jobs import match
+
+    mesh = trimesh.load(capsule_dataset / "capsule_1.off", process=False)
+    mesh.vertices *= 1000.0  # the same kind of shape in millimetres
+    mm = tmp_path / "capsule_mm.off"
+    mesh.export(mm)
+    monkeypatch.setattr(match, "match_shapes", lambda *a, **k: pytest.fail("computed before checking the units"))
+    with pytest.raises(ShapeError, match=r"capsule_0.off is 2.5\d* units across and \S*capsule_mm.off 3\d{3} \(1.\d+e\+03 times the size\).*different units"):
+        match.match_files(capsule_dataset / "capsule_0.off", mm, tmp_path / "o", source_landmarks=capsule_landmarks)
