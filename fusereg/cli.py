@@ -102,6 +102,20 @@ def cmd_bench_cross(args) -> int:
     return _emit(result, format_cross_table(result), args.out)
 
 
+def cmd_bench_verdict(args) -> int:
+    from fusereg.bench.verdict import VerdictBenchOptions, format_verdict_table, run_verdict_benchmark
+    from fusereg.dataset import load_dataset
+
+    split = lambda text: tuple(x.strip() for x in text.split(",") if x.strip())
+    opts = VerdictBenchOptions(
+        names=split(args.shapes or ""), representations=split(args.representations), plantings=split(args.plantings), pairs=args.pairs, seed=args.seed
+    )
+    t0 = time.perf_counter()
+    result = run_verdict_benchmark(load_dataset(args.dataset), _fuse_config(args), opts, _cache(args), show_progress=not args.quiet)
+    result["wall_s"] = time.perf_counter() - t0
+    return _emit(result, format_verdict_table(result), args.out)
+
+
 def cmd_bench_scans(args) -> int:
     from fusereg.bench.scans import ScanBenchOptions, format_scan_table, run_scan_benchmark
     from fusereg.config import build_dataclass
@@ -691,6 +705,21 @@ def _declare_bench_cross(commands) -> None:
     p.set_defaults(func=cmd_bench_cross, outputs={"out": False})
 
 
+def _declare_bench_verdict(commands) -> None:
+    from fusereg.bench.verdict import PLANTINGS
+
+    p = commands.add_parser("verdict", help="the map verdict on right and planted wrong labellings (hands, feet swapped, mirrored, ...) of people")
+    p.add_argument("--dataset", required=True, help="folder of meshes of people with landmarks.json and shared vertex order (e.g. ../shared/data/faust)")
+    p.add_argument("--out", help="results JSON")
+    p.add_argument("--shapes", help="comma-separated shape names to use (default all): choose the limits on some, report on the others")
+    p.add_argument("--representations", default="mesh,pcd,sdf", help="comma-separated subset of mesh, remesh, pcd, sdf (default mesh,pcd,sdf)")
+    p.add_argument("--plantings", default=",".join(PLANTINGS), help=f"comma-separated labellings of the target (default {','.join(PLANTINGS)})")
+    p.add_argument("--pairs", type=int, default=0, help="evaluate a seeded subset of N pairs (default: all)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the pair subset and the clouds")
+    _add_common(p)
+    p.set_defaults(func=cmd_bench_verdict, outputs={"out": False})
+
+
 def _declare_bench_scans(commands) -> None:
     p = commands.add_parser("scans", help="virtual scans of a dataset registered to a template (FUSE vs KNN, landmarks)")
     p.add_argument("--dataset", required=True, help="meshes with the template's connectivity and landmarks.json (e.g. ../shared/data/faust)")
@@ -826,6 +855,7 @@ def build_parser() -> argparse.ArgumentParser:
     for declare in (
         _declare_bench_match,
         _declare_bench_cross,
+        _declare_bench_verdict,
         _declare_bench_scans,
         _declare_bench_body,
         _declare_bench_register_pairs,

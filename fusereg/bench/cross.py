@@ -26,7 +26,9 @@ distance to the true vertex over the target mesh's largest extent, as ``bench ma
 
 ``summary``: ``"SRC->TGT"`` -> ``{method: mean error}`` for the nine cells; ``sdf_build_s`` and
 ``sdf_embed_s`` (build + geodesics + GFE) medians per shape; ``pair_s`` -> method -> median map
-seconds; per cell ``fuse_over_knn`` (best FUSE method over nearest neighbour) and, for the cells
+seconds; per cell ``<method>_pass_share`` (the share of maps passing the truth-free verdict,
+:func:`fusereg.correspondence.verdict.judge_map`, which each row carries as ``<method>_verdict``),
+``fuse_over_knn`` (best FUSE method over nearest neighbour) and, for the cells
 with an SDF, ``over_mesh`` (best FUSE over the mesh -> mesh cell's) and, when ``remesh`` runs,
 ``over_remesh`` (over the remesh -> remesh cell's).
 """
@@ -42,10 +44,12 @@ import numpy as np
 from fusereg.correspondence.maps import MATCHERS, EmbeddingIndex
 from fusereg.correspondence.metrics import euclidean_errors, max_pairwise_distance
 from fusereg.correspondence.refine import REFINERS, refine_correspondence, split_method
+from fusereg.correspondence.verdict import judge_map
 from fusereg.dataset import Dataset
 from fusereg.errors import ConfigError
 from fusereg.flow.cache import FlowCache
 from fusereg.fuse import FuseConfig, embed_shape
+from fusereg.geometry.differential import outward_normals
 from fusereg.jobs.match import software_versions
 from fusereg.landmarks.format import Landmarks
 from fusereg.progress import progress
@@ -199,6 +203,7 @@ def _score(
 
     cells = [(s, t) for s in opts.representations for t in opts.representations]
     starts = list(dict.fromkeys(split_method(m, MATCHERS)[0] for m in opts.methods))
+    normals = {key: outward_normals(p.shape) for key, p in prepared.items()}
     rows = []
     bar = progress(total=len(pairs) * len(cells), desc="pairs x cells", disable=not show_progress)
     for a, b in pairs:
@@ -231,6 +236,8 @@ def _score(
                 pred = back[corr.target_index[carry]]
                 row[f"{method}_eucl"] = float(euclidean_errors(pred[known], gt[known], vb, norm).mean())
                 row[f"{method}_map_s"] = float(corr.seconds)
+                found = judge_map(src.shape, tgt.shape, corr.target_index, src.gfe, tgt.gfe, src.landmarks, tgt.landmarks, config.verdict, normals[(a, src_kind)], normals[(b, tgt_kind)])
+                row[f"{method}_verdict"] = found.to_dict()
             rows.append(row)
             bar.update(1)
     bar.close()
@@ -246,6 +253,7 @@ def _summary(rows: list[dict], timings: dict, opts: CrossOptions) -> dict:
             cell = f"{s}->{t}"
             mine = [r for r in rows if r["cell"] == cell]
             summary[cell] = {m: float(np.mean([r[f"{m}_eucl"] for r in mine])) if mine else None for m in opts.methods}
+            summary[cell].update({f"{m}_pass_share": float(np.mean([r[f"{m}_verdict"]["status"] == "ok" for r in mine])) if mine else None for m in opts.methods})
     best = {cell: min((e[m] for m in fuse_methods if e.get(m) is not None), default=None) for cell, e in summary.items()}
     for cell, errors in summary.items():
         errors["best_fuse"] = best[cell]
@@ -259,6 +267,7 @@ def _summary(rows: list[dict], timings: dict, opts: CrossOptions) -> dict:
     summary["sdf_build_s"] = median([v["build_s"] for v in sdf])
     summary["sdf_embed_s"] = median([v["embed_s"] for v in sdf])
     summary["pair_s"] = {m: median([r[f"{m}_map_s"] for r in rows]) for m in opts.methods}
+    summary["pass_share"] = {m: float(np.mean([r[f"{m}_verdict"]["status"] == "ok" for r in rows])) if rows else None for m in opts.methods}
     summary["pairs"] = len({(r["source"], r["target"]) for r in rows})
     summary["maps"] = len(rows)
     trained = [v["train_s"] for v in timings.values() if not v["cached"]]
@@ -314,4 +323,5 @@ def format_cross_table(result: dict) -> str:
         + ", ".join(f"{m} {fmt(v)}" for m, v in s["pair_s"].items())
         + " per map (medians)"
     )
+    lines.append("maps passing the verdict: " + ", ".join(f"{m} {'-' if v is None else f'{v:.0%}'}" for m, v in s["pass_share"].items()))
     return "\n".join(lines)

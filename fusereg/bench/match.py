@@ -12,7 +12,9 @@ time plus the refinement's (the bases' time is per shape, ``basis_s_per_shape``)
 ``methods``, every method that fits the data runs: every matcher (dense OT only up to
 :data:`~fusereg.correspondence.maps.OT_MAX_POINTS` points) and each one refined by every refiner.
 Prints a table of means and saves a JSON with per-pair values, the resolved config, versions and
-a ``summary`` (``<method>_eucl``, ``_geod``, ``_coverage``, ``_dirichlet``, ``_map_s``; FUSE
+a ``summary`` (``<method>_eucl``, ``_geod``, ``_coverage``, ``_dirichlet``, ``_map_s``, and
+``_pass_share``: the share of maps passing the truth-free verdict, which each row carries as
+``<method>_verdict``, :func:`fusereg.correspondence.verdict.judge_map`; FUSE
 against nearest neighbour, plain and refined alike: ``fuse_over_knn``, ``fuse_<r>_over_knn_<r>``).
 """
 
@@ -36,6 +38,7 @@ from fusereg.correspondence.metrics import (
     shape_edges,
 )
 from fusereg.correspondence.refine import REFINERS, RefineSpec, refine_correspondence, split_method
+from fusereg.correspondence.verdict import judge_map
 from fusereg.dataset import Dataset
 from fusereg.errors import ConfigError
 from fusereg.flow.cache import FlowCache
@@ -144,7 +147,10 @@ def _score_pairs(
 ) -> list[dict]:
     """One row of scores per pair (every method's metrics and map time). Pairs are taken by
     target, so that each target's distance table and embedding index are built once."""
+    from fusereg.geometry.differential import outward_normals
+
     rows = []
+    normals = {name: outward_normals(p.shape) for name, p in prepared.items()}
     by_target: dict[str, list[tuple[str, str]]] = {}
     for a, b in pairs:
         by_target.setdefault(b, []).append((a, b))
@@ -177,6 +183,8 @@ def _score_pairs(
                 row[f"{method}_coverage"] = coverage(pred, len(y))
                 row[f"{method}_dirichlet"] = dirichlet_energy(pred, src.shape, y, edges)
                 row[f"{method}_map_s"] = corr.seconds
+                found = judge_map(src.shape, tgt.shape, pred, src.gfe, tgt.gfe, src.landmarks, tgt.landmarks, config.verdict, normals[a], normals[b])
+                row[f"{method}_verdict"] = found.to_dict()
             rows.append(row)
             bar.update(1)
         del table  # a full target table can be ~200 MB
@@ -194,6 +202,7 @@ def _summary(rows: list[dict], prepared: dict[str, PreparedShape], methods: tupl
 
     summary = {f"{m}_{k}": mean(f"{m}_{k}") for m in methods for k in ("eucl", "geod", "coverage", "dirichlet")}
     summary.update({f"{m}_map_s": float(np.median([r[f"{m}_map_s"] for r in rows])) if rows else None for m in methods})
+    summary.update({f"{m}_pass_share": float(np.mean([r[f"{m}_verdict"]["status"] == "ok" for r in rows])) if rows else None for m in methods})
     trained = [p.train_s for p in prepared.values() if p.flow is not None and not p.cached]
     computed = [s for s in basis_s.values() if s > 0]
     summary.update(
@@ -257,8 +266,7 @@ def format_table(result: dict) -> str:
     """The summary as a plain-text table (means over pairs; lower is better but for coverage)."""
     s = result["summary"]
     methods = [m for m in result["options"]["methods"]]
-    cols = ("eucl", "geod", "coverage", "dirichlet")
-    cols = (*cols, "map_s")
+    cols = ("eucl", "geod", "coverage", "dirichlet", "map_s", "pass_share")
     width = max(12, *(len(m) + 2 for m in methods))
     lines = [f"{'method':<{width}}" + "".join(f"{c:>11}" for c in cols)]
     for m in methods:

@@ -72,6 +72,8 @@ class VerdictBenchOptions:
         plantings: of :data:`PLANTINGS`.
         pairs: a seeded random subset of this many pairs (0: all).
         seed: seeds the pair subset and the clouds.
+        cloud_points: samples of each point cloud (as ``bench cross``).
+        sdf_spacing: the SDF grid's spacing (the dataset's units; None: the default 8 mm).
     """
 
     names: tuple[str, ...] = ()
@@ -79,6 +81,8 @@ class VerdictBenchOptions:
     plantings: tuple[str, ...] = tuple(PLANTINGS)
     pairs: int = 0
     seed: int = 0
+    cloud_points: int = 10_000
+    sdf_spacing: float | None = None
 
     def __post_init__(self):
         bad = [r for r in self.representations if r not in REPRESENTATIONS] + [p for p in self.plantings if p not in PLANTINGS]
@@ -220,7 +224,7 @@ def run_verdict_benchmark(
             raise ConfigError(f"{dataset.root}: {name} is not a mesh; bench verdict builds the cloud and the SDF from each shape's mesh")
         meshes[name] = (shape, lm)
     methods = (f"fuse_{config.refine.method}",) if config.refine.enabled else ("fuse",)
-    cross = CrossOptions(representations=opts.representations, methods=methods, seed=opts.seed)
+    cross = CrossOptions(representations=opts.representations, methods=methods, seed=opts.seed, cloud_points=opts.cloud_points, sdf_spacing=opts.sdf_spacing)
     represented, prepared, bases, timings = prepare_represented(meshes, cross, config, cache, show_progress)
     rows = _rows(dataset, meshes, pairs, represented, prepared, bases, opts, config, show_progress)
     return {

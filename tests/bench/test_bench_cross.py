@@ -35,6 +35,9 @@ def test_every_cell_and_method_is_scored(result):
     assert s["pairs"] == 1 and s["maps"] == 9
     assert s["sdf_build_s"] > 0 and s["sdf_embed_s"] >= s["sdf_build_s"]
     assert set(s["pair_s"]) == set(OPTS.methods)
+    # Every map carries its truth-free verdict; each cell and the whole the share that passed.
+    assert all(r[f"{m}_verdict"]["status"] in ("ok", "failed") for r in result["rows"] for m in OPTS.methods)
+    assert set(s["pass_share"]) == set(OPTS.methods) and all(0 <= s[c][f"{m}_pass_share"] <= 1 for c in cells for m in OPTS.methods)
     assert {k.split(":")[1] for k in result["shapes"]} == set(DEFAULT_REPRESENTATIONS)
     json.dumps(result)  # plain data throughout
     table = format_cross_table(result)

@@ -96,11 +96,14 @@ def test_second_run_reuses_the_cached_flows(result, capsule_dataset, bench_confi
 def test_format_table(result):
     text = format_table(result)
     lines = text.splitlines()
-    assert lines[0].split() == ["method", "eucl", "geod", "coverage", "dirichlet", "map_s"]
+    assert lines[0].split() == ["method", "eucl", "geod", "coverage", "dirichlet", "map_s", "pass_share"]
     for m, line in zip(METHODS, lines[1:]):
         cells = line.split()
         assert cells[0] == m
         assert float(cells[1]) == pytest.approx(result["summary"][f"{m}_eucl"], abs=1e-4)
+        # Every row carries the map's verdict; the summary the share that passed.
+        shares = [r[f"{m}_verdict"]["status"] == "ok" for r in result["pairs"]]
+        assert float(cells[6]) == pytest.approx(np.mean(shares), abs=1e-4) == result["summary"][f"{m}_pass_share"]
     assert "pairs 3, shapes 3 (0 flows cached)" in text
     assert "fuse / knn Euclidean error" in text and "fuse_zoomout_gfe / knn_zoomout_gfe Euclidean error" in text
 
