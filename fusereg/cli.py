@@ -449,6 +449,12 @@ def cmd_run(args) -> int:
     ran = len(result.executed)
     print(f"{graph.name}: {len(result.nodes)} nodes, {ran} computed, {len(result.nodes) - ran} reused, {result.seconds:.1f} s")
     print(f"outputs: {Path(args.out) / 'nodes'}   report: {Path(args.out) / 'report.md'}")
+    verdict = result.value("verdict") if "verdict" in graph.nodes else None
+    if isinstance(verdict, dict) and verdict.get("status") == "failed":
+        from fusereg.errors import FAILED_EXIT_CODE
+
+        print(f"{graph.name}: the result FAILED its verdict: " + "; ".join(verdict.get("reasons", ())), file=sys.stderr)
+        return FAILED_EXIT_CODE
     return 0
 
 

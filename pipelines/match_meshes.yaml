@@ -1,6 +1,7 @@
 # Match two shapes with FUSE: load -> landmarks -> geodesic embeddings -> one flow per shape ->
 # composed map, refined on the shapes' eigenfunctions (ZoomOut held by the embedding, then
-# smooth-shell steps) -> metrics and pictures. ``--set map.refine.method=none`` keeps the FUSE map
+# smooth-shell steps) -> the map's verdict (no truth needed; ``fusereg run`` exits with 3 when it
+# fails) -> metrics and pictures. ``--set map.refine.method=none`` keeps the FUSE map
 # as it is, ``=zoomout_gfe`` skips the shell steps, ``=zoomout`` refines by plain ZoomOut.
 #
 #   fusereg run pipelines/match_meshes.yaml --input source=A.ply --input target=B.ply \
@@ -46,6 +47,9 @@ nodes:
     stage: match
     inputs: {source_gfe: source_gfe, target_gfe: target_gfe, source_flow: source_flow, target_flow: target_flow, source: source_shape, target: target_shape}
     params: {method: fuse, refine: {method: shells}}
+  verdict:
+    stage: check_map
+    inputs: {source: source_shape, target: target_shape, correspondence: map, source_gfe: source_gfe, target_gfe: target_gfe, source_landmarks: source_landmarks, target_landmarks: target_landmarks}
   metrics:
     stage: evaluate
     inputs: {correspondence: map, source: source_shape, target: target_shape, truth_file: inputs.truth}

@@ -37,14 +37,15 @@ def test_run_end_to_end_then_rerun_reuses_all(tmp_path, capsule_dataset, tiny_co
     argv = ["run", "match_meshes", "--config", str(tiny_config), *_inputs(capsule_dataset), "--out", str(out), "--threads", "1"]
     assert main(argv) == 0
     first = capsys.readouterr()
-    assert "12 nodes, 12 computed, 0 reused" in first.out
-    assert "[12/12] error_map" in caplog.text  # one line per finished node
+    assert "13 nodes, 13 computed, 0 reused" in first.out
+    assert "[13/13] error_map" in caplog.text  # one line per finished node
     for name in ("report.md", "run.json", "nodes/picture/picture.png", "nodes/map/correspondence.npz", "nodes/source_flow/flow.safetensors"):
         assert (out / name).is_file(), name
+    assert json.loads((out / "nodes" / "verdict" / "verdict.json").read_text())["status"] == "ok"  # the map judged without truth
 
     assert main(argv + ["--set", "metrics.within=0.02"]) == 0
     second = capsys.readouterr()
-    assert "1 computed, 11 reused" in second.out
+    assert "1 computed, 12 reused" in second.out
     assert json.loads((out / "run.json").read_text())["executed"] == ["metrics"]
 
 
@@ -56,7 +57,7 @@ def test_quiet_rerun_prints_only_the_summary_and_is_fast(tmp_path, capsule_datas
     t0 = time.perf_counter()
     proc = subprocess.run(cmd + ["--quiet"], check=True, capture_output=True, text=True)
     elapsed = time.perf_counter() - t0
-    assert "0 computed, 12 reused" in proc.stdout
+    assert "0 computed, 13 reused" in proc.stdout
     assert proc.stderr == ""
     assert elapsed < 2.0, f"unchanged rerun took {elapsed:.2f} s (process start included)"
 

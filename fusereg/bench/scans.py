@@ -23,7 +23,9 @@ azimuth from the body's front (0: facing it, 45, 90: its left side), the front b
 template's from its feet (:func:`fusereg.scan.scanner.landmark_front`; the dataset's shapes
 share its frame). Summary keys: ``scanner_<method>_eucl``
 for the body scanner and ``depth<angle>_<method>_eucl`` (``depth0_fuse_eucl``, ``depth45_knn_eucl``,
-...) for the depth camera, with ``<tag>_fuse_over_knn`` ratios and ``<tag>_landmarks_failed``.
+...) for the depth camera, with ``<tag>_fuse_over_knn`` ratios and ``<tag>_landmarks_failed``;
+``<method>_pass_share``: the share of maps passing the truth-free verdict
+(:func:`fusereg.correspondence.verdict.judge_map`), which each scan's record carries per method.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ import numpy as np
 from fusereg.correspondence.maps import TRANSPORTS, needs_flows
 from fusereg.correspondence.metrics import max_pairwise_distance
 from fusereg.correspondence.refine import REFINERS, split_method
+from fusereg.correspondence.verdict import judge_map
 from fusereg.correspondence.template import match_to_template, refine_template_map
 from fusereg.dataset import Dataset
 from fusereg.embedding import compute_gfe
@@ -179,6 +182,7 @@ def _one_scan(
         timings[f"map_{method}"] = corr.seconds
         err = np.linalg.norm(corr.points[known] - truth[known], axis=1)
         out[method] = {"eucl": float(err.mean() / diameter), "within_5cm": float(np.mean(err <= 0.05)), "mean_confidence": float(corr.confidence.mean())}
+        out[method]["verdict"] = judge_map(cloud, template, corr.vertex, gfe, tpl_gfe, config=config.verdict).to_dict()
     first = methods[0]
     timings["total"] = sum(v for k, v in timings.items() if not k.startswith("map_")) + timings[f"map_{first}"]
     out.update(status="ok", timings_s=timings, truth_points=int(known.sum()))
@@ -264,6 +268,8 @@ def _summary(records: list[dict], opts: ScanBenchOptions, large: dict | None) ->
             lr.append(False)
     totals = [r["timings_s"]["total"] for r in records if r["status"] == "ok"]
     out = {f"{tag}_{m}_eucl": mean_of(tag, m) for tag in tags for m in opts.methods}
+    judged = lambda m: [r[m]["verdict"]["status"] == "ok" for r in records if r["status"] == "ok" and m in r]
+    out |= {f"{m}_pass_share": float(np.mean(judged(m))) if judged(m) else None for m in opts.methods}
     out |= {f"{tag}_landmarks_failed": sum(r["status"] != "ok" for r in records if r["tag"] == tag) for tag in tags}
     out |= {
         "landmarks_within_5cm": float(np.mean(lm_hits)) if lm_hits else None,

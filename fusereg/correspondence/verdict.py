@@ -242,6 +242,8 @@ def embedding_residual(source_gfe: np.ndarray, target_gfe: np.ndarray, target_in
 #: (within FOOT of its landmark), two rings up the leg beyond it (RING wide) that give the shin's
 #: axis, and the torso (farther than TORSO from every landmark).
 FOOT, RING, TORSO = 0.15, 0.05, 0.35
+#: Largest radius of the leg's ring, as a share of the ring-to-toes distance (people: about 0.12).
+LEG_WIDTH = 0.5
 _HUMAN = ("head_top", "right_hand", "left_hand", "right_foot", "left_foot")
 
 
@@ -255,7 +257,9 @@ def labelling_chirality(points: np.ndarray, normals: np.ndarray, distances: np.n
     (N,) (n . (u x (r - l)), positive on the front by the labelling). Each foot's toes: the foot
     point farthest from the head, seen from the shin's axis (two rings up the leg); a foot whose
     toes lie along the shin (pointed) says little, so each foot is weighted by how far its toes
-    stand off that axis. ``distances`` (N, L): the GFE's landmark channels, named ``names``."""
+    stand off that axis, and a foot whose ring is not a leg (wider than :data:`LEG_WIDTH` of
+    the foot's reach) is not read at all. ``distances`` (N, L): the GFE's landmark channels,
+    named ``names``."""
     from fusereg.geometry.differential import unit
 
     names = list(names)
@@ -276,6 +280,11 @@ def labelling_chirality(points: np.ndarray, normals: np.ndarray, distances: np.n
         ankle, shin = (points[r].mean(axis=0) for r in rings)
         axis = unit(shin - ankle)
         v = toes - ankle
+        # Only a foot at the end of a leg: a ring as wide as the foot is long (a blob, not a
+        # person) has no toes to read.
+        width = np.sqrt(np.mean(np.sum((points[rings[0]] - ankle) ** 2, axis=1)))
+        if width > LEG_WIDTH * np.linalg.norm(v):
+            continue
         off = v - (v @ axis) * axis
         w = float(np.linalg.norm(off) / max(np.linalg.norm(v), TINY))
         total += w * float(unit(off) @ front)

@@ -10,6 +10,7 @@ import numpy as np
 
 from fusereg.correspondence.maps import MATCHERS, Correspondence, Embedded, matcher
 from fusereg.correspondence.refine import RefineSpec
+from fusereg.correspondence.verdict import VerdictConfig
 from fusereg.embedding import EmbeddingSpec, GeodesicEmbedding, compute_gfe
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.flow.config import ArchConfig, ODEConfig, TrainConfig
@@ -111,6 +112,28 @@ def match(
     refined, info = refine_between(initial, source, target, refine, source_gfe=source_gfe.values, target_gfe=target_gfe.values, cache=SpectralCache() if cache else None)
     log.info("map %s refined by %s in %.2fs", method, refine.method, info["refine_s"])
     return refined
+
+
+def check_map(
+    source: Surface,
+    target: Surface,
+    correspondence: Correspondence,
+    source_gfe: GeodesicEmbedding | None = None,
+    target_gfe: GeodesicEmbedding | None = None,
+    source_landmarks: Landmarks | None = None,
+    target_landmarks: Landmarks | None = None,
+    *,
+    verdict: VerdictConfig = VerdictConfig(),
+) -> dict:
+    """Whether a surface map is plausible, without truth (:func:`fusereg.correspondence.verdict.judge_map`):
+    ``status`` ("ok" or "failed"), ``reasons`` and the checks' figures; ``fusereg run`` exits
+    with code 3 when a graph's ``verdict`` node fails."""
+    from fusereg.correspondence.verdict import judge_map
+
+    found = judge_map(source, target, correspondence.target_index, source_gfe, target_gfe, source_landmarks, target_landmarks, verdict)
+    if not found.plausible:
+        log.warning("map implausible: %s", "; ".join(found.reasons))
+    return found.to_dict()
 
 
 def _truth(source: Surface, target: Surface, truth_file: Path | None, mode: str) -> np.ndarray | None:
@@ -242,6 +265,7 @@ STAGES = {
     "train_flow": (train_flow, ("flow",), 2),
     "match": (match, ("correspondence",), 2),  # 2: optional refinement
     "evaluate": (evaluate, ("metrics",), 1),
+    "check_map": (check_map, ("verdict",), 1),
     "render_correspondence": (render_correspondence, ("picture",), 2),  # 2: body-oriented view
     "render_error_map": (render_error_map, ("picture",), 1),
 }

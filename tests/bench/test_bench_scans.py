@@ -40,10 +40,12 @@ def test_summary_has_every_figure(small_result):
         assert key in s
     assert s["scans"] == 6  # 2 shapes x (the body scanner, the depth camera from the front and the side)
     assert {r["tag"] for r in small_result["scans"]} == {"scanner", "depth0", "depth90"}
+    assert 0 <= s["fuse_pass_share"] <= 1 and 0 <= s["knn_pass_share"] <= 1
     ok = [r for r in small_result["scans"] if r["status"] == "ok"]
     assert ok, "no scan got through landmark detection"
     for r in ok:
         assert r["fuse"]["eucl"] > 0 and r["knn"]["eucl"] > 0
+        assert r["fuse"]["verdict"]["status"] in ("ok", "failed")  # every map judged without truth
         assert len(r["landmarks"]["errors_m"]) == 5
         assert r["timings_s"]["total"] > 0
     json.dumps(small_result)  # the results file is plain JSON

@@ -468,6 +468,7 @@ def test_match_meshes_graph():
         "source_flow": "train_flow",
         "target_flow": "train_flow",
         "map": "match",
+        "verdict": "check_map",
         "metrics": "evaluate",
         "picture": "render_correspondence",
         "error_map": "render_error_map",

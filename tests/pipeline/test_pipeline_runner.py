@@ -87,7 +87,7 @@ def test_changing_a_metric_parameter_reruns_only_that_node(tmp_path, inputs):
 def test_changing_a_flow_parameter_reruns_it_and_its_dependents(tmp_path, inputs):
     run_graph(_graph(), inputs, tmp_path)
     changed = run_graph(_graph(["target_flow.train.steps=150"]), inputs, tmp_path)
-    assert changed.executed == ["target_flow", "map", "metrics"]
+    assert changed.executed == ["target_flow", "map", "verdict", "metrics"]
 
 
 def test_changing_an_input_file_reruns_what_reads_it(tmp_path, inputs, capsule_dataset):
