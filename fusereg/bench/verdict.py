@@ -14,10 +14,14 @@ conjugated by that permutation, ``P F(P^T z)``: a flow of exactly the mislabelle
 embedding (the Gaussian is unchanged by the permutation), so planting costs no training; the
 orientation channel is recomputed from the planted landmarks.
 
-``summary``: ``right_pass_share`` (right maps that pass) and ``wrong_caught_share`` (planted
-maps that fail), each overall, per representation and per planting; ``wrong_passed``: every
-planted map that passed, with its true error; ``measures``: per planting, the quantiles of each
-check's figure (to choose limits on some shapes and report on others).
+A map is *right* when its labelling is and its true error is at most ``right_error`` (3 % of
+the target's extent); a right labelling can still give a wrong map (a field whose hands touch:
+its surface joins there), and such a *bad* map should fail too. ``summary``:
+``right_pass_share`` (right maps that pass), ``wrong_caught_share`` (planted maps that fail),
+``bad_caught_share`` (right labellings' wrong maps that fail), each overall, per representation
+and per planting; ``wrong_passed``: every planted or bad map that passed, with its true error;
+``right_failed``: every right map that failed, with its reasons; ``measures``: per planting, the
+quantiles of each check's figure (to choose limits on some shapes and report on others).
 """
 
 from __future__ import annotations
@@ -74,6 +78,7 @@ class VerdictBenchOptions:
         seed: seeds the pair subset and the clouds.
         cloud_points: samples of each point cloud (as ``bench cross``).
         sdf_spacing: the SDF grid's spacing (the dataset's units; None: the default 8 mm).
+        right_error: largest true error (over the target's extent) of a map counted as right.
     """
 
     names: tuple[str, ...] = ()
@@ -83,6 +88,7 @@ class VerdictBenchOptions:
     seed: int = 0
     cloud_points: int = 10_000
     sdf_spacing: float | None = None
+    right_error: float = 0.03
 
     def __post_init__(self):
         bad = [r for r in self.representations if r not in REPRESENTATIONS] + [p for p in self.plantings if p not in PLANTINGS]
@@ -171,22 +177,21 @@ def _share(rows: list[dict], status: str) -> float | None:
     return float(np.mean([r["status"] == status for r in rows])) if rows else None
 
 
-def _summary(rows: list[dict], opts: VerdictBenchOptions) -> dict:
-    right = [r for r in rows if r["planting"] == "right"]
+def _shares(rows: list[dict], right_error: float) -> dict:
+    right = [r for r in rows if r["planting"] == "right" and r["error"] <= right_error]
+    bad = [r for r in rows if r["planting"] == "right" and r["error"] > right_error]
     wrong = [r for r in rows if r["planting"] != "right"]
-    summary = {
-        "right_pass_share": _share(right, "ok"),
-        "wrong_caught_share": _share(wrong, "failed"),
-        "maps": len(rows),
-        "right_error_mean": float(np.mean([r["error"] for r in right])) if right else None,
-    }
-    summary["by_representation"] = {
-        k: {"right_pass_share": _share([r for r in right if r["representation"] == k], "ok"), "wrong_caught_share": _share([r for r in wrong if r["representation"] == k], "failed")}
-        for k in opts.representations
-    }
-    summary["by_planting"] = {p: _share([r for r in wrong if r["planting"] == p], "failed") for p in opts.plantings if p != "right"}
-    summary["wrong_passed"] = [{k: r[k] for k in ("source", "target", "representation", "planting", "error")} for r in wrong if r["status"] == "ok"]
-    summary["right_failed"] = [{k: r[k] for k in ("source", "target", "representation", "error", "reasons")} for r in right if r["status"] != "ok"]
+    return {"right_pass_share": _share(right, "ok"), "wrong_caught_share": _share(wrong, "failed"), "bad_caught_share": _share(bad, "failed"), "right": len(right), "bad": len(bad)}
+
+
+def _summary(rows: list[dict], opts: VerdictBenchOptions) -> dict:
+    right = [r for r in rows if r["planting"] == "right" and r["error"] <= opts.right_error]
+    summary = {"maps": len(rows), **_shares(rows, opts.right_error), "right_error_mean": float(np.mean([r["error"] for r in right])) if right else None}
+    summary["by_representation"] = {k: _shares([r for r in rows if r["representation"] == k], opts.right_error) for k in opts.representations}
+    summary["by_planting"] = {p: _share([r for r in rows if r["planting"] == p], "failed") for p in opts.plantings if p != "right"}
+    keys = ("source", "target", "representation", "planting", "error")
+    summary["wrong_passed"] = [{k: r[k] for k in keys} for r in rows if r["status"] == "ok" and (r["planting"] != "right" or r["error"] > opts.right_error)]
+    summary["right_failed"] = [{k: r[k] for k in (*keys, "reasons")} for r in right if r["status"] != "ok"]
     measures = {}
     for p in opts.plantings:
         mine = [r for r in rows if r["planting"] == p]
@@ -240,11 +245,12 @@ def run_verdict_benchmark(
 
 
 def format_verdict_table(result: dict) -> str:
-    """The summary as text: shares per representation and planting, then the wrong maps that passed."""
+    """The summary as text: shares per representation and planting, then the maps judged wrongly."""
     s = result["summary"]
     pct = lambda v: "-" if v is None else f"{v:.0%}"
-    lines = [f"{s['maps']} maps; right maps passing {pct(s['right_pass_share'])}, planted wrong maps caught {pct(s['wrong_caught_share'])}"]
-    lines += [f"  {k:6s} right pass {pct(v['right_pass_share'])}, wrong caught {pct(v['wrong_caught_share'])}" for k, v in s["by_representation"].items()]
+    shares = lambda v: f"right maps passing {pct(v['right_pass_share'])} (of {v['right']}), planted wrong maps caught {pct(v['wrong_caught_share'])}, right labellings' wrong maps caught {pct(v['bad_caught_share'])} (of {v['bad']})"
+    lines = [f"{s['maps']} maps; " + shares(s)]
+    lines += [f"  {k:6s} " + shares(v) for k, v in s["by_representation"].items()]
     lines += [f"  planted {p:10s} caught {pct(v)}" for p, v in s["by_planting"].items()]
     for r in s["wrong_passed"]:
         lines.append(f"  passed though wrong: {r['source']} -> {r['target']} ({r['representation']}, {r['planting']}), true error {r['error']:.4f}")

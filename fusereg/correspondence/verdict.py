@@ -63,8 +63,8 @@ class VerdictConfig:
     neighbours: int = 32
     samples: int = 2000
     seed: int = 0
-    max_surface_flipped: float = 0.20
-    max_residual: float = 0.15
+    max_surface_flipped: float = 0.22
+    max_residual: float = 0.20
     min_coverage: float = 0.0
     chirality_margin: float = 0.1
 

@@ -64,8 +64,9 @@ def test_every_pair_representation_and_planting_gets_a_verdict_and_its_true_erro
     assert all(wrong[k]["error"] > 3 * right[k]["error"] for k in right)
     s = result["summary"]
     assert s["maps"] == 4 and set(s["by_representation"]) == {"mesh", "pcd"} and set(s["by_planting"]) == {"mirror"}
-    assert 0 <= s["right_pass_share"] <= 1 and 0 <= s["wrong_caught_share"] <= 1
-    assert len(s["wrong_passed"]) == sum(r["status"] == "ok" for r in wrong.values())
+    assert s["right"] + s["bad"] == 2 and 0 <= s["wrong_caught_share"] <= 1
+    bad = [r for r in rows if r["planting"] == "right" and r["error"] > opts.right_error]
+    assert len(s["wrong_passed"]) == sum(r["status"] == "ok" for r in [*wrong.values(), *bad])
     json.dumps(result)
     assert "planted wrong maps caught" in format_verdict_table(result)
 
