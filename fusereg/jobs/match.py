@@ -281,7 +281,7 @@ def match_report(summary: dict) -> str:
     """report.md of a map: the verdict first (what failed and what to check), then the figures."""
     v = summary["verdict"]
     if summary["status"] == "ok":
-        head = "**Verdict: plausible** (checked without truth: orientation kept, embedding residual, landmarks carried).\n"
+        head = "**Verdict: plausible** (checked without truth: orientation kept, embedding residual, the labellings' handedness, landmarks carried).\n"
     else:
         kept = "" if "correspondence" in summary["outputs"] else " (no correspondence.npz written; --keep-failed writes it)"
         head = f"**Verdict: FAILED**{kept}:\n\n" + "".join(f"- {r}\n" for r in summary["reasons"])
@@ -293,6 +293,7 @@ def match_report(summary: dict) -> str:
         f"- orientation reversed in {v['flipped_share']:.1%} of the surface neighbourhoods",
         f"- embedding residual {v['residual']:.3f}" if v.get("residual") is not None else "- embedding residual: not measured",
         f"- coverage of the target {summary['coverage']:.2f} (before refinement {summary['initial_coverage']:.2f})",
+        "- handedness of the labellings (+1 a person's, -1 mirrored): " + (", ".join(f"{k} {c:+.2f}" for k, c in v["chirality"].items()) if v.get("chirality") else "not measured (no feet on legs)"),
         f"- landmarks carried (distance / target extent): " + ", ".join(f"{k} {e:.3f}" for k, e in v["landmark_errors"].items()),
         f"- total {summary['timings_s']['total']:.1f} s",
     ]
