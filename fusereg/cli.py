@@ -361,6 +361,11 @@ def cmd_demo(args) -> int:
     config = _fuse_config(args)
     summary = run_demo(Path(args.out), config, seed=args.seed, cache=_cache(args))
     _print_summary(summary, Path(args.out))
+    if summary["status"] != "ok":
+        from fusereg.errors import FAILED_EXIT_CODE
+
+        print("demo: the map FAILED its verdict: " + "; ".join(summary["reasons"]), file=sys.stderr)
+        return FAILED_EXIT_CODE
     return 0
 
 

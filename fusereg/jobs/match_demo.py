@@ -59,7 +59,10 @@ def _report(summary: dict) -> str:
         for role in ("source", "target")
     )
     t = summary["timings_s"]
+    verdict = "plausible" if summary["status"] == "ok" else "FAILED: " + "; ".join(summary["reasons"])
     return f"""# FUSE demo: two Anny bodies
+
+**Verdict on the final map (no truth used): {verdict}.**
 
 Seed {summary['seed']}. Both bodies have {summary['n_vertices']} vertices and Anny's topology, so the
 ground truth of source vertex i is target vertex i. Landmarks: {', '.join(summary['landmarks'])}.
@@ -214,13 +217,17 @@ def run_demo(out_dir: Path, config: FuseConfig = FuseConfig(), seed: int = 0, ca
     render_s = _render(out_dir, source, target, final, landmarks, seed, errors[final.method])
 
     refined = {f"{m}_mean_error": metrics[c.method]["mean_euclidean_error"] for m, c in zip(("refined_fuse", "refined_knn"), maps[2:])}
+    verdict = result.verdict.to_dict()
     summary = {
+        "status": verdict.pop("status"),
+        "reasons": verdict.pop("reasons"),
         "fuse_mean_error": metrics["fuse"]["mean_euclidean_error"],
         "knn_mean_error": metrics["knn"]["mean_euclidean_error"],
         **refined,
         "fuse_coverage": metrics["fuse"]["coverage"],
         "knn_coverage": metrics["knn"]["coverage"],
         "final_method": final.method,
+        "verdict": verdict,
         "report": str(out_dir / "report.md"),
         "seed": seed,
         "n_vertices": len(source.points),

@@ -23,6 +23,7 @@ def test_demo_writes_its_report(anny_body, tmp_path, capsys):
     for key in ("fuse_mean_error", "knn_mean_error", "fuse_coverage", "knn_coverage"):
         assert 0 < summary[key] < 1, key
     assert summary["n_vertices"] == anny_body.n_vertices and summary["seed"] == 1
+    assert summary["status"] == "ok" and summary["verdict"]["chirality"]["source"] > 0.5  # judged without truth
     assert summary["config"]["train"]["steps"] == 50
     assert summary["source"]["phenotype"]["gender"] < 0.3 < 0.7 < summary["target"]["phenotype"]["gender"]
     # the written bodies share Anny's topology and reload as the shapes that were matched
