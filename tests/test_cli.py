@@ -112,6 +112,24 @@ def test_config_file(capsule_dataset, tmp_path, capsys):
     assert config["train"]["steps"] == 7 and config["train"]["pool_size"] == 2000 and config["arch"]["width"] == 8
 
 
+def test_a_settings_file_with_a_key_given_twice_is_refused(capsule_dataset, tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("train:\n  steps: 10\n  steps: 20\n")
+    argv = ["match", str(capsule_dataset / "capsule_0.off"), str(capsule_dataset / "capsule_1.off"), "--landmarks", str(capsule_dataset / "landmarks.json")]
+    assert main([*argv, "--config", str(cfg), "--out", str(tmp_path / "o"), "-q"]) == 2
+    assert capsys.readouterr().err == f"fusereg: error: {cfg}: line 3: key 'steps' given twice in one mapping (only the last would count); remove one\n"
+
+
+@pytest.mark.parametrize("command", ["match", "register"])
+def test_an_int_setting_out_of_range_is_refused_before_any_work(command, capsule_dataset, tmp_path, capsys):
+    src, tgt, lm = (str(capsule_dataset / n) for n in ("capsule_0.off", "capsule_1.off", "landmarks.json"))
+    argv = ["match", src, tgt, "--landmarks", lm] if command == "match" else ["register", src]
+    assert main([*argv, "--set", "train.steps=99999999999999999999", "--out", str(tmp_path / "o"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("fusereg: error: ") and err.count("\n") == 1 and "Traceback" not in err
+    assert "train.steps: 99999999999999999999 is out of range; integers in settings lie within ±4294967295" in err
+
+
 # --- fusereg match -----------------------------------------------------------------------------
 
 

@@ -170,6 +170,62 @@ def test_yaml_is_loaded_safely(tmp_path):
         load_config_file(evil)
 
 
+def test_a_yaml_key_given_twice_is_refused_naming_file_key_and_line(tmp_path):
+    # YAML keeps the last of two equal keys without a word, as json does (io.read_json refuses it).
+    path = tmp_path / "dup.yaml"
+    path.write_text("train:\n  steps: 10\n  lr: 0.1\n  steps: 20\n")
+    with pytest.raises(ConfigError) as exc:
+        load_config_file(path)
+    assert str(exc.value) == f"{path}: line 4: key 'steps' given twice in one mapping (only the last would count); remove one"
+    path.write_text("train: {steps: 1}\ntrain: {lr: 0.1}\n")
+    with pytest.raises(ConfigError, match=r"line 2: key 'train' given twice"):
+        load_config_file(path)
+
+
+def test_a_json_config_key_given_twice_is_refused(tmp_path):
+    path = tmp_path / "dup.json"
+    path.write_text('{"train": {"steps": 10, "steps": 20}}')
+    with pytest.raises(ConfigError, match=r"dup.json: key 'steps' given twice in one mapping"):
+        load_config_file(path)
+
+
+def test_yaml_aliases_are_refused_in_config_files(tmp_path):
+    # Anchors and aliases expand without limit (a billion-laughs file is a few lines); settings
+    # files have no need of them.
+    path = tmp_path / "bomb.yaml"
+    lines = ["a: &a [x, x, x, x, x, x, x, x, x, x]"] + [f"{c}: &{c} [{', '.join(['*' + p] * 10)}]" for p, c in zip("abcdefgh", "bcdefghi")]
+    path.write_text("\n".join(lines) + "\ntrain: {steps: *i}\n")
+    with pytest.raises(ConfigError) as exc:
+        load_config_file(path)
+    assert str(exc.value) == f"{path}: line 2: YAML aliases (*a) are not allowed in settings files; write the value out"
+
+
+def test_a_python_tag_is_refused_in_one_line_naming_the_file(tmp_path):
+    evil = tmp_path / "evil.yaml"
+    evil.write_text("train: !!python/object/apply:os.getcwd []\n")
+    with pytest.raises(ConfigError) as exc:
+        load_config_file(evil)
+    message = str(exc.value)
+    assert "\n" not in message and message.startswith(f"{evil}: cannot parse (line 1: ")
+    assert "tag:yaml.org,2002:python/object/apply:os.getcwd" in message and "plain data only" in message
+
+
+def test_long_values_are_cut_in_messages():
+    with pytest.raises(ConfigError) as exc:
+        coerce_value(["x" * 50] * 1000, int, "train.steps")
+    message = str(exc.value)
+    assert message.startswith("train.steps: expected int, got list ['xxxx") and message.endswith("…")
+    assert len(message) < 140
+
+
+@pytest.mark.parametrize("value", [99999999999999999999, 2**32, -(2**32)])
+def test_an_int_out_of_range_is_refused_naming_the_key(value):
+    with pytest.raises(ConfigError) as exc:
+        build_dataclass(TrainConfig, {"steps": value}, "train")
+    assert str(exc.value) == f"train.steps: {value} is out of range; integers in settings lie within ±4294967295"
+    assert build_dataclass(TrainConfig, {"steps": 2**32 - 1}, "train").steps == 2**32 - 1
+
+
 # --- FuseConfig --------------------------------------------------------------------------------
 
 
