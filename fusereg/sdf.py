@@ -37,6 +37,9 @@ Files (:func:`load_sdf`, :func:`save_sdf`; :func:`fusereg.shapes.load_shape` rea
     .vti   VTK ImageData (PyVista) with a point array "sdf" (or a single point array); its
            origin and spacing, no rotation
 
+A grid of more than :data:`MAX_GRID_NODES` nodes (512³) is refused from the file's header (the
+array's shape, the XML ``WholeExtent``) before anything is read.
+
 Marching cubes (:func:`level_set_mesh`) is for pictures and evaluation only, never for the map.
 """
 
@@ -65,6 +68,7 @@ __all__ = [
     "DEFAULT_SPACING",
     "FLIP_SHARE",
     "MIN_GRID",
+    "MAX_GRID_NODES",
 ]
 
 log = logging.getLogger(__name__)
@@ -92,6 +96,11 @@ DEFAULT_SPACING = 0.008
 #: Fewest grid nodes along each axis: a zero crossing needs a node on each side and its gradient
 #: (central differences) a neighbour on each side of those.
 MIN_GRID = 4
+
+#: Most grid nodes a file may declare: 512³ (1 GiB of float64, several times that while it is
+#: checked and sampled); a body at the default 8 mm needs about 80 x 40 x 240. Checked from the
+#: header, since a 2000³ header made numpy raise MemoryError and VTK abort the process.
+MAX_GRID_NODES = 512**3
 
 #: Newton steps of the projection onto the level set, and its tolerance (a fraction of the spacing).
 NEWTON_STEPS = 10
@@ -421,9 +430,38 @@ def load_sdf(path: str | Path, n_points: int = SAMPLE_POINTS) -> SignedDistanceF
         raise ShapeError(f"{path}: {str(exc).removeprefix(path.stem + ': ')}") from None
 
 
+def _check_declared(path: Path, dims) -> None:
+    """ShapeError naming the file when its header declares more than :data:`MAX_GRID_NODES` nodes."""
+    if dims is None:
+        return
+    count = int(np.prod([int(d) for d in dims], dtype=object))
+    if count > MAX_GRID_NODES:
+        shape = " x ".join(str(int(d)) for d in dims)
+        raise ShapeError(
+            f"{path}: the grid declares {shape} = {count:,} nodes, more than the {MAX_GRID_NODES:,} (512³) fusereg reads; "
+            "resample it with a coarser spacing"
+        )
+
+
+def _declared_npz_shape(path: Path) -> tuple[int, ...] | None:
+    """The shape the .npz's ``sdf.npy`` header declares, without reading the array (None when
+    there is no such member or header: the reader says why)."""
+    import zipfile
+
+    try:
+        with zipfile.ZipFile(path) as zf, zf.open("sdf.npy") as fh:
+            version = np.lib.format.read_magic(fh)
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _, _ = read_header(fh)
+    except (KeyError, ValueError, OSError, zipfile.BadZipFile, EOFError):
+        return None
+    return tuple(shape)
+
+
 def _read_npz(path: Path):
     import zipfile
 
+    _check_declared(path, _declared_npz_shape(path))
     try:
         with np.load(path, allow_pickle=False) as data:
             arrays = {k: data[k] for k in data.files}
@@ -434,9 +472,41 @@ def _read_npz(path: Path):
     return arrays["sdf"], arrays.get("origin"), arrays.get("spacing")
 
 
+#: How much of a .vti is read for its header (the XML before any appended data).
+_VTI_HEAD_BYTES = 1 << 16
+
+
+def _vti_head(path: Path) -> tuple[str | None, str | None]:
+    """(the VTKFile's ``type``, the ImageData's ``WholeExtent``) from the file's XML header; None
+    for what is not there."""
+    import re
+
+    with open(path, "rb") as fh:
+        head = fh.read(_VTI_HEAD_BYTES).decode("latin-1")
+    kind = re.search(r"<VTKFile\b[^>]*?\btype\s*=\s*[\"']([^\"']*)", head)
+    extent = re.search(r"<ImageData\b[^>]*?\bWholeExtent\s*=\s*[\"']([^\"']*)", head)
+    return (kind.group(1) if kind else None), (extent.group(1) if extent else None)
+
+
+def _declared_vti_dims(path: Path) -> tuple[int, ...] | None:
+    """Nodes per axis the header's WholeExtent (x0 x1 y0 y1 z0 z1) declares; None without one."""
+    _, extent = _vti_head(path)
+    try:
+        lo_hi = [int(v) for v in extent.split()]
+    except (AttributeError, ValueError):
+        return None
+    return tuple(hi - lo + 1 for lo, hi in zip(lo_hi[0::2], lo_hi[1::2])) if len(lo_hi) == 6 else None
+
+
 def _read_vti(path: Path):
     import pyvista as pv  # lazy: heavy import
 
+    # VTK reads any XML by the suffix's reader and aborts on a huge extent: the header first.
+    kind, _ = _vti_head(path)
+    if kind != "ImageData":
+        found = "not a VTK XML file" if kind is None else f"a VTK {kind} file"
+        raise ShapeError(f"{path}: not a VTK ImageData file ({found}); a .vti signed distance field is a VTK XML ImageData with a point array 'sdf'")
+    _check_declared(path, _declared_vti_dims(path))
     try:
         image = pv.read(path)
     except Exception as exc:  # VTK's readers raise many types on corrupt files

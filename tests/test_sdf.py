@@ -201,6 +201,73 @@ def test_vti_without_the_sdf_array_is_refused(tmp_path):
         load_shape(tmp_path / "two.vti")
 
 
+def _huge_npz(path, shape=(2000, 2000, 2000)):
+    """An .npz whose sdf header declares ``shape`` (float64) but holds a few bytes of it."""
+    import io
+    import zipfile
+
+    head = io.BytesIO()
+    np.lib.format.write_array_header_1_0(head, {"descr": "<f8", "fortran_order": False, "shape": shape})
+    with zipfile.ZipFile(path, "w") as zf:
+        zf.writestr("sdf.npy", head.getvalue() + bytes(64))
+        for key, value in (("origin", np.zeros(3)), ("spacing", np.ones(3))):
+            member = io.BytesIO()
+            np.save(member, value)
+            zf.writestr(f"{key}.npy", member.getvalue())
+    return path
+
+
+_HUGE_VTI = """<?xml version="1.0"?>
+<VTKFile type="ImageData" version="0.1" byte_order="LittleEndian">
+  <ImageData WholeExtent="0 1999 0 1999 0 1999" Origin="0 0 0" Spacing="1 1 1">
+    <Piece Extent="0 1999 0 1999 0 1999">
+      <PointData Scalars="sdf"><DataArray type="Float64" Name="sdf" format="ascii">0 1 2</DataArray></PointData>
+    </Piece>
+  </ImageData>
+</VTKFile>
+"""
+
+
+@pytest.mark.parametrize("suffix", [".npz", ".vti"])
+def test_a_grid_too_large_is_refused_from_its_header_before_reading(tmp_path, capsys, faust_dir, suffix):
+    # A 2000^3 header made numpy raise MemoryError (64 GB) and VTK abort the process (bad_alloc).
+    from fusereg.cli import main
+
+    path = tmp_path / f"huge{suffix}"
+    _huge_npz(path) if suffix == ".npz" else path.write_text(_HUGE_VTI)
+    argv = ["match", str(path), str(faust_dir / "tr_reg_003.off"), "--landmarks", str(faust_dir / "landmarks.json")]
+    assert main([*argv, "--out", str(tmp_path / "o"), "-q"]) == 2
+    assert capsys.readouterr().err == (
+        f"fusereg: error: {path}: the grid declares 2000 x 2000 x 2000 = 8,000,000,000 nodes, more than the 134,217,728 (512³) "
+        "fusereg reads; resample it with a coarser spacing\n"
+    )
+
+
+def test_the_grid_limit_still_reads_an_ordinary_grid(tmp_path):
+    from fusereg.sdf import MAX_GRID_NODES, _declared_npz_shape, _declared_vti_dims
+
+    assert MAX_GRID_NODES == 512**3
+    assert _declared_npz_shape(_huge_npz(tmp_path / "h.npz", (7, 8, 9))) == (7, 8, 9)
+    (tmp_path / "h.vti").write_text(_HUGE_VTI)
+    assert _declared_vti_dims(tmp_path / "h.vti") == (2000, 2000, 2000)
+
+
+@pytest.mark.parametrize("content", ["polydata", "text", "binary"])
+def test_a_vti_that_is_not_a_vtk_image_says_so(tmp_path, content):
+    import pyvista as pv
+
+    path = tmp_path / "not_an_image.vti"
+    if content == "polydata":
+        pv.Sphere().save(tmp_path / "sphere.vtp")
+        (tmp_path / "sphere.vtp").rename(path)
+    else:
+        path.write_bytes(b"hello, world\n" if content == "text" else bytes(range(256)) * 4)
+    with pytest.raises(ShapeError) as info:
+        load_shape(path)
+    found = {"polydata": "a VTK PolyData file", "text": "not a VTK XML file", "binary": "not a VTK XML file"}[content]
+    assert str(info.value) == f"{path}: not a VTK ImageData file ({found}); a .vti signed distance field is a VTK XML ImageData with a point array 'sdf'"
+
+
 def test_save_refuses_a_grid_format_for_a_cloud(sphere_sdf, tmp_path):
     with pytest.raises(ShapeError, match="hold signed distance fields"):
         save_shape(sphere_sdf.surface, tmp_path / "c.npz")
