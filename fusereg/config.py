@@ -84,9 +84,9 @@ def build_dataclass(cls, data: dict, where: str):
 def load_config_file(path: str | Path) -> dict:
     """A JSON or YAML file holding one mapping; ConfigError naming the file (and the line) on a
     parse error, a key given twice in one mapping, a YAML alias or tag."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such config file")
+    from fusereg.io import require_file
+
+    path = require_file(path, "config file")
     try:
         text = path.read_text()
     except UnicodeDecodeError:

@@ -13,7 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["atomic_path", "write_json", "write_npz", "read_json", "check_output_path"]
+__all__ = ["atomic_path", "write_json", "write_npz", "read_json", "check_output_path", "require_file"]
 
 _UMASK = os.umask(0)
 os.umask(_UMASK)
@@ -88,16 +88,38 @@ def check_output_path(path: str | Path, what: str = "output folder", folder: boo
     return path
 
 
+def require_file(path: str | Path, what: str = "file") -> Path:
+    """``path`` as a Path when it is a regular file; FileNotFoundError ("no such ``what``") when
+    nothing is there, FuseregError when it is a directory or not a regular file (a FIFO or a
+    device such as /dev/zero, which a reader would block on or read without end)."""
+    import stat
+
+    from fusereg.errors import FuseregError
+
+    path = Path(path)
+    try:
+        mode = path.stat().st_mode
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such {what}") from None
+    if stat.S_ISDIR(mode):
+        raise FuseregError(f"{path}: is a directory, not a file")
+    if not stat.S_ISREG(mode):
+        raise FuseregError(f"{path}: is not a regular file (a device, pipe or socket); give a file")
+    return path
+
+
 def read_json(path: str | Path):
     """Parse a JSON file; FuseregError naming the file on invalid JSON or a key given twice in
     one object."""
     from fusereg.errors import FuseregError
 
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
+    path = require_file(path)
     try:
-        return json.loads(path.read_text(), object_pairs_hook=_unique_keys)
+        text = path.read_text()
+    except UnicodeDecodeError:
+        raise FuseregError(f"{path}: not a JSON text file (it does not read as UTF-8 text); give a JSON file") from None
+    try:
+        return json.loads(text, object_pairs_hook=_unique_keys)
     except json.JSONDecodeError as exc:
         raise FuseregError(f"{path}: not valid JSON ({exc})") from None
     except _DuplicateKey as exc:

@@ -414,9 +414,9 @@ def sdf_from_mesh(mesh: TriangleMesh, spacing: float = DEFAULT_SPACING, padding:
 def load_sdf(path: str | Path, n_points: int = SAMPLE_POINTS) -> SignedDistanceField:
     """Read a signed distance grid from ``.npz`` or ``.vti`` (see the module doc); ShapeError
     naming the file and the problem."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
+    from fusereg.io import require_file
+
+    path = require_file(path)
     suffix = path.suffix.lower()
     if suffix == ".npz":
         values, origin, spacing = _read_npz(path)

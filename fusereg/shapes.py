@@ -302,8 +302,9 @@ def _warn_nonmanifold(faces: np.ndarray, path: Path) -> None:
 def _read_shape(path: Path, kind: str, drop_non_finite: bool = False) -> tuple[Surface, int]:
     if kind not in ("auto", "mesh", "cloud"):
         raise ValueError(f"kind must be 'auto', 'mesh' or 'cloud', got {kind!r}")
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such file")
+    from fusereg.io import require_file
+
+    require_file(path)
     suffix = path.suffix.lower()
     if suffix not in MESH_SUFFIXES + CLOUD_SUFFIXES + SDF_SUFFIXES:
         raise ShapeError(

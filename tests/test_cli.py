@@ -130,6 +130,37 @@ def test_an_int_setting_out_of_range_is_refused_before_any_work(command, capsule
     assert "train.steps: 99999999999999999999 is out of range; integers in settings lie within ±4294967295" in err
 
 
+def _match_argv(ds, source=None, landmarks=None):
+    source = source or ds / "capsule_0.off"
+    return ["match", str(source), str(ds / "capsule_1.off"), "--landmarks", str(landmarks or ds / "landmarks.json")]
+
+
+@pytest.mark.parametrize("what", ["directory", "fifo", "device"])
+@pytest.mark.parametrize("role", ["source", "landmarks"])
+def test_an_input_that_is_not_a_regular_file_says_what_it_is(what, role, capsule_dataset, tmp_path, capsys):
+    if what == "fifo":
+        os.mkfifo(tmp_path / "fifo")  # reading it would block until a writer came
+    path = {"directory": tmp_path, "fifo": tmp_path / "fifo", "device": Path("/dev/zero")}[what]
+    argv = _match_argv(capsule_dataset, **{role: path})
+    assert main([*argv, "--out", str(tmp_path / "o"), "-q"]) == 2
+    said = "is a directory, not a file" if what == "directory" else "is not a regular file (a device, pipe or socket); give a file"
+    assert capsys.readouterr().err == f"fusereg: error: {path}: {said}\n"
+
+
+@pytest.mark.parametrize(
+    "content, said",
+    [
+        ('{"landmarks": {"head": [NaN, 0, 0]}}', "landmark 'head' is not a position of three finite numbers: [nan, 0, 0]"),
+        (bytes(range(256)), "not a JSON text file (it does not read as UTF-8 text); give a JSON file"),
+    ],
+)
+def test_landmarks_that_are_nan_or_binary_are_one_line_errors(content, said, capsule_dataset, tmp_path, capsys):
+    path = tmp_path / "lm.json"
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    assert main([*_match_argv(capsule_dataset, landmarks=path), "--out", str(tmp_path / "o"), "-q"]) == 2
+    assert capsys.readouterr().err == f"fusereg: error: {path}: {said}\n"
+
+
 # --- fusereg match -----------------------------------------------------------------------------
 
 

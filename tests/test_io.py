@@ -94,3 +94,22 @@ def test_read_json_refuses_duplicate_keys(tmp_path):
         read_json(path)
     path.write_text('{"a": 1, "inner": {"x": 1, "y": 2}}')
     assert read_json(path) == {"a": 1, "inner": {"x": 1, "y": 2}}
+
+
+def test_require_file_tells_what_the_path_is(tmp_path):
+    from fusereg.io import require_file
+
+    (tmp_path / "x.json").write_text("{}")
+    assert require_file(str(tmp_path / "x.json")) == tmp_path / "x.json"
+    with pytest.raises(FileNotFoundError) as exc:
+        require_file(tmp_path / "missing.json", "landmarks file")
+    assert str(exc.value) == f"{tmp_path / 'missing.json'}: no such landmarks file"
+    with pytest.raises(FuseregError) as exc:
+        require_file(tmp_path)
+    assert str(exc.value) == f"{tmp_path}: is a directory, not a file"
+    fifo = tmp_path / "fifo"
+    os.mkfifo(fifo)
+    for path in (fifo, Path("/dev/zero")):
+        with pytest.raises(FuseregError) as exc:
+            require_file(path)
+        assert str(exc.value) == f"{path}: is not a regular file (a device, pipe or socket); give a file"

@@ -109,6 +109,9 @@ def parse_landmarks(
                 raise LandmarkError(f"{what}: landmark {name!r} is point {int(value)}, which is not on the shape's boundary surface; landmarks live on the boundary")
             indices.append(int(value))
         elif isinstance(value, (list, tuple)) and len(value) == 3 and all(isinstance(c, (int, float)) for c in value):
+            if not np.isfinite(np.asarray(value, dtype=float)).all():
+                # json reads NaN, Infinity and 1e999; no point is nearest to them.
+                raise LandmarkError(f"{what}: landmark {name!r} is not a position of three finite numbers: {value!r}")
             if points is None:
                 raise LandmarkError(f"{what}: landmark {name!r} is a position; the shape's points are needed to snap it")
             if tree is None:

@@ -31,7 +31,7 @@ import time
 from pathlib import Path
 
 from fusereg.errors import ConfigError, FuseregError
-from fusereg.io import atomic_path, read_json, write_json
+from fusereg.io import atomic_path, read_json, require_file, write_json
 from fusereg.pipeline.graph import Graph, Node, Ref
 from fusereg.pipeline.kinds import KINDS, file_hash
 
@@ -233,10 +233,10 @@ def _check_inputs(graph: Graph, inputs: dict[str, str | Path]) -> dict[str, Path
         raise ConfigError(f"{graph.source}: missing input(s) {missing} ({needed})")
     paths = {}
     for name, value in inputs.items():
-        path = Path(value)
-        if not path.is_file():
-            raise FileNotFoundError(f"input {name}: {path}: no such file")
-        paths[name] = path
+        try:
+            paths[name] = require_file(value)
+        except (FileNotFoundError, FuseregError) as exc:
+            raise type(exc)(f"input {name}: {exc}") from None
     return paths
 
 

@@ -271,9 +271,12 @@ def _check_files(path: Path) -> None:
     if path.suffix.lower() in (".node", ".ele"):
         # TetGen keeps vertices in .node and tets in .ele; either name stands for the pair.
         files = [path.with_suffix(".node"), path.with_suffix(".ele")]
+    from fusereg.io import require_file
+
     for f in files:
-        if not f.is_file():
+        if not f.exists():
             raise FileNotFoundError(f"{f}: no such file" + (f" (TetGen's {path.stem}.node and .ele go together)" if f != path else ""))
+        require_file(f)
         if f.stat().st_size == 0:
             raise ShapeError(f"{f}: file is empty")
 

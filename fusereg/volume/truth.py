@@ -41,9 +41,9 @@ def check_truth(truth: np.ndarray, n_source: int, n_target: int, path: str | Pat
 
 def read_truth(path: str | Path, mmap: bool = False) -> np.ndarray:
     """The array of a truth file, as stored (FileNotFoundError or ShapeError naming it)."""
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such truth file")
+    from fusereg.io import require_file
+
+    path = require_file(path, "truth file")
     try:
         return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:

@@ -185,3 +185,21 @@ def test_faust_landmarks(faust_dir):
     y = mesh.points[lm.indices, 1]
     assert y[0] == y.max()
     assert set(np.argsort(y)[:2]) == {2, 3}
+
+
+@pytest.mark.parametrize("value", ["[NaN, 0, 0]", "[0, Infinity, 0]", "[0, 0, 1e999]"])
+def test_a_position_with_a_non_finite_coordinate_is_refused(tmp_path, value):
+    # Python's json reads NaN, Infinity and an overflowing 1e999; KD-tree queries then raised.
+    path = tmp_path / "lm.json"
+    path.write_text('{"landmarks": {"tip": %s, "base": 0}}' % value)
+    with pytest.raises(LandmarkError) as exc:
+        load_landmarks(path, POINTS)
+    assert str(exc.value).startswith(f"{path}: landmark 'tip' is not a position of three finite numbers: [")
+
+
+def test_a_binary_file_is_not_json_text(tmp_path):
+    path = tmp_path / "lm.json"
+    path.write_bytes(bytes(range(256)))
+    with pytest.raises(FuseregError) as exc:
+        load_landmarks(path, POINTS)
+    assert str(exc.value) == f"{path}: not a JSON text file (it does not read as UTF-8 text); give a JSON file"
