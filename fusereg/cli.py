@@ -502,6 +502,22 @@ def _add_settings(p: argparse.ArgumentParser, config: bool = True, overrides: bo
         )
 
 
+def _thread_count(text: str) -> int:
+    """--threads: a whole number >= 0 (0, as leaving it out: torch's choice); argparse's error
+    otherwise (torch raised only when the first stage ran)."""
+    try:
+        value = int(text)
+    except ValueError:
+        value = -1
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a thread count: give 1 or more (0: torch's choice)")
+    return value
+
+
+def _add_threads(p: argparse.ArgumentParser, default: int | None = None, help: str = "torch CPU threads (default, or 0: torch's choice)") -> None:
+    p.add_argument("--threads", type=_thread_count, default=default, help=help)
+
+
 def _add_graph_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("pipeline", help="graph file (or the name of one in pipelines/, e.g. match_meshes)")
     _add_settings(p)
@@ -558,7 +574,7 @@ def _declare_match_volumes(commands) -> None:
     p.add_argument("--out", required=True, help="output folder (results under readable names, run/ keeps the pipeline's nodes)")
     p.add_argument("--no-render", action="store_true", help="skip the picture")
     _add_settings(p)
-    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    _add_threads(p)
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_match_volumes, outputs={"out": True})
 
@@ -608,7 +624,7 @@ def _declare_register(commands) -> None:
         "in the poses people are scanned in, and posed to --joints); default both, the verdict chooses",
     )
     _add_settings(p)
-    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    _add_threads(p)
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_register, outputs={"out": True})
 
@@ -618,7 +634,7 @@ def _declare_run(commands) -> None:
     _add_graph_args(p)
     p.add_argument("--input", action="append", metavar="NAME=PATH", help="a graph input file (repeatable)")
     p.add_argument("--out", required=True, help="output folder (nodes/, run.json, report.md)")
-    p.add_argument("--threads", type=int, help="torch CPU threads (default: torch's choice)")
+    _add_threads(p)
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_run, outputs={"out": True})
 
@@ -632,7 +648,7 @@ def _declare_batch(commands) -> None:
     p.add_argument("--out", required=True, help="output folder: shared/, one folder per input, batch.json")
     p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
     p.add_argument("--scheduler", help="dask.distributed scheduler address, e.g. tcp://host:8786")
-    p.add_argument("--threads", type=int, default=1, help="torch threads per task (default 1)")
+    _add_threads(p, 1, "torch threads per task (default 1; 0: torch's choice)")
     _add_common(p, engine=False)
     p.set_defaults(func=cmd_batch, outputs={"out": True})
 

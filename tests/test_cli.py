@@ -161,6 +161,24 @@ def test_landmarks_that_are_nan_or_binary_are_one_line_errors(content, said, cap
     assert capsys.readouterr().err == f"fusereg: error: {path}: {said}\n"
 
 
+@pytest.mark.parametrize("command", ["match-volumes", "register", "run", "batch"])
+@pytest.mark.parametrize("value", ["-3", "two"])
+def test_a_negative_thread_count_is_refused_by_the_parser(command, value, tmp_path, capsys):
+    argv = {"match-volumes": ["match-volumes", "a.vtu", "b.vtu"], "register": ["register", "s.ply"], "run": ["run", "match_meshes"]}
+    argv["batch"] = ["batch", "match_meshes", "--inputs", "*.ply"]
+    with pytest.raises(SystemExit) as exc:
+        main([*argv[command], "--threads", value, "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].endswith(f"error: argument --threads: {value!r} is not a thread count: give 1 or more (0: torch's choice)")
+    assert "Traceback" not in err and not (tmp_path / "o").exists()
+
+
+def test_zero_threads_means_torchs_choice():
+    args = build_parser().parse_args(["register", "s.ply", "--threads", "0", "--out", "o"])
+    assert args.threads == 0
+
+
 # --- fusereg match -----------------------------------------------------------------------------
 
 
