@@ -179,6 +179,15 @@ def test_zero_threads_means_torchs_choice():
     assert args.threads == 0
 
 
+@pytest.mark.parametrize("key", ["verdict.max_flipped", "verdict.verdict.max_flipped"])
+def test_the_readmes_verdict_key_sets_match_volumes_verdict(key, capsys):
+    # The README writes verdict.max_flipped; the node 'verdict' holds it in its section 'verdict'.
+    assert main(["graph", "match_volumes", "--set", f"{key}=0.3", "-v"]) == 0
+    assert "verdict = VerdictConfig(max_flipped=0.3, max_landmark_error=0.1" in capsys.readouterr().out
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert "`--set verdict.max_flipped=0.3`" in readme and "verdict.verdict." not in readme
+
+
 # --- fusereg match -----------------------------------------------------------------------------
 
 

@@ -238,11 +238,22 @@ def _check_value(stage: StageSpec, param: str, value, where: str):
     return coerce_value(value, spec.type, where)
 
 
+def _own_section(stage: StageSpec, node: str, param: str, value) -> tuple[str, object]:
+    """``(NODE, {FIELD: value})`` for a field of the node's settings section named like the node
+    itself, given where a parameter goes: match_volumes' node ``verdict`` takes
+    ``verdict.max_flipped`` as ``verdict.verdict.max_flipped`` (both work)."""
+    own = stage.param(node)
+    if stage.param(param) is None and own is not None and _is_config(own.type) and param in {f.name for f in dataclasses.fields(own.type)}:
+        return node, {param: value}
+    return param, value
+
+
 def _resolve_params(stage: StageSpec, layers: list[tuple[str, dict]], node: str) -> dict:
     """Defaults, then each (origin, {param: value}) layer in turn; configs merge field by field."""
     merged: dict[str, object] = {}
     for origin, values in layers:
         for param, value in values.items():
+            param, value = _own_section(stage, node, param, value)
             spec = stage.param(param)
             if spec is not None and _is_config(spec.type) and isinstance(value, (dict, type(None))):
                 # An empty section (``train:``) sets nothing. Fields are checked on top of what
