@@ -6,7 +6,8 @@
 #   fusereg run pipelines/match_volumes.yaml --input source=A.vtu --input target=B.vtu \
 #       --input landmarks=landmarks.json --out out/volumes [--input fields=B_fields.vtu] [--input truth=A__B.npy]
 #
-# landmarks.json: one table or {"shapes": {stem: table}}; indices must be boundary vertices,
+# landmarks.json: one table or {"shapes": {stem: table}} (--input target_landmarks=F: the target's
+# own file instead); indices must be boundary vertices,
 # positions snap to the boundary (see fusereg.volume.landmarks); for a surface input, indices
 # count the surface's own vertices. Without it, landmarks are detected on each boundary.
 # ``fields``: a tet file over the target's own vertices and tets whose arrays are pulled back
@@ -18,6 +19,7 @@ inputs:
   source: {description: "source volume: a tet file (.vtu, .msh, .vtk, .mesh, .node/.ele) or a closed surface mesh"}
   target: {description: "target volume, as the source"}
   landmarks: {description: "landmarks JSON: one table, or per-shape tables by file stem (on the boundary; for a surface input, its own vertices); without it, detected on each boundary", optional: true}
+  target_landmarks: {description: "the target's own landmarks JSON, read instead of landmarks for the target", optional: true}
   fields: {description: "optional tet file over the target's vertices and tets, whose arrays are carried to the source", optional: true}
   truth: {description: "optional ground truth (.npy): target vertex per source vertex, or true positions", optional: true}
 nodes:
@@ -32,7 +34,7 @@ nodes:
     inputs: {path: inputs.landmarks, volume: source_volume, volume_file: inputs.source}
   target_landmarks:
     stage: load_volume_landmarks
-    inputs: {path: inputs.landmarks, volume: target_volume, volume_file: inputs.target}
+    inputs: {path: inputs.landmarks, own_path: inputs.target_landmarks, volume: target_volume, volume_file: inputs.target}
   source_gfe:
     stage: geodesic_embedding
     inputs: {shape: source_volume, landmarks: source_landmarks}

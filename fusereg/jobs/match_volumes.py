@@ -102,7 +102,8 @@ def match_volumes(
             from fusereg.errors import ConfigError
 
             raise ConfigError("target landmarks given without the source's: give both files, or neither to detect them")
-        inputs["landmarks"] = _both_landmarks(Path(source), landmarks, Path(target), target_landmarks, out_dir / "landmarks_both.json")
+        # Each volume reads its own file, so that an error names the user's file.
+        inputs["target_landmarks"] = target_landmarks
     if not render:
         graph = graph.subgraph([n for n in graph.nodes if n != "picture"])
     run = run_graph(graph, inputs, out_dir / "run", threads=threads)
@@ -121,24 +122,6 @@ def match_volumes(
     if (out_dir / "run" / "report.md").is_file():
         files["report.md"] = _moved_report(out_dir / "run" / "report.md", out_dir / "report.md", verdict)
     return VolumeMatch(out_dir, files, summary)
-
-
-def _both_landmarks(source: Path, source_file, target: Path, target_file, path: Path) -> Path:
-    """One landmarks file with a table per volume (by file stem), from one file for each."""
-    from fusereg.errors import ConfigError
-    from fusereg.io import read_json, write_json
-
-    if source.stem == target.stem:
-        raise ConfigError(f"{source} and {target} share the name {source.stem!r}: give one landmarks file with both tables, or rename one")
-    tables = {}
-    for volume, file in ((source, source_file), (target, target_file)):
-        table = read_json(file)
-        if isinstance(table, dict) and "shapes" in table:
-            if volume.stem not in table["shapes"]:
-                raise ConfigError(f"{file}: no landmarks for {volume.stem!r}; has {sorted(table['shapes'])}")
-            table = table["shapes"][volume.stem]
-        tables[volume.stem] = table
-    return write_json(path, {"shapes": tables})
 
 
 def _export_volume(run, node: str, path: Path) -> Path:

@@ -43,15 +43,23 @@ def load_volume(path: Path, *, tetrahedra: TetrahedralizeConfig = Tetrahedralize
 
 
 def load_volume_landmarks(
-    volume: TetMesh, path: Path | None = None, volume_file: Path | None = None, *, body: Literal["anny"] = "anny", detector: DetectorConfig = DetectorConfig()
+    volume: TetMesh,
+    path: Path | None = None,
+    volume_file: Path | None = None,
+    own_path: Path | None = None,
+    *,
+    body: Literal["anny"] = "anny",
+    detector: DetectorConfig = DetectorConfig(),
 ) -> Landmarks:
     """The volume's landmarks, on its boundary (see :mod:`fusereg.volume.landmarks`): read from
-    the JSON file ``path`` (positions snap to the boundary, indices must be boundary vertices;
-    when ``volume_file`` is a surface the volume was filled from, indices count that surface's
+    the JSON file ``own_path`` (this volume's own file, e.g. ``--target-landmarks``) or else
+    ``path`` (positions snap to the boundary, indices must be boundary vertices; when
+    ``volume_file`` is a surface the volume was filled from, indices count that surface's
     vertices), or, without a file, detected on the boundary surface against ``body``'s template
-    (Anny's mean body, built once and cached)."""
+    (Anny's mean body, built once and cached). Errors name the file read."""
     from fusereg.volume import landmarks as vl
 
+    path = own_path if own_path is not None else path
     if path is not None:
         surface = None
         if volume_file is not None and not _is_tet_file(volume_file):

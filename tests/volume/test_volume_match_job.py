@@ -144,3 +144,20 @@ def test_landmarks_of_a_surface_input_count_the_surfaces_own_vertices(boxes, tmp
     assert dict(zip(lm.names, lm.indices.tolist())) == spots
     # Read as the volume's own indices, the same numbers would name other points (or none on the boundary).
     assert any(on_surface[n] != spots[n] for n in spots)
+
+
+def test_a_bad_target_landmarks_file_is_named_and_nothing_is_left_behind(boxes, tmp_path, capsys):
+    # The two files were merged into OUT/landmarks_both.json, which the error named and which stayed.
+    from fusereg.cli import main
+
+    root, a, b = boxes
+    (tmp_path / "a_lm.json").write_text(json.dumps(_landmarks(a)))
+    table = _landmarks(b)
+    table["landmarks"]["head_top"] = int(np.setdiff1d(np.arange(len(b.vertices)), b.boundary_vertices)[0])
+    (tmp_path / "b_lm.json").write_text(json.dumps(table))
+    argv = ["match-volumes", str(root / "box_a.vtu"), str(root / "box_b.vtu"), "--landmarks", str(tmp_path / "a_lm.json"), "--target-landmarks", str(tmp_path / "b_lm.json")]
+    assert main([*argv, "--out", str(tmp_path / "o"), "--no-render", "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("fusereg: error: ") and err.count("\n") == 1
+    assert f"{tmp_path / 'b_lm.json'}: landmark 'head_top' is point {table['landmarks']['head_top']}, which is not on the shape's boundary" in err
+    assert "landmarks_both" not in err and not (tmp_path / "o" / "landmarks_both.json").exists()
