@@ -532,6 +532,33 @@ def _add_common(p: argparse.ArgumentParser, engine: bool = True) -> None:
         p.add_argument("--no-cache", action="store_true", help="always train flows, store nothing")
 
 
+# The files each command writes into its --out folder (caches such as run/ and nodes/ are kept:
+# reruns reuse them); a rerun removes the previous run's before it writes (io.claim_output_folder).
+_MATCH_OUTPUTS = ("correspondence.npz", "source_colored.ply", "correspondence.png", "summary.json")
+_MATCH_VOLUMES_OUTPUTS = ("map.npz", "source_mapped.vtu", "source.vtu", "target.vtu", "correspondence.png", "summary.json", "report.md", "landmarks_both.json")
+_REGISTER_OUTPUTS = (
+    *("params.json", "params.npz", "fitted_body.ply", "scan_cleaned.ply", "reposed_lbs.ply", "reposed_offsets.ply", "landmarks.json", "residuals.npy"),
+    *("correspondence.npz", "correspondence_fuse.npz", "correspondence_start.npz", "correspondence.png", "fit.png", "residuals.png", "reposed.png"),
+    *("summary.json", "report.md", "views/merged.ply"),
+)
+_DEMO_OUTPUTS = (
+    *_REGISTER_OUTPUTS,
+    *("truth/true_body.ply", "truth/true_params.json", "truth/scan.ply", "demo_summary.json"),  # the scan demo
+    *("source.ply", "target.ply", "error.png"),  # --match
+    *_MATCH_VOLUMES_OUTPUTS,  # --volumes
+)
+_RUN_OUTPUTS = ("run.json", "report.md")
+_BATCH_OUTPUTS = ("batch.json",)
+
+
+def _add_overwrite(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="write into a folder holding another command's results or results no run recorded (their files of this command's names are replaced; other files are kept)",
+    )
+
+
 # One function per command declares its arguments (``commands``: the subparsers it joins);
 # build_parser calls them in the order of --help.
 
@@ -550,7 +577,8 @@ def _declare_match(commands) -> None:
         help="refinement of the FUSE map on the shapes' eigenfunctions (default shells: ZoomOut held by the embedding, then smooth-shell steps; zoomout_gfe: without them, 0.4 s faster; none: the FUSE map as it is); same as --set refine.method=NAME",
     )
     _add_common(p)
-    p.set_defaults(func=cmd_match, outputs={"out": True})
+    _add_overwrite(p)
+    p.set_defaults(func=cmd_match, outputs={"out": True}, results=_MATCH_OUTPUTS)
 
 
 def _declare_match_volumes(commands) -> None:
@@ -576,7 +604,8 @@ def _declare_match_volumes(commands) -> None:
     _add_settings(p)
     _add_threads(p)
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_match_volumes, outputs={"out": True})
+    _add_overwrite(p)
+    p.set_defaults(func=cmd_match_volumes, outputs={"out": True}, results=_MATCH_VOLUMES_OUTPUTS)
 
 
 def _declare_demo(commands) -> None:
@@ -587,7 +616,8 @@ def _declare_demo(commands) -> None:
     p.add_argument("--match", action="store_true", help="instead: FUSE between two generated Anny bodies (the correspondence demo)")
     p.add_argument("--volumes", action="store_true", help="instead: FUSE between the tet volumes of two Anny bodies, scored against their known truth")
     _add_common(p)
-    p.set_defaults(func=cmd_demo, outputs={"out": True})
+    _add_overwrite(p)
+    p.set_defaults(func=cmd_demo, outputs={"out": True}, results=_DEMO_OUTPUTS)
 
 
 def _declare_register(commands) -> None:
@@ -626,7 +656,8 @@ def _declare_register(commands) -> None:
     _add_settings(p)
     _add_threads(p)
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_register, outputs={"out": True})
+    _add_overwrite(p)
+    p.set_defaults(func=cmd_register, outputs={"out": True}, results=_REGISTER_OUTPUTS)
 
 
 def _declare_run(commands) -> None:
@@ -636,7 +667,8 @@ def _declare_run(commands) -> None:
     p.add_argument("--out", required=True, help="output folder (nodes/, run.json, report.md)")
     _add_threads(p)
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_run, outputs={"out": True})
+    _add_overwrite(p)
+    p.set_defaults(func=cmd_run, outputs={"out": True}, results=_RUN_OUTPUTS)
 
 
 def _declare_batch(commands) -> None:
@@ -650,7 +682,8 @@ def _declare_batch(commands) -> None:
     p.add_argument("--scheduler", help="dask.distributed scheduler address, e.g. tcp://host:8786")
     _add_threads(p, 1, "torch threads per task (default 1; 0: torch's choice)")
     _add_common(p, engine=False)
-    p.set_defaults(func=cmd_batch, outputs={"out": True})
+    _add_overwrite(p)
+    p.set_defaults(func=cmd_batch, outputs={"out": True}, results=_BATCH_OUTPUTS)
 
 
 def _declare_stages(commands) -> None:
@@ -847,21 +880,29 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _check_outputs(args) -> None:
+def _check_outputs(args) -> list:
     """Refuse output paths that cannot be written before any work: a file where a folder goes
-    (or the reverse) otherwise fails only when the results are written, after all the computing."""
-    from fusereg.io import check_output_path
+    (or the reverse), a read-only folder, otherwise fail only when the results are written,
+    after all the computing. A command's --out folder is claimed for this run (its previous
+    run's results removed, io.claim_output_folder); returns [(folder, the folder made)]."""
+    from fusereg.io import check_output_path, claim_output_folder
 
+    claimed = []
     for dest, folder in getattr(args, "outputs", {}).items():
-        if getattr(args, dest, None):
-            check_output_path(getattr(args, dest), "--" + dest.replace("_", "-"), folder)
+        path, what = getattr(args, dest, None), "--" + dest.replace("_", "-")
+        if path and dest == "out" and getattr(args, "results", None):
+            claimed.append((path, claim_output_folder(path, args.command, args.results, what, args.overwrite)))
+        elif path:
+            check_output_path(path, what, folder)
+    return claimed
 
 
 def main(argv=None) -> int:
     args = build_parser().parse_args(argv)
     _setup(args)
+    claimed = []
     try:
-        _check_outputs(args)
+        claimed = _check_outputs(args)
         return args.func(args)
     except (FuseregError, OSError) as exc:
         # Bad input or a file that cannot be read or written: one line to act on (-v: where).
@@ -880,6 +921,11 @@ def main(argv=None) -> int:
         what = str(exc) if isinstance(exc, NodeBug) else f"{type(exc).__name__}: {exc}"
         print(f"fusereg: internal error: {what}\n(a bug in fusereg, not in your input: please report it with the traceback above)", file=sys.stderr)
         return 1
+    finally:
+        from fusereg.io import release_output_folder
+
+        for path, made in claimed:
+            release_output_folder(path, made)
 
 
 if __name__ == "__main__":

@@ -1,6 +1,6 @@
 """Errors raised at fusereg's public boundaries. Each message names the file or key and the problem."""
 
-__all__ = ["FuseregError", "ShapeError", "LandmarkError", "CheckpointError", "ConfigError"]
+__all__ = ["FuseregError", "ShapeError", "LandmarkError", "CheckpointError", "ConfigError", "OutputError"]
 
 
 class FuseregError(ValueError):
@@ -21,3 +21,8 @@ class CheckpointError(FuseregError):
 
 class ConfigError(FuseregError):
     """A configuration value that is unknown, of the wrong type or out of range."""
+
+
+class OutputError(FuseregError, OSError):
+    """An output that cannot be written (a read-only or full disk), named by the user's path; an
+    OSError too, for callers that catch those around writes."""

@@ -205,7 +205,7 @@ def test_match_writes_its_outputs(match_run):
     out, (code, _), (src, tgt) = match_run
     assert code == 0
     d = out / "first"
-    assert sorted(p.name for p in d.iterdir()) == ["correspondence.npz", "correspondence.png", "source_colored.ply", "summary.json"]
+    assert sorted(p.name for p in d.iterdir()) == [".fusereg-outputs.json", "correspondence.npz", "correspondence.png", "source_colored.ply", "summary.json"]
     with np.load(d / "correspondence.npz") as z:
         idx, dist = z["target_index"], z["distance"]
     assert idx.shape == (578,) and idx.dtype == np.int64 and dist.shape == (578,)
@@ -328,3 +328,103 @@ def test_an_unusable_output_path_is_refused_before_any_work(case, capsule_datase
     assert "Traceback" not in err
     assert not (tmp_path / "cache").exists()  # no flow was trained
     assert (tmp_path / "a_file.txt").read_text() == "keep me"
+
+
+# --- a run owns its output folder ---------------------------------------------------------------
+
+
+@pytest.fixture()
+def matched(capsule_dataset, tmp_path):
+    """argv of a tiny match (flows cached), and its output folder after a first, rendered run."""
+    argv = [*_match_argv(capsule_dataset), "--cache", str(tmp_path / "cache"), "-q", *TINY]
+    out = tmp_path / "o"
+    assert main([*argv, "--out", str(out)]) == 0
+    (out / "notes.txt").write_text("mine")  # the user's own file: never touched
+    return argv, out
+
+
+def _names(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+def test_a_failed_rerun_leaves_none_of_the_earlier_runs_files(matched, capsule_dataset, tmp_path, capsys):
+    argv, out = matched
+    assert _names(out) == [".fusereg-outputs.json", "correspondence.npz", "correspondence.png", "notes.txt", "source_colored.ply", "summary.json"]
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"landmarks": {"head": [NaN, 0, 0]}}')
+    argv = [*_match_argv(capsule_dataset, landmarks=bad), *argv[5:]]
+    assert main([*argv, "--out", str(out)]) == 2
+    assert _names(out) == [".fusereg-outputs.json", "notes.txt"]
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_an_unrendered_rerun_keeps_no_old_picture(matched):
+    argv, out = matched
+    assert main([*argv, "--out", str(out), "--no-render"]) == 0
+    assert _names(out) == [".fusereg-outputs.json", "correspondence.npz", "notes.txt", "source_colored.ply", "summary.json"]
+
+
+def test_a_folder_of_another_commands_results_is_refused_unless_overwrite(matched, capsule_dataset, capsys):
+    _, out = matched
+    argv = ["register", str(capsule_dataset / "capsule_0.off"), "--out", str(out), "-q", "--set", "train.steps=x"]
+    assert main(argv) == 2
+    assert capsys.readouterr().err == f"fusereg: error: --out {out} holds the results of fusereg match; choose another folder, or pass --overwrite to replace them\n"
+    assert "summary.json" in _names(out)  # refused before anything was removed
+    assert main([*argv, "--overwrite"]) == 2  # past the folder: the bad setting
+    assert "train.steps" in capsys.readouterr().err
+    assert _names(out) == [".fusereg-outputs.json", "notes.txt"]
+
+
+def test_results_no_run_recorded_are_refused_unless_overwrite(capsule_dataset, tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")  # an older fusereg's, or the user's: not known to be a run's
+    argv = [*_match_argv(capsule_dataset), "--set", "train.steps=x", "--out", str(out), "-q"]
+    assert main(argv) == 2
+    assert capsys.readouterr().err == (
+        f"fusereg: error: --out {out} holds results no fusereg run recorded writing (summary.json); choose another folder, "
+        "or pass --overwrite to replace them\n"
+    )
+    assert main([*argv, "--overwrite"]) == 2 and not (out / "summary.json").exists()
+
+
+def test_a_failed_run_into_a_new_folder_leaves_no_folder(capsule_dataset, tmp_path):
+    assert main([*_match_argv(capsule_dataset), "--set", "train.steps=x", "--out", str(tmp_path / "new" / "o"), "-q"]) == 2
+    assert not (tmp_path / "new").exists()
+
+
+def _unwritable(tmp_path) -> Path:
+    # root writes into a 0555 folder; /sys refuses everyone.
+    if os.geteuid() == 0:
+        return Path("/sys/kernel")
+    folder = tmp_path / "ro"
+    folder.mkdir(mode=0o555)
+    return folder
+
+
+def test_an_unwritable_out_folder_is_refused_before_any_work(capsule_dataset, tmp_path, capsys):
+    out = _unwritable(tmp_path)
+    assert main([*_match_argv(capsule_dataset), "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"fusereg: error: --out {out}: cannot write there (") and err.endswith("); choose a writable folder\n")
+    assert not (tmp_path / "cache").exists()
+
+
+def test_a_failed_write_names_the_users_file_not_a_temporary_one(capsule_dataset, tmp_path):
+    # A file-size limit fails the writes as a full disk does (EFBIG instead of ENOSPC).
+    import resource
+    import signal
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+    out = tmp_path / "o"
+    code = "import sys; from fusereg.cli import main; sys.exit(main())"
+    cmd = [sys.executable, "-c", code, *_match_argv(capsule_dataset), "--no-cache", "--out", str(out), "-q", *TINY]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, preexec_fn=limit, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 2, proc.stderr
+    line = proc.stderr.strip()
+    assert line.startswith(f"fusereg: error: {out}/") and ": cannot write it (File too large)" in line, line
+    assert ".tmp" not in line and "\n" not in line
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp") or ".tmp." in p.name]

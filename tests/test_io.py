@@ -113,3 +113,20 @@ def test_require_file_tells_what_the_path_is(tmp_path):
         with pytest.raises(FuseregError) as exc:
             require_file(path)
         assert str(exc.value) == f"{path}: is not a regular file (a device, pipe or socket); give a file"
+
+
+def test_a_claim_removes_only_listed_files_inside_the_folder(tmp_path):
+    from fusereg.io import OUTPUTS_MARKER, claim_output_folder
+
+    out = tmp_path / "out"
+    assert claim_output_folder(out, "match", ["a.npz", "sub/b.ply"]) == out
+    (out / "sub").mkdir()
+    for name in ("a.npz", "sub/b.ply", "mine.txt"):
+        (out / name).write_text("x")
+    (tmp_path / "outside.txt").write_text("keep")
+    # A marker is a file anyone can edit: names outside the folder are never removed.
+    (out / OUTPUTS_MARKER).write_text(json.dumps({"command": "match", "outputs": ["a.npz", "sub/b.ply", "../outside.txt", str(tmp_path / "outside.txt")]}))
+    assert claim_output_folder(out, "match", ["a.npz"]) is None
+    assert sorted(p.name for p in out.rglob("*")) == [OUTPUTS_MARKER, "mine.txt", "sub"]
+    assert (tmp_path / "outside.txt").read_text() == "keep"
+    assert json.loads((out / OUTPUTS_MARKER).read_text()) == {"command": "match", "outputs": ["a.npz"]}
