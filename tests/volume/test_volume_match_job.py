@@ -161,3 +161,21 @@ def test_a_bad_target_landmarks_file_is_named_and_nothing_is_left_behind(boxes, 
     assert err.startswith("fusereg: error: ") and err.count("\n") == 1
     assert f"{tmp_path / 'b_lm.json'}: landmark 'head_top' is point {table['landmarks']['head_top']}, which is not on the shape's boundary" in err
     assert "landmarks_both" not in err and not (tmp_path / "o" / "landmarks_both.json").exists()
+
+
+def test_a_failed_rerun_into_the_same_folder_leaves_no_earlier_map(boxes, tmp_path, capsys):
+    # The rerun wrote no map.npz (as a failed map must not), but the first run's stayed beside it.
+    from fusereg.cli import main
+
+    root, _, _ = boxes
+    table = json.loads((root / "landmarks.json").read_text())
+    hands = table["shapes"]["box_b"]["landmarks"]
+    hands["right_hand"], hands["left_hand"] = hands["left_hand"], hands["right_hand"]
+    (tmp_path / "swapped.json").write_text(json.dumps(table))
+    sets = [a for k, v in {**{f"train.{k}": v for k, v in TINY[0]["train"].items()}, **{f"arch.{k}": v for k, v in TINY[0]["arch"].items()}}.items() for a in ("--set", f"{k}={v}")]
+    argv = ["match-volumes", str(root / "box_a.vtu"), str(root / "box_b.vtu"), "--out", str(tmp_path / "o"), "--no-render", "-q", *sets]
+    assert main([*argv, "--landmarks", str(root / "landmarks.json")]) == 0
+    assert (tmp_path / "o" / "map.npz").is_file() and (tmp_path / "o" / "source_mapped.vtu").is_file()
+    assert main([*argv, "--landmarks", str(tmp_path / "swapped.json")]) == 3
+    assert not (tmp_path / "o" / "map.npz").exists() and not (tmp_path / "o" / "source_mapped.vtu").exists()
+    assert json.loads((tmp_path / "o" / "summary.json").read_text())["status"] == "failed"
