@@ -11,7 +11,9 @@ fusereg stages | fusereg graph PIPELINE
 Exit codes: 0 done; 2 bad input, a one-line "fusereg: error:" naming the file or key (``-v`` adds
 the traceback); 1 a bug, always with its traceback; 3 ``register``/``demo``: an implausible fit,
 ``match-volumes``: an implausible map;
-130 interrupted. Output paths are checked before any work.
+130 interrupted. Output paths are checked before any work; a command's --out folder is claimed
+for the run (io.claim_output_folder: the previous run's results removed, another command's refused
+unless --overwrite).
 """
 
 from __future__ import annotations

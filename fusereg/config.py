@@ -8,6 +8,7 @@ values echoed in messages are cut to :data:`SHOWN_CHARS` characters.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import typing
 from collections.abc import Collection, Iterable
 from pathlib import Path
@@ -118,6 +119,7 @@ def _json_mapping(text: str, path: Path):
         raise ConfigError(f"{path}: cannot parse ({exc})") from None
 
 
+@functools.lru_cache(maxsize=None)
 def _strict_loader():
     """A ``yaml.SafeLoader`` that refuses a key given twice in one mapping (YAML keeps the last
     without a word) and aliases (they expand without limit: a billion-laughs file is a few lines)."""
