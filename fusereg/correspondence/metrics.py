@@ -39,9 +39,14 @@ def max_pairwise_distance(points: np.ndarray) -> float:
         hull = points[ConvexHull(points).vertices]
     except QhullError:  # flat or degenerate input: every point is a candidate
         hull = points
-    if len(hull) > 20000:
-        raise ValueError(f"convex hull has {len(hull)} vertices; too many for an exact diameter")
-    return float(pdist(hull).max()) if len(hull) > 1 else 0.0
+    if len(hull) <= 20000:
+        return float(pdist(hull).max()) if len(hull) > 1 else 0.0
+    # Points all on a sphere are all hull vertices: the same maximum in row blocks of bounded
+    # memory (about 160 MB), instead of one n^2 / 2 table.
+    from scipy.spatial.distance import cdist
+
+    block = max(1, 20_000_000 // len(hull))
+    return float(max(cdist(hull[i : i + block], hull[i:]).max() for i in range(0, len(hull), block)))
 
 
 def euclidean_errors(pred, gt, target_points: np.ndarray, normalizer: float | None = None) -> np.ndarray:

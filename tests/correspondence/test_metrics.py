@@ -167,3 +167,11 @@ def test_energy_with_given_edges(sphere):
     # between two shapes: mapping a mesh onto a scaled copy of itself
     big = TriangleMesh(sphere.vertices * 3.0, sphere.faces)
     assert dirichlet_energy(np.arange(n), sphere, big.vertices, edges) == pytest.approx(9.0)
+
+
+def test_max_pairwise_distance_of_points_all_on_a_sphere():
+    # Every point of a sphere is a hull vertex: 30k of them raised ValueError (a bug's traceback).
+    pts = np.random.default_rng(0).normal(size=(30000, 3))
+    pts /= np.linalg.norm(pts, axis=1, keepdims=True)
+    d = max_pairwise_distance(pts)
+    assert 1.99 < d <= 2.0 + 1e-12
