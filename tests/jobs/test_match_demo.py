@@ -16,7 +16,7 @@ def test_demo_writes_its_report(anny_body, tmp_path, capsys):
     out = tmp_path / "demo"
     code = main(["demo", "--match", "--out", str(out), "--seed", "1", "--cache", str(tmp_path / "cache"), "-q", *TINY])
     assert code == 0
-    names = {p.name for p in out.iterdir()}
+    names = {p.name for p in out.iterdir()} - {".fusereg-outputs.json"}  # the run's claim on its folder
     bodies = {"source.ply", "target.ply", "landmarks.json"}
     assert names == bodies | {"correspondence.npz", "correspondence.png", "error.png", "summary.json", "report.md"}
     summary = json.loads((out / "summary.json").read_text())
