@@ -112,6 +112,82 @@ def test_config_file(capsule_dataset, tmp_path, capsys):
     assert config["train"]["steps"] == 7 and config["train"]["pool_size"] == 2000 and config["arch"]["width"] == 8
 
 
+def test_a_settings_file_with_a_key_given_twice_is_refused(capsule_dataset, tmp_path, capsys):
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text("train:\n  steps: 10\n  steps: 20\n")
+    argv = ["match", str(capsule_dataset / "capsule_0.off"), str(capsule_dataset / "capsule_1.off"), "--landmarks", str(capsule_dataset / "landmarks.json")]
+    assert main([*argv, "--config", str(cfg), "--out", str(tmp_path / "o"), "-q"]) == 2
+    assert capsys.readouterr().err == f"fusereg: error: {cfg}: line 3: key 'steps' given twice in one mapping (only the last would count); remove one\n"
+
+
+@pytest.mark.parametrize("command", ["match", "register"])
+def test_an_int_setting_out_of_range_is_refused_before_any_work(command, capsule_dataset, tmp_path, capsys):
+    src, tgt, lm = (str(capsule_dataset / n) for n in ("capsule_0.off", "capsule_1.off", "landmarks.json"))
+    argv = ["match", src, tgt, "--landmarks", lm] if command == "match" else ["register", src]
+    assert main([*argv, "--set", "train.steps=99999999999999999999", "--out", str(tmp_path / "o"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("fusereg: error: ") and err.count("\n") == 1 and "Traceback" not in err
+    assert "train.steps: 99999999999999999999 is out of range; integers in settings lie within ±4294967295" in err
+
+
+def _match_argv(ds, source=None, landmarks=None):
+    source = source or ds / "capsule_0.off"
+    return ["match", str(source), str(ds / "capsule_1.off"), "--landmarks", str(landmarks or ds / "landmarks.json")]
+
+
+@pytest.mark.parametrize("what", ["directory", "fifo", "device"])
+@pytest.mark.parametrize("role", ["source", "landmarks"])
+def test_an_input_that_is_not_a_regular_file_says_what_it_is(what, role, capsule_dataset, tmp_path, capsys):
+    if what == "fifo":
+        os.mkfifo(tmp_path / "fifo")  # reading it would block until a writer came
+    path = {"directory": tmp_path, "fifo": tmp_path / "fifo", "device": Path("/dev/zero")}[what]
+    argv = _match_argv(capsule_dataset, **{role: path})
+    assert main([*argv, "--out", str(tmp_path / "o"), "-q"]) == 2
+    said = "is a directory, not a file" if what == "directory" else "is not a regular file (a device, pipe or socket); give a file"
+    assert capsys.readouterr().err == f"fusereg: error: {path}: {said}\n"
+
+
+@pytest.mark.parametrize(
+    "content, said",
+    [
+        ('{"landmarks": {"head": [NaN, 0, 0]}}', "landmark 'head' is not a position of three finite numbers: [nan, 0, 0]"),
+        (bytes(range(256)), "not a JSON text file (it does not read as UTF-8 text); give a JSON file"),
+    ],
+)
+def test_landmarks_that_are_nan_or_binary_are_one_line_errors(content, said, capsule_dataset, tmp_path, capsys):
+    path = tmp_path / "lm.json"
+    path.write_bytes(content if isinstance(content, bytes) else content.encode())
+    assert main([*_match_argv(capsule_dataset, landmarks=path), "--out", str(tmp_path / "o"), "-q"]) == 2
+    assert capsys.readouterr().err == f"fusereg: error: {path}: {said}\n"
+
+
+@pytest.mark.parametrize("command", ["match-volumes", "register", "run", "batch"])
+@pytest.mark.parametrize("value", ["-3", "two"])
+def test_a_negative_thread_count_is_refused_by_the_parser(command, value, tmp_path, capsys):
+    argv = {"match-volumes": ["match-volumes", "a.vtu", "b.vtu"], "register": ["register", "s.ply"], "run": ["run", "match_meshes"]}
+    argv["batch"] = ["batch", "match_meshes", "--inputs", "*.ply"]
+    with pytest.raises(SystemExit) as exc:
+        main([*argv[command], "--threads", value, "--out", str(tmp_path / "o")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert err.splitlines()[-1].endswith(f"error: argument --threads: {value!r} is not a thread count: give 1 or more (0: torch's choice)")
+    assert "Traceback" not in err and not (tmp_path / "o").exists()
+
+
+def test_zero_threads_means_torchs_choice():
+    args = build_parser().parse_args(["register", "s.ply", "--threads", "0", "--out", "o"])
+    assert args.threads == 0
+
+
+@pytest.mark.parametrize("key", ["verdict.max_flipped", "verdict.verdict.max_flipped"])
+def test_the_readmes_verdict_key_sets_match_volumes_verdict(key, capsys):
+    # The README writes verdict.max_flipped; the node 'verdict' holds it in its section 'verdict'.
+    assert main(["graph", "match_volumes", "--set", f"{key}=0.3", "-v"]) == 0
+    assert "verdict = VerdictConfig(max_flipped=0.3, max_landmark_error=0.1" in capsys.readouterr().out
+    readme = (Path(__file__).resolve().parents[1] / "README.md").read_text()
+    assert "`--set verdict.max_flipped=0.3`" in readme and "verdict.verdict." not in readme
+
+
 # --- fusereg match -----------------------------------------------------------------------------
 
 
@@ -129,7 +205,7 @@ def test_match_writes_its_outputs(match_run):
     out, (code, _), (src, tgt) = match_run
     assert code == 0
     d = out / "first"
-    assert sorted(p.name for p in d.iterdir()) == ["correspondence.npz", "correspondence.png", "source_colored.ply", "summary.json"]
+    assert sorted(p.name for p in d.iterdir()) == [".fusereg-outputs.json", "correspondence.npz", "correspondence.png", "source_colored.ply", "summary.json"]
     with np.load(d / "correspondence.npz") as z:
         idx, dist = z["target_index"], z["distance"]
     assert idx.shape == (578,) and idx.dtype == np.int64 and dist.shape == (578,)
@@ -252,3 +328,103 @@ def test_an_unusable_output_path_is_refused_before_any_work(case, capsule_datase
     assert "Traceback" not in err
     assert not (tmp_path / "cache").exists()  # no flow was trained
     assert (tmp_path / "a_file.txt").read_text() == "keep me"
+
+
+# --- a run owns its output folder ---------------------------------------------------------------
+
+
+@pytest.fixture()
+def matched(capsule_dataset, tmp_path):
+    """argv of a tiny match (flows cached), and its output folder after a first, rendered run."""
+    argv = [*_match_argv(capsule_dataset), "--cache", str(tmp_path / "cache"), "-q", *TINY]
+    out = tmp_path / "o"
+    assert main([*argv, "--out", str(out)]) == 0
+    (out / "notes.txt").write_text("mine")  # the user's own file: never touched
+    return argv, out
+
+
+def _names(folder: Path) -> list[str]:
+    return sorted(p.name for p in folder.iterdir())
+
+
+def test_a_failed_rerun_leaves_none_of_the_earlier_runs_files(matched, capsule_dataset, tmp_path, capsys):
+    argv, out = matched
+    assert _names(out) == [".fusereg-outputs.json", "correspondence.npz", "correspondence.png", "notes.txt", "source_colored.ply", "summary.json"]
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"landmarks": {"head": [NaN, 0, 0]}}')
+    argv = [*_match_argv(capsule_dataset, landmarks=bad), *argv[5:]]
+    assert main([*argv, "--out", str(out)]) == 2
+    assert _names(out) == [".fusereg-outputs.json", "notes.txt"]
+    assert (out / "notes.txt").read_text() == "mine"
+
+
+def test_an_unrendered_rerun_keeps_no_old_picture(matched):
+    argv, out = matched
+    assert main([*argv, "--out", str(out), "--no-render"]) == 0
+    assert _names(out) == [".fusereg-outputs.json", "correspondence.npz", "notes.txt", "source_colored.ply", "summary.json"]
+
+
+def test_a_folder_of_another_commands_results_is_refused_unless_overwrite(matched, capsule_dataset, capsys):
+    _, out = matched
+    argv = ["register", str(capsule_dataset / "capsule_0.off"), "--out", str(out), "-q", "--set", "train.steps=x"]
+    assert main(argv) == 2
+    assert capsys.readouterr().err == f"fusereg: error: --out {out} holds the results of fusereg match; choose another folder, or pass --overwrite to replace them\n"
+    assert "summary.json" in _names(out)  # refused before anything was removed
+    assert main([*argv, "--overwrite"]) == 2  # past the folder: the bad setting
+    assert "train.steps" in capsys.readouterr().err
+    assert _names(out) == [".fusereg-outputs.json", "notes.txt"]
+
+
+def test_results_no_run_recorded_are_refused_unless_overwrite(capsule_dataset, tmp_path, capsys):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "summary.json").write_text("{}")  # an older fusereg's, or the user's: not known to be a run's
+    argv = [*_match_argv(capsule_dataset), "--set", "train.steps=x", "--out", str(out), "-q"]
+    assert main(argv) == 2
+    assert capsys.readouterr().err == (
+        f"fusereg: error: --out {out} holds results no fusereg run recorded writing (summary.json); choose another folder, "
+        "or pass --overwrite to replace them\n"
+    )
+    assert main([*argv, "--overwrite"]) == 2 and not (out / "summary.json").exists()
+
+
+def test_a_failed_run_into_a_new_folder_leaves_no_folder(capsule_dataset, tmp_path):
+    assert main([*_match_argv(capsule_dataset), "--set", "train.steps=x", "--out", str(tmp_path / "new" / "o"), "-q"]) == 2
+    assert not (tmp_path / "new").exists()
+
+
+def _unwritable(tmp_path) -> Path:
+    # root writes into a 0555 folder; /sys refuses everyone.
+    if os.geteuid() == 0:
+        return Path("/sys/kernel")
+    folder = tmp_path / "ro"
+    folder.mkdir(mode=0o555)
+    return folder
+
+
+def test_an_unwritable_out_folder_is_refused_before_any_work(capsule_dataset, tmp_path, capsys):
+    out = _unwritable(tmp_path)
+    assert main([*_match_argv(capsule_dataset), "--cache", str(tmp_path / "cache"), "--out", str(out), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"fusereg: error: --out {out}: cannot write there (") and err.endswith("); choose a writable folder\n")
+    assert not (tmp_path / "cache").exists()
+
+
+def test_a_failed_write_names_the_users_file_not_a_temporary_one(capsule_dataset, tmp_path):
+    # A file-size limit fails the writes as a full disk does (EFBIG instead of ENOSPC).
+    import resource
+    import signal
+
+    def limit():
+        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
+        resource.setrlimit(resource.RLIMIT_FSIZE, (20_000, 20_000))
+
+    out = tmp_path / "o"
+    code = "import sys; from fusereg.cli import main; sys.exit(main())"
+    cmd = [sys.executable, "-c", code, *_match_argv(capsule_dataset), "--no-cache", "--out", str(out), "-q", *TINY]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600, preexec_fn=limit, cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 2, proc.stderr
+    line = proc.stderr.strip()
+    assert line.startswith(f"fusereg: error: {out}/") and ": cannot write it (File too large)" in line, line
+    assert ".tmp" not in line and "\n" not in line
+    assert not [p for p in out.iterdir() if p.name.endswith(".tmp") or ".tmp." in p.name]
