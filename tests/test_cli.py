@@ -65,7 +65,7 @@ def test_bench_match_prints_the_table(capsule_dataset, tmp_path, capsys):
     code = main([*args, "-q", *TINY])
     assert code == 0
     out = capsys.readouterr().out
-    assert out.splitlines()[0].split() == ["method", "eucl", "geod", "coverage", "dirichlet", "map_s"]
+    assert out.splitlines()[0].split() == ["method", "eucl", "geod", "coverage", "dirichlet", "map_s", "pass_share"]
     assert out.splitlines()[1].startswith("knn")
     assert "pairs 1, shapes 2" in out
 
@@ -205,7 +205,7 @@ def test_match_writes_its_outputs(match_run):
     out, (code, _), (src, tgt) = match_run
     assert code == 0
     d = out / "first"
-    assert sorted(p.name for p in d.iterdir()) == [".fusereg-outputs.json", "correspondence.npz", "correspondence.png", "source_colored.ply", "summary.json"]
+    assert sorted(p.name for p in d.iterdir()) == [".fusereg-outputs.json", "correspondence.npz", "correspondence.png", "report.md", "source_colored.ply", "summary.json"]
     with np.load(d / "correspondence.npz") as z:
         idx, dist = z["target_index"], z["distance"]
     assert idx.shape == (578,) and idx.dtype == np.int64 and dist.shape == (578,)
@@ -222,7 +222,8 @@ def test_match_writes_its_outputs(match_run):
     assert summary["flows_cached"] == {"source": False, "target": False}
     assert summary["config"]["train"]["steps"] == 50
     assert summary["versions"]["fusereg"] == __version__
-    assert set(summary["outputs"]) == {"correspondence", "source_colored", "picture", "summary"}
+    assert set(summary["outputs"]) == {"correspondence", "source_colored", "picture", "report", "summary"}
+    assert summary["status"] == "ok" and (d / "report.md").read_text().splitlines()[2].startswith("**Verdict: plausible**")
     assert summary["timings_s"]["render"] > 0
 
 
@@ -349,7 +350,7 @@ def _names(folder: Path) -> list[str]:
 
 def test_a_failed_rerun_leaves_none_of_the_earlier_runs_files(matched, capsule_dataset, tmp_path, capsys):
     argv, out = matched
-    assert _names(out) == [".fusereg-outputs.json", "correspondence.npz", "correspondence.png", "notes.txt", "source_colored.ply", "summary.json"]
+    assert _names(out) == [".fusereg-outputs.json", "correspondence.npz", "correspondence.png", "notes.txt", "report.md", "source_colored.ply", "summary.json"]
     bad = tmp_path / "bad.json"
     bad.write_text('{"landmarks": {"head": [NaN, 0, 0]}}')
     argv = [*_match_argv(capsule_dataset, landmarks=bad), *argv[5:]]
@@ -361,7 +362,7 @@ def test_a_failed_rerun_leaves_none_of_the_earlier_runs_files(matched, capsule_d
 def test_an_unrendered_rerun_keeps_no_old_picture(matched):
     argv, out = matched
     assert main([*argv, "--out", str(out), "--no-render"]) == 0
-    assert _names(out) == [".fusereg-outputs.json", "correspondence.npz", "notes.txt", "source_colored.ply", "summary.json"]
+    assert _names(out) == [".fusereg-outputs.json", "correspondence.npz", "notes.txt", "report.md", "source_colored.ply", "summary.json"]
 
 
 def test_a_folder_of_another_commands_results_is_refused_unless_overwrite(matched, capsule_dataset, capsys):
