@@ -55,7 +55,7 @@ from fusereg.landmarks.format import Landmarks
 from fusereg.progress import progress
 from fusereg.shapes import PointCloud, TriangleMesh
 
-__all__ = ["REPRESENTATIONS", "DEFAULT_REPRESENTATIONS", "CrossOptions", "Represented", "represent", "prepare_represented", "run_cross_benchmark", "format_cross_table"]
+__all__ = ["REPRESENTATIONS", "DEFAULT_REPRESENTATIONS", "CrossOptions", "Represented", "represent", "select_pairs", "load_meshes", "prepare_represented", "run_cross_benchmark", "format_cross_table"]
 
 log = logging.getLogger(__name__)
 
@@ -161,12 +161,25 @@ def remesh(mesh: TriangleMesh, name: str | None = None) -> TriangleMesh:
     return TriangleMesh(np.asarray(m.vertices, dtype=np.float64), np.asarray(m.triangles, dtype=np.int64), name=name or f"{mesh.name}_remesh")
 
 
-def _select_pairs(dataset: Dataset, names: list[str], opts: CrossOptions) -> list[tuple[str, str]]:
+def select_pairs(dataset: Dataset, names: list[str], count: int = 0, seed: int = 0) -> list[tuple[str, str]]:
+    """The dataset's pairs among ``names``: all, or a subset of ``count`` drawn with ``seed``."""
     pairs = [(a, b) for a, b in dataset.pairs() if a in names and b in names]
-    if 0 < opts.pairs < len(pairs):
-        rng = np.random.default_rng(opts.seed)
-        pairs = [pairs[i] for i in sorted(rng.choice(len(pairs), opts.pairs, replace=False))]
+    if 0 < count < len(pairs):
+        rng = np.random.default_rng(seed)
+        pairs = [pairs[i] for i in sorted(rng.choice(len(pairs), count, replace=False))]
     return pairs
+
+
+def load_meshes(dataset: Dataset, pairs: list[tuple[str, str]], bench: str) -> dict:
+    """Name -> (mesh, landmarks) of every shape in ``pairs``, all read (and refused) before any
+    work; a shape that is not a mesh is refused, since ``bench`` builds the others from it."""
+    meshes = {}
+    for name in sorted({n for p in pairs for n in p}, key=dataset.names.index):
+        shape, lm = dataset.load(name)
+        if not isinstance(shape, TriangleMesh):
+            raise ConfigError(f"{dataset.root}: {name} is not a mesh; {bench} builds the cloud and the SDF from each shape's mesh")
+        meshes[name] = (shape, lm)
+    return meshes
 
 
 def prepare_represented(meshes: dict, opts: CrossOptions, config: FuseConfig, cache: FlowCache | None, show_progress: bool):
@@ -282,15 +295,9 @@ def run_cross_benchmark(
     import torch
 
     names = list(dataset.names[: opts.max_shapes] if opts.max_shapes else dataset.names)
-    pairs = _select_pairs(dataset, names, opts)
-    needed = sorted({n for p in pairs for n in p}, key=dataset.names.index)
-    meshes = {}
-    for name in needed:  # every file read (and refused) before any work
-        shape, lm = dataset.load(name)
-        if not isinstance(shape, TriangleMesh):
-            raise ConfigError(f"{dataset.root}: {name} is not a mesh; bench cross builds the cloud and the SDF from each shape's mesh")
-        meshes[name] = (shape, lm)
-    log.info("%d pairs over %d shapes, %s, torch threads %d", len(pairs), len(needed), ", ".join(opts.representations), torch.get_num_threads())
+    pairs = select_pairs(dataset, names, opts.pairs, opts.seed)
+    meshes = load_meshes(dataset, pairs, "bench cross")
+    log.info("%d pairs over %d shapes, %s, torch threads %d", len(pairs), len(meshes), ", ".join(opts.representations), torch.get_num_threads())
     represented, prepared, bases, timings = prepare_represented(meshes, opts, config, cache, show_progress)
     rows = _score(dataset, meshes, pairs, represented, prepared, bases, opts, config, show_progress)
     return {

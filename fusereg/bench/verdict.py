@@ -32,7 +32,7 @@ import time
 
 import numpy as np
 
-from fusereg.bench.cross import REPRESENTATIONS, CrossOptions, prepare_represented
+from fusereg.bench.cross import REPRESENTATIONS, CrossOptions, load_meshes, prepare_represented, select_pairs
 from fusereg.correspondence.maps import Embedded, match
 from fusereg.correspondence.metrics import euclidean_errors, max_pairwise_distance
 from fusereg.correspondence.refine import refine_correspondence
@@ -46,7 +46,6 @@ from fusereg.geometry.differential import outward_normals
 from fusereg.jobs.match import software_versions
 from fusereg.landmarks.format import Landmarks
 from fusereg.progress import progress
-from fusereg.shapes import TriangleMesh
 
 __all__ = ["PLANTINGS", "VerdictBenchOptions", "plant", "PermutedFlow", "run_verdict_benchmark", "format_verdict_table"]
 
@@ -217,17 +216,8 @@ def run_verdict_benchmark(
     unknown = [n for n in names if n not in dataset.names]
     if unknown:
         raise ConfigError(f"{dataset.root}: no shapes named {unknown}; it has {', '.join(dataset.names)}")
-    pairs = [(a, b) for a, b in dataset.pairs() if a in names and b in names]
-    if 0 < opts.pairs < len(pairs):
-        rng = np.random.default_rng(opts.seed)
-        pairs = [pairs[i] for i in sorted(rng.choice(len(pairs), opts.pairs, replace=False))]
-    needed = sorted({n for p in pairs for n in p}, key=dataset.names.index)
-    meshes = {}
-    for name in needed:  # every file read (and refused) before any work
-        shape, lm = dataset.load(name)
-        if not isinstance(shape, TriangleMesh):
-            raise ConfigError(f"{dataset.root}: {name} is not a mesh; bench verdict builds the cloud and the SDF from each shape's mesh")
-        meshes[name] = (shape, lm)
+    pairs = select_pairs(dataset, names, opts.pairs, opts.seed)
+    meshes = load_meshes(dataset, pairs, "bench verdict")
     methods = (f"fuse_{config.refine.method}",) if config.refine.enabled else ("fuse",)
     cross = CrossOptions(representations=opts.representations, methods=methods, seed=opts.seed, cloud_points=opts.cloud_points, sdf_spacing=opts.sdf_spacing)
     represented, prepared, bases, timings = prepare_represented(meshes, cross, config, cache, show_progress)
@@ -235,7 +225,7 @@ def run_verdict_benchmark(
     return {
         "dataset": str(dataset.root),
         "config": config.to_dict(),
-        "options": dataclasses.asdict(opts) | {"names": needed},
+        "options": dataclasses.asdict(opts) | {"names": list(meshes)},
         "versions": software_versions(),
         "shapes": {f"{n}:{k}": v for (n, k), v in timings.items()},
         "rows": rows,

@@ -127,20 +127,24 @@ class MapVerdict:
         return out
 
 
+def _neighbourhoods(source_points, mapped_points, neighbours: int, samples: int, seed: int):
+    """Round ``samples`` source points drawn with ``seed``: their ids, and their ``neighbours``
+    nearest source points and those points' images, each centred: (ids, x, y), x and y (n, k, 3)."""
+    from scipy.spatial import cKDTree
+
+    src = np.asarray(source_points, dtype=np.float64)
+    dst = np.asarray(mapped_points, dtype=np.float64)
+    ids = np.random.default_rng(seed).choice(len(src), min(samples, len(src)), replace=False)
+    _, nb = cKDTree(src).query(src[ids], k=min(neighbours, len(src)))
+    return ids, src[nb] - src[nb].mean(axis=1, keepdims=True), dst[nb] - dst[nb].mean(axis=1, keepdims=True)
+
+
 def orientation_flips(source_points: np.ndarray, mapped_points: np.ndarray, neighbours: int = 32, samples: int = 2000, seed: int = 0) -> float:
     """Share of source neighbourhoods (``neighbours`` nearest points round ``samples`` points
     drawn with ``seed``) whose least-squares linear map onto their matches ``mapped_points``
     (N, 3), the image of each source point) has a negative determinant. For solids: a surface's
     flat neighbourhoods have no 3-D orientation of their own."""
-    from scipy.spatial import cKDTree
-
-    src = np.asarray(source_points, dtype=np.float64)
-    dst = np.asarray(mapped_points, dtype=np.float64)
-    rng = np.random.default_rng(seed)
-    ids = rng.choice(len(src), min(samples, len(src)), replace=False)
-    _, nb = cKDTree(src).query(src[ids], k=min(neighbours, len(src)))
-    x = src[nb] - src[nb].mean(axis=1, keepdims=True)
-    y = dst[nb] - dst[nb].mean(axis=1, keepdims=True)
+    ids, x, y = _neighbourhoods(source_points, mapped_points, neighbours, samples, seed)
     xtx = np.einsum("nki,nkj->nij", x, x)
     xty = np.einsum("nki,nkj->nij", x, y)
     # A neighbourhood whose matches collapse onto a point or a plane has no orientation: it is
@@ -206,15 +210,7 @@ def tangent_orientation_flips(
     mirror (a left/right swap) reverses it. A reversal counts when the determinant is below
     ``-min_ratio`` times the map's squared size (half its squared Frobenius norm), so a
     neighbourhood collapsed onto a point or a line, which has no orientation, does not."""
-    from scipy.spatial import cKDTree
-
-    src = np.asarray(source_points, dtype=np.float64)
-    dst = np.asarray(mapped_points, dtype=np.float64)
-    rng = np.random.default_rng(seed)
-    ids = rng.choice(len(src), min(samples, len(src)), replace=False)
-    _, nb = cKDTree(src).query(src[ids], k=min(neighbours, len(src)))
-    x = src[nb] - src[nb].mean(axis=1, keepdims=True)
-    y = dst[nb] - dst[nb].mean(axis=1, keepdims=True)
+    ids, x, y = _neighbourhoods(source_points, mapped_points, neighbours, samples, seed)
     sa, sb = _tangent_frames(np.asarray(source_normals, dtype=np.float64)[ids])
     ta, tb = _tangent_frames(np.asarray(mapped_normals, dtype=np.float64)[ids])
     x2 = np.stack([np.einsum("nki,ni->nk", x, sa), np.einsum("nki,ni->nk", x, sb)], axis=2)
