@@ -140,7 +140,7 @@ def test_point_clouds_embed_too(ellipsoid, small_config):
 def test_fuse_config_default_sections():
     config = FuseConfig()
     assert set(config.to_dict()) == {"embedding", "arch", "train", "ode", "refine", "verdict"}
-    assert FuseConfig.from_dict({"verdict": {"max_residual": 0.2}}).verdict.max_residual == 0.2
+    assert FuseConfig.from_dict({"verdict": {"residual_far": 0.5}}).verdict.residual_far == 0.5
 
 
 def test_a_cached_flow_of_another_key_is_retrained(ellipsoid, small_config, tmp_path, caplog):

@@ -196,7 +196,7 @@ def _summary(rows: list[dict], opts: VerdictBenchOptions) -> dict:
         mine = [r for r in rows if r["planting"] == p]
         measures[p] = {
             key: [round(float(q), 4) for q in np.quantile([r[key] for r in mine if r.get(key) is not None], (0.0, 0.05, 0.5, 0.95, 1.0))]
-            for key in ("flipped_share", "residual", "target_chirality", "landmark_error_max", "coverage", "error")
+            for key in ("flipped_share", "residual", "far_residual_share", "target_chirality", "landmark_error_max", "coverage", "error")
             if any(r.get(key) is not None for r in mine)
         }
     summary["measures"] = measures

@@ -30,6 +30,7 @@ __all__ = [
     "MapVerdict",
     "orientation_flips",
     "tangent_orientation_flips",
+    "embedding_residuals",
     "embedding_residual",
     "judge_volume_map",
     "labelling_chirality",
@@ -51,8 +52,9 @@ class VerdictConfig:
         seed: which ones.
         max_surface_flipped: largest share of surface neighbourhoods whose tangent orientation
             a surface map may reverse (:func:`tangent_orientation_flips`).
-        max_residual: largest mean embedding residual of a surface map
-            (:func:`embedding_residual`, in GFE units).
+        residual_far: an embedding residual (:func:`embedding_residuals`, GFE units: about
+            0.8 m of geodesic disagreement on an adult) that no right match leaves.
+        max_far_residual: largest share of a surface map's points beyond ``residual_far``.
         min_coverage: smallest share of the target's points a surface map may reach (0: off).
         chirality_margin: two labellings' handedness (:func:`labelling_chirality`: +1 right,
             -1 mirrored) disagree when they are of opposite signs, each beyond this.
@@ -64,7 +66,8 @@ class VerdictConfig:
     samples: int = 2000
     seed: int = 0
     max_surface_flipped: float = 0.22
-    max_residual: float = 0.20
+    residual_far: float = 0.6
+    max_far_residual: float = 0.025
     min_coverage: float = 0.0
     chirality_margin: float = 0.1
 
@@ -75,10 +78,10 @@ class VerdictConfig:
             raise ConfigError(f"verdict.max_landmark_error must be > 0, got {self.max_landmark_error}")
         if not 0 <= self.chirality_margin < 1:
             raise ConfigError(f"verdict.chirality_margin must lie in [0, 1), got {self.chirality_margin}")
-        if not 0 < self.max_surface_flipped < 1 or not self.max_residual > 0 or not 0 <= self.min_coverage < 1:
+        if not 0 < self.max_surface_flipped < 1 or not self.residual_far > 0 or not 0 < self.max_far_residual < 1 or not 0 <= self.min_coverage < 1:
             raise ConfigError(
-                "verdict.max_surface_flipped must lie in (0, 1), max_residual be > 0 and min_coverage in [0, 1); got "
-                f"{self.max_surface_flipped}, {self.max_residual} and {self.min_coverage}"
+                "verdict.max_surface_flipped and max_far_residual must lie in (0, 1), residual_far be > 0 and min_coverage in [0, 1); got "
+                f"{self.max_surface_flipped}, {self.max_far_residual}, {self.residual_far} and {self.min_coverage}"
             )
         if self.neighbours < 4 or self.samples < 1:
             raise ConfigError(f"verdict.neighbours must be >= 4 and samples >= 1, got {self.neighbours} and {self.samples}")
@@ -95,6 +98,7 @@ class MapVerdict:
             a share of the target's extent.
         reasons: one sentence per failed check (empty when plausible).
         residual: a surface map's mean embedding residual (None for volumes).
+        far_residual_share: share of its points whose residual exceeds ``residual_far``.
         coverage: share of the target's points a surface map reaches (None for volumes).
         chirality: "source" / "target" -> handedness of its labelling (:func:`labelling_chirality`),
             for the people among them.
@@ -107,6 +111,7 @@ class MapVerdict:
     residual: float | None = None
     coverage: float | None = None
     chirality: dict[str, float] = dataclasses.field(default_factory=dict)
+    far_residual_share: float | None = None
 
     @property
     def status(self) -> str:
@@ -119,7 +124,7 @@ class MapVerdict:
             "flipped_share": round(self.flipped_share, 4),
             "landmark_errors": {k: round(v, 4) for k, v in self.landmark_errors.items()},
         }
-        for key in ("residual", "coverage"):
+        for key in ("residual", "far_residual_share", "coverage"):
             if getattr(self, key) is not None:
                 out[key] = round(getattr(self, key), 4)
         if self.chirality:
@@ -224,14 +229,17 @@ def tangent_orientation_flips(
     return float(flipped.sum() / max(len(ids), 1))
 
 
-def embedding_residual(source_gfe: np.ndarray, target_gfe: np.ndarray, target_index: np.ndarray) -> float:
-    """Mean over source points of the largest embedding channel's mismatch with its match,
-    ``max_c |gfe_src(i, c) - gfe_tgt(map(i), c)|``: a map that had to send points to places
-    whose distances to the landmarks are not theirs (a shape whose surface joins where the
-    other's does not) leaves a large residual."""
+def embedding_residuals(source_gfe: np.ndarray, target_gfe: np.ndarray, target_index: np.ndarray) -> np.ndarray:
+    """(N_source,) each source point's largest embedding channel's mismatch with its match,
+    ``max_c |gfe_src(i, c) - gfe_tgt(map(i), c)|``."""
     s = np.asarray(source_gfe, dtype=np.float64)
     t = np.asarray(target_gfe, dtype=np.float64)[np.asarray(target_index)]
-    return float(np.abs(s - t).max(axis=1).mean())
+    return np.abs(s - t).max(axis=1)
+
+
+def embedding_residual(source_gfe: np.ndarray, target_gfe: np.ndarray, target_index: np.ndarray) -> float:
+    """Mean of :func:`embedding_residuals`."""
+    return float(embedding_residuals(source_gfe, target_gfe, target_index).mean())
 
 
 #: Regions of :func:`labelling_chirality`, in GFE units (about 1.3 m on an adult): the foot
@@ -362,14 +370,15 @@ def judge_map(
             f"{config.max_surface_flipped:.0%}): left and right are likely swapped on one shape (hands or feet "
             "mislabelled); check both landmark files"
         )
-    residual, chirality = None, {}
+    residual, far, chirality = None, None, {}
     if source_gfe is not None and target_gfe is not None:
-        residual = embedding_residual(source_gfe.values, target_gfe.values, idx)
-        if residual > config.max_residual:
+        residuals = embedding_residuals(source_gfe.values, target_gfe.values, idx)
+        residual, far = float(residuals.mean()), float(np.mean(residuals > config.residual_far))
+        if far > config.max_far_residual:
             reasons.append(
-                f"matched points are {residual:.3f} apart in the embedding on average (the limit is {config.max_residual:g}): "
-                "the shapes' geodesics disagree (parts that touch on one shape and not on the other, a hole, or "
-                "landmarks on different parts)"
+                f"{far:.1%} of the source's points lie more than {config.residual_far:g} from their matches in the embedding "
+                f"(the limit is {config.max_far_residual:.1%}): the shapes' geodesics disagree there (parts that touch on one "
+                "shape and not on the other, a hole, or landmarks on different parts)"
             )
         for role, shape, normals, emb in (("source", source, src_n, source_gfe), ("target", target, tgt_n, target_gfe)):
             found = _chirality(shape, normals, emb)
@@ -385,10 +394,10 @@ def judge_map(
     errors = {}
     if source_landmarks is not None and target_landmarks is not None:
         errors = _landmark_errors(mapped, target.points, source_landmarks, target_landmarks, max_pairwise_distance(target.points))
-        far = _far_landmarks(errors, config.max_landmark_error)
-        if far:
-            reasons.append(far)
+        landed_far = _far_landmarks(errors, config.max_landmark_error)
+        if landed_far:
+            reasons.append(landed_far)
     reached = coverage(idx, len(target.points))
     if reached < config.min_coverage:
         reasons.append(f"the map reaches {reached:.1%} of the target's points (the limit is {config.min_coverage:.0%}): it collapsed")
-    return MapVerdict(not reasons, flipped, errors, tuple(reasons), residual, reached, chirality)
+    return MapVerdict(not reasons, flipped, errors, tuple(reasons), residual, reached, chirality, far)
