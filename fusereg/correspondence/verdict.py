@@ -52,6 +52,7 @@ class VerdictConfig:
         seed: which ones.
         max_surface_flipped: largest share of surface neighbourhoods whose tangent orientation
             a surface map may reverse (:func:`tangent_orientation_flips`).
+        max_residual: largest mean embedding residual of a surface map (:func:`embedding_residual`).
         residual_far: an embedding residual (:func:`embedding_residuals`, GFE units: about
             0.8 m of geodesic disagreement on an adult) that no right match leaves.
         max_far_residual: largest share of a surface map's points beyond ``residual_far``.
@@ -65,9 +66,10 @@ class VerdictConfig:
     neighbours: int = 32
     samples: int = 2000
     seed: int = 0
-    max_surface_flipped: float = 0.22
+    max_surface_flipped: float = 0.20
+    max_residual: float = 0.25
     residual_far: float = 0.6
-    max_far_residual: float = 0.025
+    max_far_residual: float = 0.05
     min_coverage: float = 0.0
     chirality_margin: float = 0.1
 
@@ -78,7 +80,7 @@ class VerdictConfig:
             raise ConfigError(f"verdict.max_landmark_error must be > 0, got {self.max_landmark_error}")
         if not 0 <= self.chirality_margin < 1:
             raise ConfigError(f"verdict.chirality_margin must lie in [0, 1), got {self.chirality_margin}")
-        if not 0 < self.max_surface_flipped < 1 or not self.residual_far > 0 or not 0 < self.max_far_residual < 1 or not 0 <= self.min_coverage < 1:
+        if not 0 < self.max_surface_flipped < 1 or not self.max_residual > 0 or not self.residual_far > 0 or not 0 < self.max_far_residual < 1 or not 0 <= self.min_coverage < 1:
             raise ConfigError(
                 "verdict.max_surface_flipped and max_far_residual must lie in (0, 1), residual_far be > 0 and min_coverage in [0, 1); got "
                 f"{self.max_surface_flipped}, {self.max_far_residual}, {self.residual_far} and {self.min_coverage}"
@@ -374,6 +376,11 @@ def judge_map(
     if source_gfe is not None and target_gfe is not None:
         residuals = embedding_residuals(source_gfe.values, target_gfe.values, idx)
         residual, far = float(residuals.mean()), float(np.mean(residuals > config.residual_far))
+        if residual > config.max_residual:
+            reasons.append(
+                f"matched points are {residual:.3f} apart in the embedding on average (the limit is {config.max_residual:g}): "
+                "the two labellings likely put landmarks on different parts (a head and a hand swapped?)"
+            )
         if far > config.max_far_residual:
             reasons.append(
                 f"{far:.1%} of the source's points lie more than {config.residual_far:g} from their matches in the embedding "

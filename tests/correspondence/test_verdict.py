@@ -77,7 +77,7 @@ def test_judge_checks_that_landmarks_land_on_their_namesakes():
 
 @pytest.mark.parametrize(
     "bad",
-    [{"max_flipped": 0}, {"max_flipped": 1.5}, {"max_landmark_error": 0}, {"neighbours": 2}, {"samples": 0}, {"max_far_residual": 1}, {"residual_far": 0}, {"chirality_margin": 1}],
+    [{"max_flipped": 0}, {"max_flipped": 1.5}, {"max_landmark_error": 0}, {"neighbours": 2}, {"samples": 0}, {"max_far_residual": 1}, {"residual_far": 0}, {"max_residual": 0}, {"chirality_margin": 1}],
 )
 def test_bad_thresholds_are_refused(bad):
     with pytest.raises(ConfigError, match="verdict"):
@@ -140,12 +140,14 @@ def test_judge_map_fails_a_mirrored_surface_map_and_a_map_far_in_the_embedding()
     assert not bad.plausible and "left and right" in bad.reasons[0]
     # A residual everywhere below the far one is the noise of a right map; beyond it on a few
     # percent of the points, the geodesics disagree there.
-    near = judge_map(cloud, cloud, ids, gfe, GeodesicEmbedding(values + 0.5, 1.0, spec))
-    assert near.plausible and near.to_dict()["residual"] == 0.5 and near.far_residual_share == 0.0
+    near = judge_map(cloud, cloud, ids, gfe, GeodesicEmbedding(values + 0.2, 1.0, spec))
+    assert near.plausible and near.to_dict()["residual"] == 0.2 and near.far_residual_share == 0.0
+    off = judge_map(cloud, cloud, ids, gfe, GeodesicEmbedding(values + 0.3, 1.0, spec))  # everywhere a little: labels on other parts
+    assert not off.plausible and "on average" in off.reasons[0]
     shifted = values.copy()
-    shifted[:150] += 0.7  # 5 % of the points
+    shifted[:300] += 0.7  # 10 % of the points
     far = judge_map(cloud, cloud, ids, gfe, GeodesicEmbedding(shifted, 1.0, spec))
-    assert not far.plausible and "5.0% of the source's points" in far.reasons[0] and far.far_residual_share == 0.05
+    assert not far.plausible and "10.0% of the source's points" in far.reasons[0] and far.far_residual_share == 0.1
 
 
 def test_judge_map_refuses_a_collapsed_map_when_asked_for_coverage():
