@@ -1,19 +1,28 @@
-"""Is a volume map plausible? Checks that need no truth, so a wrong map is reported as one.
+"""Is a map plausible? Checks that need no truth, so a wrong map is reported as one.
 
-A map between two solids that is right, however noisy, keeps each neighbourhood's orientation:
-the best linear fit from a source vertex's k nearest vertices to their matches has a positive
-determinant almost everywhere. A map whose landmarks were mislabelled on one side (hands
-swapped, or a mirrored labelling) turns large parts of the body inside out, and the embedding
-cannot tell: the GFE of a near-symmetric body barely changes when its sides are swapped, and a
-FUSE map always lands inside the target's distribution. Measured on the generated volume
-dataset (fusereg bench volumes --generate, 6 Anny bodies, 30 maps each): right maps reverse
-5-10 % of the neighbourhoods (FUSE; nearest neighbour on the embedding 9-18 %), maps with one
-volume's hands swapped 40-45 % (4 pairs, either matcher), a mirror map all of them. Second,
-each source landmark must land near the target's landmark of the same name (a flow that failed
-to carry them would not).
+Volumes (:func:`judge_volume_map`): a map between two solids that is right, however noisy,
+keeps each neighbourhood's orientation: the best linear fit from a source vertex's k nearest
+vertices to their matches has a positive determinant almost everywhere. A map whose landmarks
+were mislabelled on one side (hands swapped, or a mirrored labelling) turns large parts of the
+body inside out, and the embedding cannot tell: the GFE of a near-symmetric body barely changes
+when its sides are swapped, and a FUSE map always lands inside the target's distribution.
+Measured on the generated volume dataset (fusereg bench volumes --generate, 6 Anny bodies, 30
+maps each): right maps reverse 5-10 % of the neighbourhoods (FUSE; nearest neighbour on the
+embedding 9-18 %), maps with one volume's hands swapped 40-45 % (4 pairs, either matcher), a
+mirror map all of them. Second, each source landmark must land near the target's landmark of
+the same name (a flow that failed to carry them would not).
 
-:func:`judge_volume_map` returns a :class:`MapVerdict`; ``fusereg match-volumes`` writes it to
-summary.json and report.md and exits with code 3 when it is not plausible.
+Surfaces (:func:`judge_map`: meshes, clouds, signed distance fields' samples): the same
+orientation test in the tangent planes of both shapes' outward normals (a feet swap reverses the
+legs); the handedness of each labelling of a person (:func:`labelling_chirality`: with both hands
+swapped the orientation channel turns front into back too, and the map is a half-turn that keeps
+every orientation, so only the anatomy can tell); the embedding residual, its mean (landmarks on
+other parts) and the share of points far off (a shape whose surface joins where the other's does
+not); landmarks carried. Limits in :class:`VerdictConfig`, chosen with ``fusereg bench verdict``
+(the README's Map verdict section has the figures).
+
+``fusereg match`` and ``fusereg match-volumes`` write the verdict to summary.json and report.md
+and exit with code 3 when the map is not plausible.
 """
 
 from __future__ import annotations
