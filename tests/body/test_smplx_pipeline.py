@@ -162,10 +162,12 @@ def test_register_smplx_scan(body, truth, registered):
 
 @pytest.mark.slow
 def test_cli_register_smplx_reuses_the_run(model_dir, truth, registered, capsys):
-    """``fusereg register --body smplx`` on the same scan and folder: every node comes from the cache."""
+    """``fusereg register --body smplx`` on the same scan and folder: every node comes from the cache.
+    The folder was written through the Python API, which records no command's outputs, so the
+    command is told it may replace them (``--overwrite``); its caches stay either way."""
     out = registered.out_dir
     before = (out / "params.json").read_bytes()
-    argv = ["register", str(truth["scan"]), "--body", "smplx", "--model-path", str(model_dir), "--out", str(out), "-q"]
+    argv = ["register", str(truth["scan"]), "--body", "smplx", "--model-path", str(model_dir), "--out", str(out), "-q", "--overwrite"]
     t0 = time.perf_counter()
     assert main(argv + [a for s in FAST for a in ("--set", s)]) == 0
     assert time.perf_counter() - t0 < 10.0  # every node cached: measured 0.1 s
