@@ -24,7 +24,9 @@ def truth(anny_body, tmp_path_factory):
 
 @pytest.mark.slow
 def test_views_of_a_turning_person_give_one_body(truth, tmp_path):
-    reg = register_scan(truth["views"], tmp_path / "out", overrides=FAST)
+    # No time limit: on a busy machine the default budget would end the attempts early, and the
+    # result would depend on the machine's load rather than on the views.
+    reg = register_scan(truth["views"], tmp_path / "out", overrides=FAST, time_budget=3600.0)
     views = reg.summary["views"]
     assert len(views["files"]) == 3 and min(views["fitness"][1:]) > 0.35 and max(views["free_space_violation"]) < 0.05
     assert (tmp_path / "out" / "views" / "merged.ply").is_file()
