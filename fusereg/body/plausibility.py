@@ -39,11 +39,21 @@ disagrees must never be handed over as a registration. :func:`assess_fit` measur
   can see is reported: ``unseen_share``, the share of all fitted vertices with no scan point
   within ``far`` (the model's guess, about half the body for one view);
 - ``penetration``: for the legs, and for the arms, the share of one limb's vertices more than
-  ``penetration_depth`` inside the other (below its surface along its normal). A labelling with
-  only the feet (or hands) swapped fits a body whose legs (arms) pass through each other, and
-  its surface can still lie within millimetres of the scan's: on the FAUST scans and Anny
-  bodies of the calibration such fits had 0.4-1.8 % of a leg 3 cm deep in the other, every
-  right fit none (touching limbs press in by a centimetre or two: a foot on a knee, 2 cm).
+  ``penetration_depth`` inside the other (below its surface along its normal), hands and feet
+  left out. A labelling with only the feet (or hands) swapped fits a body whose legs (arms)
+  pass through each other, and its surface can still lie within millimetres of the scan's: on
+  the FAUST scans and Anny bodies of the calibration such fits had 0.4-1.8 % of a leg 3 cm deep
+  in the other, along the inner thighs, every right fit none. A hand or foot pressed on a limb
+  is contact, not counted: a body model does not squash, so the right fit of a person standing
+  on one leg with the foot against the other knee had its foot 3 cm deep in the knee (1.0 %);
+- ``bend_deg``: each knee's and elbow's bend and its angle out of the hinge's plane
+  (:meth:`~fusereg.body.model.ParametricBody.joint_bends`). A fit can lay a limb on the scan's
+  surface turned about its own bone (an arm's surface is nearly a cylinder): the joint below
+  then bends sideways. On the calibration's right fits (Anny bodies in random and hard poses,
+  FAUST meshes and body-scanner scans: 24 fits) knees left their plane by at most 13 degrees
+  and elbows by 44. Fits that passed every other test and were wrong: a hand on the head, 31
+  mm from the true body, its elbow 55 degrees out; tr_reg_003's mesh, upper arms 31-40 mm off
+  in the map, elbows 70; tr_reg_047's, right shin 71 mm off, knee 34 and elbow 79 degrees out.
 
 Each has a limit in :class:`PlausibilityConfig`; a fit beyond any is ``"failed"`` with the
 reasons, in words. :attr:`Verdict.score` ranks the fits of rival labellings (lower is better).
@@ -88,6 +98,11 @@ class PlausibilityConfig:
         max_hip_twist, max_knee_twist: largest turn (degrees) of a thigh, of a shin, about its own
             bone (:meth:`~fusereg.body.model.ParametricBody.limb_twists`): a hip turns its thigh
             by 45 degrees either way, a knee its shin by less.
+        max_knee_side, max_elbow_side: largest angle (degrees) of a shin, of a forearm, out of
+            its joint's flexion plane (:meth:`~fusereg.body.model.ParametricBody.joint_bends`):
+            a hinge barely leaves it, so more is an upper bone turned about itself.
+        min_bend, max_bend: the range (degrees) of a knee's and an elbow's bend (0 straight,
+            negative bent backwards).
         mean_noise_gain, far_noise_gain, misplaced_noise_gain, part_noise_gain: metres each limit
             (``max_mean_distance``, ``far``, ``misplaced_distance``, ``max_part_distance``) grows
             by per metre of spread beyond ``noise_reference`` (0: that limit stays).
@@ -109,6 +124,10 @@ class PlausibilityConfig:
     max_free_space_share: float = 0.02
     max_hip_twist: float = 60.0
     max_knee_twist: float = 45.0
+    max_knee_side: float = 20.0
+    max_elbow_side: float = 50.0
+    min_bend: float = -25.0
+    max_bend: float = 160.0
     noise_reference: float = 0.010
     mean_noise_gain: float = 0.25
     far_noise_gain: float = 0.5
@@ -124,9 +143,11 @@ class PlausibilityConfig:
                 raise ConfigError(f"checks.{name} must lie in [0, 1], got {getattr(self, name)}")
         if self.min_part_points < 1:
             raise ConfigError(f"checks.min_part_points must be >= 1, got {self.min_part_points}")
-        for name in ("max_hip_twist", "max_knee_twist"):
+        for name in ("max_hip_twist", "max_knee_twist", "max_knee_side", "max_elbow_side"):
             if not 0 < getattr(self, name) <= 180:
                 raise ConfigError(f"checks.{name} must lie in (0, 180] degrees, got {getattr(self, name)}")
+        if not -180 <= self.min_bend < self.max_bend <= 180:
+            raise ConfigError(f"checks.min_bend and checks.max_bend must satisfy -180 <= min_bend < max_bend <= 180 degrees, got {self.min_bend}, {self.max_bend}")
         for name in ("noise_reference", "mean_noise_gain", "far_noise_gain", "misplaced_noise_gain", "part_noise_gain"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"checks.{name} must be >= 0, got {getattr(self, name)}")
@@ -212,9 +233,13 @@ def body_regions(template, landmarks, part_radius: float = PlausibilityConfig.pa
     return BodyRegions(extremities, limbs)
 
 
-def penetration(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray, b: np.ndarray, depth: float) -> float:
+def penetration(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray, b: np.ndarray, depth: float, ends: np.ndarray | None = None) -> float:
     """Share of the vertices of region ``a`` lying more than ``depth`` inside region ``b`` of the
-    same closed surface (below b's nearest vertex along its outward normal, within 3 depths)."""
+    same closed surface (below b's nearest vertex along its outward normal, within 3 depths).
+    ``ends`` (V,) bool, the hands and feet: a vertex of them, or one whose nearest vertex of b is
+    one of them, is not counted. A hand or foot pressed on a limb is contact (a foot against the
+    other knee: a body model does not squash, so its foot sinks centimetres into the knee);
+    limbs fitted through each other overlap along their shafts (the thighs, with the feet swapped)."""
     from scipy.spatial import cKDTree
 
     from fusereg.geometry.differential import outward_normals
@@ -223,11 +248,14 @@ def penetration(vertices: np.ndarray, faces: np.ndarray, a: np.ndarray, b: np.nd
     if not a.any() or not b.any():
         return 0.0
     normals = outward_normals(TriangleMesh(vertices, faces))
-    ib = np.flatnonzero(b)
-    gap, j = cKDTree(vertices[ib]).query(vertices[a])
+    ia, ib = np.flatnonzero(a), np.flatnonzero(b)
+    gap, j = cKDTree(vertices[ib]).query(vertices[ia])
     q = ib[j]
-    below = -np.einsum("ij,ij->i", vertices[a] - vertices[q], normals[q])
-    return float(np.mean((below > depth) & (gap < 3 * depth)))
+    below = -np.einsum("ij,ij->i", vertices[ia] - vertices[q], normals[q])
+    deep = (below > depth) & (gap < 3 * depth)
+    if ends is not None:
+        deep &= ~ends[ia] & ~ends[q]
+    return float(np.mean(deep))
 
 
 def assess_fit(
@@ -241,6 +269,7 @@ def assess_fit(
     normals: np.ndarray | None = None,
     thickness: float | None = None,
     twists: dict | None = None,
+    bends: dict | None = None,
 ) -> Verdict:
     """Judge a fit (module doc).
 
@@ -257,6 +286,8 @@ def assess_fit(
             distance limits grow with it; ``figures["limits_mm"]`` says what they were.
         twists: optional, the fitted pose's limb twists in degrees
             (:meth:`~fusereg.body.model.ParametricBody.limb_twists`).
+        bends: optional, its knees' and elbows' (bend, side) in degrees
+            (:meth:`~fusereg.body.model.ParametricBody.joint_bends`).
     """
     from scipy.spatial import cKDTree
 
@@ -298,11 +329,14 @@ def assess_fit(
         figures["visible_share"] = round(float(visible.mean()), 4)
         figures["free_space_share"] = round(float(np.mean(gap[visible] > config.free_space_gap)) if visible.any() else 0.0, 4)
     limbs = regions.limbs
+    ends = np.zeros(len(vertices), bool)
+    for name in ("right_hand", "left_hand", "right_foot", "left_foot"):
+        ends |= regions.extremities.get(name, False)
     for pair, (r, l) in (("legs", ("right_foot", "left_foot")), ("arms", ("right_hand", "left_hand"))):
         if r in limbs and l in limbs:
             deep = max(
-                penetration(vertices, faces, limbs[r], limbs[l], config.penetration_depth),
-                penetration(vertices, faces, limbs[l], limbs[r], config.penetration_depth),
+                penetration(vertices, faces, limbs[r], limbs[l], config.penetration_depth, ends),
+                penetration(vertices, faces, limbs[l], limbs[r], config.penetration_depth, ends),
             )
             figures["penetration"][pair] = round(deep, 4)
     reasons = []
@@ -346,6 +380,9 @@ def assess_fit(
                 f"a leg is turned about its own bone beyond what the joint allows ({listed}; limits {config.max_hip_twist:.0f} degrees at the hip, "
                 f"{config.max_knee_twist:.0f} at the knee): a body facing the wrong way, its legs twisted round to fit"
             )
+    if bends is not None:
+        figures["bend_deg"] = {k: [round(float(b), 1), round(float(a), 1)] for k, (b, a) in bends.items()}
+        reasons += _bend_reasons(bends, config)
     crossed = {k: v for k, v in figures["penetration"].items() if v > config.max_penetration}
     if crossed:
         listed = ", ".join(f"{k} {v:.1%}" for k, v in crossed.items())
@@ -354,6 +391,24 @@ def assess_fit(
             f"limit {config.max_penetration:.1%}: a labelling with one pair's sides swapped)"
         )
     return Verdict("failed" if reasons else "ok", tuple(reasons), figures)
+
+
+def _bend_reasons(bends: dict, config: PlausibilityConfig) -> list[str]:
+    """The knees and elbows a body cannot bend so (``bends``: :meth:`joint_bends`), in words."""
+    word = lambda k: f"{'left' if k.endswith('L') else 'right'} {k.split('.')[0]}"
+    out = []
+    side = {k: a for k, (_, a) in bends.items() if abs(a) > (config.max_knee_side if k.startswith("knee") else config.max_elbow_side)}
+    if side:
+        listed = ", ".join(f"{word(k)} {abs(a):.0f} degrees" for k, a in side.items())
+        out.append(
+            f"a knee or elbow bends sideways, out of its hinge's plane ({listed}; limits {config.max_knee_side:.0f} degrees at the knee, "
+            f"{config.max_elbow_side:.0f} at the elbow): the limb above it is turned about its own bone, or the limb below is fitted elsewhere"
+        )
+    bad = {k: b for k, (b, a) in bends.items() if k not in side and not config.min_bend <= b <= config.max_bend}
+    if bad:
+        listed = ", ".join(f"{word(k)} {b:.0f} degrees" for k, b in bad.items())
+        out.append(f"a knee or elbow is bent beyond what it can ({listed}; range {config.min_bend:.0f} to {config.max_bend:.0f} degrees, negative: backwards)")
+    return out
 
 
 def one_side_share(normals: np.ndarray) -> float:

@@ -288,8 +288,9 @@ def assess_registration(
     # A cloud's cleanup already oriented its normals outward (one_side_share normalizes them).
     normals = outward_normals(scan) if isinstance(scan, TriangleMesh) else scan.normals
     noise = surface_noise(scan, normals)
-    twists = _body(body, model_file, gender).limb_twists(fit.params.pose)
-    verdict = assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks, normals, noise.thickness_p90, twists)
+    model = _body(body, model_file, gender)
+    twists, bends = model.limb_twists(fit.params.pose), model.joint_bends(fit.params.pose)
+    verdict = assess_fit(scan.points, fit.vertices, fit.faces, fit.surface_distance, regions, _rims(scan), checks, normals, noise.thickness_p90, twists, bends)
     # A cloud too sparse to measure (fewer than a dozen points within 2 cm) reads NaN: None in JSON.
     measured = {k: (None if isinstance(v, float) and not np.isfinite(v) else v) for k, v in dataclasses.asdict(noise).items()}
     return verdict.to_dict() | {"noise": measured}
@@ -434,7 +435,7 @@ STAGES = {
     "render_fit_residuals": (render_fit_residuals, ("picture",), 3),  # 2: the unseen part of the fit; 3: upright
     "render_reposed": (render_reposed, ("picture",), 1),
     "summarize_body_fit": (summarize_body_fit, ("summary",), 5),  # 2: status, reasons, landmark margins; 3: scan_unusable; 4: one_view; 5: noise
-    "assess_registration": (assess_registration, ("verdict",), 6),  # 2: limbs through each other; 3: one-sided scans; 4: one view; 5: noise; 6: leg twists
+    "assess_registration": (assess_registration, ("verdict",), 7),  # 2: limbs through each other; 3: one-sided scans; 4: one view; 5: noise; 6: leg twists; 7: joint bends
     "fit_correspondence": (fit_correspondence, ("correspondence",), 1),
     "fitted_landmarks": (fitted_landmarks, ("landmarks",), 1),
     "fit_distances": (fit_distances, ("distances",), 1),

@@ -200,3 +200,26 @@ def test_limb_twists_read_a_turn_about_the_bone_and_not_a_swing(anny_body):
     pose[hip] = np.radians(40.0) * body.flexion_axes["upperleg01.L"]  # swung forwards
     assert abs(body.limb_twists(pose)["hip.L"]) < 5.0
     assert set(body.limb_twists(np.zeros((body.n_joints, 3)))) == {f"{j}.{s}" for j in ("hip", "knee", "shoulder", "elbow") for s in "LR"}
+
+
+def test_joint_bends_read_flexion_backwards_and_sideways_bends(anny_body):
+    body = anny_body
+    rest = body.forward(body.params()).joints
+    zero = body.joint_bends(np.zeros((body.n_joints, 3)))
+    assert set(zero) == {f"{j}.{s}" for j in ("knee", "elbow") for s in "LR"}
+    assert all(abs(side) < 1.0 for _, side in zero.values())
+    knee = body.joint_index(["lowerleg01.L"])[0]
+    flex = body.flexion_axes["lowerleg01.L"]
+    pose = np.zeros((body.n_joints, 3))
+    pose[knee] = np.radians(60.0) * flex  # the shin swung back: a bent knee
+    bend, side = body.joint_bends(pose)["knee.L"]
+    assert bend == pytest.approx(zero["knee.L"][0] + 60.0, abs=1.0) and abs(side) < 1.0
+    pose[knee] = np.radians(-50.0) * flex  # forwards: a knee bent backwards
+    assert body.joint_bends(pose)["knee.L"][0] < -40.0
+    ankle = body.joint_index(["foot.L"])[0]
+    shin = (rest[ankle] - rest[knee]) / np.linalg.norm(rest[ankle] - rest[knee])
+    sideways = np.cross(flex, shin)  # about the axis across the hinge: out of its plane
+    pose[knee] = np.radians(35.0) * sideways / np.linalg.norm(sideways)
+    assert abs(body.joint_bends(pose)["knee.L"][1]) == pytest.approx(35.0, abs=1.0)
+    pose[knee] = np.radians(80.0) * shin  # a turn about the shin itself moves nothing
+    assert abs(body.joint_bends(pose)["knee.L"][1]) < 1.0

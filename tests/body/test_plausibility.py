@@ -186,10 +186,38 @@ def test_penetration_counts_limbs_deep_in_each_other_not_touching_ones():
     assert penetration(apart.vertices, apart.faces, a, b, 0.02) == 0.0
 
 
+def test_a_hand_or_foot_pressed_on_a_limb_is_contact_not_penetration():
+    # A foot (the part of one ball within 12 cm of its side facing the other) pressed 5 cm into a knee.
+    pressed, a, b = _two_balls(-0.05)
+    assert penetration(pressed.vertices, pressed.faces, a, b, 0.02) > 0.02
+    foot = a & (np.linalg.norm(pressed.vertices - [0.1, 0, 0], axis=1) < 0.12)
+    assert foot.any() and not foot.all()
+    assert penetration(pressed.vertices, pressed.faces, a, b, 0.02, ends=foot) == 0.0
+    assert penetration(pressed.vertices, pressed.faces, b, a, 0.02, ends=foot) == 0.0  # the knee in the foot too
+    deep, a, b = _two_balls(-0.08)  # shafts through each other still count
+    ends = a & (deep.vertices[:, 0] < -0.09)  # the far end of one limb only
+    assert penetration(deep.vertices, deep.faces, a, b, 0.02, ends=ends) > 0.05
+
+
+def test_knees_and_elbows_bent_as_no_joint_bends_fail_the_fit(body):
+    mesh, _, regions = body
+    points = _scan(mesh)
+    dist = closest_surface(mesh.vertices, mesh.faces, points)[2]
+    calm = {"knee.L": (10.0, 3.0), "knee.R": (40.0, -5.0), "elbow.L": (90.0, 44.0), "elbow.R": (20.0, 0.0)}
+    ok = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, bends=calm)
+    assert ok.ok and ok.figures["bend_deg"]["elbow.L"] == [90.0, 44.0]
+    side = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, bends=calm | {"elbow.R": (146.0, 55.0)})
+    assert not side.ok and any("right elbow 55 degrees" in r and "turned about its own bone" in r for r in side.reasons)
+    knee = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, bends=calm | {"knee.R": (131.0, 34.0)})
+    assert not knee.ok and any("right knee 34 degrees" in r for r in knee.reasons)
+    backwards = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, bends=calm | {"knee.L": (-149.0, 10.0)})
+    assert not backwards.ok and any("left knee -149 degrees" in r and "backwards" in r for r in backwards.reasons)
+
+
 def _crossed_legs(regions, **kwargs) -> Verdict:
     """The verdict on two balls 8 cm inside each other taken for the legs (``kwargs`` to assess_fit)."""
     balls, a, b = _two_balls(-0.08)
-    crossed = BodyRegions(regions.extremities, {"right_foot": a, "left_foot": b})
+    crossed = BodyRegions({name: np.zeros(len(balls.vertices), bool) for name in regions.extremities}, {"right_foot": a, "left_foot": b})
     points = _scan(balls, 4000, 0.0)
     dist = closest_surface(balls.vertices, balls.faces, points)[2]
     return assess_fit(points, balls.vertices, balls.faces, dist, crossed, config=PlausibilityConfig(max_uncovered_share=1.0, max_part_distance=1.0), **kwargs)
@@ -213,6 +241,8 @@ def test_limbs_through_each_other_fail_the_fit(body):
         ("part_radius", 0.0),
         ("min_part_points", 0),
         ("penetration_depth", 0.0),
+        ("max_elbow_side", 0.0),
+        ("min_bend", 170.0),
         ("max_penetration", 2.0),
         ("one_view_share", 1.5),
         ("free_space_gap", 0.0),

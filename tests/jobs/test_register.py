@@ -163,8 +163,10 @@ def test_the_registration_is_judged_and_says_so(registered):
         "thickness_mm",
         "limits_mm",
         "twist_deg",
+        "bend_deg",
     }
     assert all(abs(s["checks"]["twist_deg"][f"{j}.{side}"]) < 45 for j in ("hip", "knee") for side in "LR")  # a right fit's legs are not turned round
+    assert all(abs(s["checks"]["bend_deg"][f"knee.{side}"][1]) < 20 for side in "LR")  # nor its knees bent sideways
     # A clean body scanner's surface is millimetres thick (this low-resolution one too sparse to
     # measure at 2 cm): its limits are the documented ones.
     assert s["noise"]["thickness_p90"] is None or s["noise"]["thickness_p90"] < 0.01
