@@ -101,6 +101,10 @@ class PlausibilityConfig:
         max_knee_side, max_elbow_side: largest angle (degrees) of a shin, of a forearm, out of
             its joint's flexion plane (:meth:`~fusereg.body.model.ParametricBody.joint_bends`):
             a hinge barely leaves it, so more is an upper bone turned about itself.
+        knee_side_per_bend: degrees ``max_knee_side`` grows by times the sine of the knee's bend:
+            a bent knee's plane turns with the thigh's twist, which a fit reads loosely (right
+            fits of squats and sitting bodies: 23-31 degrees at 83-137 degrees of bend); a
+            straight knee's cannot (a straight knee fitted 25-44 degrees out was a wrong fit).
         min_bend, max_bend: the range (degrees) of a knee's and an elbow's bend (0 straight,
             negative bent backwards).
         mean_noise_gain, far_noise_gain, misplaced_noise_gain, part_noise_gain: metres each limit
@@ -125,6 +129,7 @@ class PlausibilityConfig:
     max_hip_twist: float = 60.0
     max_knee_twist: float = 45.0
     max_knee_side: float = 20.0
+    knee_side_per_bend: float = 20.0
     max_elbow_side: float = 50.0
     min_bend: float = -25.0
     max_bend: float = 160.0
@@ -148,6 +153,8 @@ class PlausibilityConfig:
                 raise ConfigError(f"checks.{name} must lie in (0, 180] degrees, got {getattr(self, name)}")
         if not -180 <= self.min_bend < self.max_bend <= 180:
             raise ConfigError(f"checks.min_bend and checks.max_bend must satisfy -180 <= min_bend < max_bend <= 180 degrees, got {self.min_bend}, {self.max_bend}")
+        if not self.knee_side_per_bend >= 0:
+            raise ConfigError(f"checks.knee_side_per_bend must be >= 0 degrees, got {self.knee_side_per_bend}")
         for name in ("noise_reference", "mean_noise_gain", "far_noise_gain", "misplaced_noise_gain", "part_noise_gain"):
             if not getattr(self, name) >= 0:
                 raise ConfigError(f"checks.{name} must be >= 0, got {getattr(self, name)}")
@@ -397,11 +404,16 @@ def _bend_reasons(bends: dict, config: PlausibilityConfig) -> list[str]:
     """The knees and elbows a body cannot bend so (``bends``: :meth:`joint_bends`), in words."""
     word = lambda k: f"{'left' if k.endswith('L') else 'right'} {k.split('.')[0]}"
     out = []
-    side = {k: a for k, (_, a) in bends.items() if abs(a) > (config.max_knee_side if k.startswith("knee") else config.max_elbow_side)}
+    def limit(joint: str, bend: float) -> float:
+        if joint.startswith("elbow"):
+            return config.max_elbow_side
+        return config.max_knee_side + config.knee_side_per_bend * abs(np.sin(np.radians(bend)))
+
+    side = {k: (a, limit(k, b)) for k, (b, a) in bends.items() if abs(a) > limit(k, b)}
     if side:
-        listed = ", ".join(f"{word(k)} {abs(a):.0f} degrees" for k, a in side.items())
+        listed = ", ".join(f"{word(k)} {abs(a):.0f} degrees, limit {lim:.0f}" for k, (a, lim) in side.items())
         out.append(
-            f"a knee or elbow bends sideways, out of its hinge's plane ({listed}; limits {config.max_knee_side:.0f} degrees at the knee, "
+            f"a knee or elbow bends sideways, out of its hinge's plane ({listed}; {config.max_knee_side:.0f} degrees at a straight knee, "
             f"{config.max_elbow_side:.0f} at the elbow): the limb above it is turned about its own bone, or the limb below is fitted elsewhere"
         )
     bad = {k: b for k, (b, a) in bends.items() if k not in side and not config.min_bend <= b <= config.max_bend}

@@ -208,8 +208,10 @@ def test_knees_and_elbows_bent_as_no_joint_bends_fail_the_fit(body):
     assert ok.ok and ok.figures["bend_deg"]["elbow.L"] == [90.0, 44.0]
     side = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, bends=calm | {"elbow.R": (146.0, 55.0)})
     assert not side.ok and any("right elbow 55 degrees" in r and "turned about its own bone" in r for r in side.reasons)
-    knee = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, bends=calm | {"knee.R": (131.0, 34.0)})
-    assert not knee.ok and any("right knee 34 degrees" in r for r in knee.reasons)
+    knee = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, bends=calm | {"knee.R": (131.0, 36.0)})
+    assert not knee.ok and any("right knee 36 degrees, limit 35" in r for r in knee.reasons)  # at 131 degrees of bend
+    squat = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, bends=calm | {"knee.R": (136.0, 30.0)})
+    assert squat.ok  # a deeply bent knee reads its thigh's twist loosely
     backwards = assess_fit(points, mesh.vertices, mesh.faces, dist, regions, bends=calm | {"knee.L": (-149.0, 10.0)})
     assert not backwards.ok and any("left knee -149 degrees" in r and "backwards" in r for r in backwards.reasons)
 
@@ -243,6 +245,7 @@ def test_limbs_through_each_other_fail_the_fit(body):
         ("penetration_depth", 0.0),
         ("max_elbow_side", 0.0),
         ("min_bend", 170.0),
+        ("knee_side_per_bend", -1.0),
         ("max_penetration", 2.0),
         ("one_view_share", 1.5),
         ("free_space_gap", 0.0),
