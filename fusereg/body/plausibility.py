@@ -45,13 +45,15 @@ disagrees must never be handed over as a registration. :func:`assess_fit` measur
   the FAUST scans and Anny bodies of the calibration such fits had 0.4-1.8 % of a leg 3 cm deep
   in the other, along the inner thighs, every right fit none. A hand or foot pressed on a limb
   is contact, not counted: a body model does not squash, so the right fit of a person standing
-  on one leg with the foot against the other knee had its foot 3 cm deep in the knee (1.0 %);
+  on one leg with the foot against the other knee had its foot 3 cm deep in the knee (1.0 % of
+  the leg, which failed it before this rule);
 - ``bend_deg``: each knee's and elbow's bend and its angle out of the hinge's plane
   (:meth:`~fusereg.body.model.ParametricBody.joint_bends`). A fit can lay a limb on the scan's
   surface turned about its own bone (an arm's surface is nearly a cylinder): the joint below
   then bends sideways. On the calibration's right fits (Anny bodies in random and hard poses,
-  FAUST meshes and body-scanner scans: 24 fits) knees left their plane by at most 13 degrees
-  and elbows by 44. Fits that passed every other test and were wrong: a hand on the head, 31
+  FAUST meshes and body-scanner scans) elbows left their plane by at most 44 degrees, knees by
+  8 when straight and by 23-31 when deeply bent (squatting, sitting), hence a knee limit that
+  grows with the bend. Fits that passed every other test and were wrong: a hand on the head, 31
   mm from the true body, its elbow 55 degrees out; tr_reg_003's mesh, upper arms 31-40 mm off
   in the map, elbows 70; tr_reg_047's, right shin 71 mm off, knee 34 and elbow 79 degrees out.
 
@@ -403,12 +405,13 @@ def assess_fit(
 def _bend_reasons(bends: dict, config: PlausibilityConfig) -> list[str]:
     """The knees and elbows a body cannot bend so (``bends``: :meth:`joint_bends`), in words."""
     word = lambda k: f"{'left' if k.endswith('L') else 'right'} {k.split('.')[0]}"
-    out = []
+
     def limit(joint: str, bend: float) -> float:
         if joint.startswith("elbow"):
             return config.max_elbow_side
         return config.max_knee_side + config.knee_side_per_bend * abs(np.sin(np.radians(bend)))
 
+    out = []
     side = {k: (a, limit(k, b)) for k, (b, a) in bends.items() if abs(a) > limit(k, b)}
     if side:
         listed = ", ".join(f"{word(k)} {abs(a):.0f} degrees, limit {lim:.0f}" for k, (a, lim) in side.items())
