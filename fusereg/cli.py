@@ -25,6 +25,7 @@ import time
 import traceback
 from pathlib import Path
 
+from fusereg import threads
 from fusereg.errors import FuseregError
 
 log = logging.getLogger("fusereg")
@@ -36,6 +37,9 @@ def _setup(args) -> None:
     from fusereg.progress import set_quiet
 
     set_quiet(args.quiet)
+    # One thread count for torch and BLAS, shared among a batch's local workers (fusereg.threads).
+    workers = 1 if getattr(args, "scheduler", None) else max(1, getattr(args, "workers", None) or 1)
+    threads.use(threads.choose(getattr(args, "threads", None), workers))
 
 
 def _settings(args) -> dict:
@@ -251,6 +255,13 @@ def cmd_bench_pipeline(args) -> int:
 
     result = run_pipeline_benchmark(args.dataset, Path(args.run_dir), args.repeats, args.config)
     return _emit(result, format_pipeline_table(result), args.out)
+
+
+def cmd_bench_threads(args) -> int:
+    from fusereg.bench.threads import format_threads_table, run_threads_benchmark
+
+    result = run_threads_benchmark(args.steps, args.points, args.processes, args.repeats, tuple(p.strip() for p in args.policies.split(",") if p.strip()))
+    return _emit(result, format_threads_table(result), args.out)
 
 
 def _refine_choices() -> tuple[str, ...]:
@@ -536,19 +547,19 @@ def _add_settings(p: argparse.ArgumentParser, config: bool = True, overrides: bo
 
 
 def _thread_count(text: str) -> int:
-    """--threads: a whole number >= 0 (0, as leaving it out: torch's choice); argparse's error
+    """--threads: a whole number >= 0 (0, as leaving it out: fusereg's choice); argparse's error
     otherwise (torch raised only when the first stage ran)."""
     try:
         value = int(text)
     except ValueError:
         value = -1
     if value < 0:
-        raise argparse.ArgumentTypeError(f"{text!r} is not a thread count: give 1 or more (0: torch's choice)")
+        raise argparse.ArgumentTypeError(f"{text!r} is not a thread count: give 1 or more (0: fusereg's choice)")
     return value
 
 
-def _add_threads(p: argparse.ArgumentParser, default: int | None = None, help: str = "torch CPU threads (default, or 0: torch's choice)") -> None:
-    p.add_argument("--threads", type=_thread_count, default=default, help=help)
+def _add_threads(p: argparse.ArgumentParser, help: str = "CPU threads of torch and BLAS (default or 0: $FUSEREG_THREADS, else this machine's cores)") -> None:
+    p.add_argument("--threads", type=_thread_count, default=None, help=help)
 
 
 def _add_graph_args(p: argparse.ArgumentParser) -> None:
@@ -716,7 +727,7 @@ def _declare_batch(commands) -> None:
     p.add_argument("--out", required=True, help="output folder: shared/, one folder per input, batch.json")
     p.add_argument("--workers", type=int, default=2, help="local worker processes (default 2)")
     p.add_argument("--scheduler", help="dask.distributed scheduler address, e.g. tcp://host:8786")
-    _add_threads(p, 1, "torch threads per task (default 1; 0: torch's choice)")
+    _add_threads(p, "CPU threads per task (default or 0: $FUSEREG_THREADS, else the cores divided among --workers)")
     _add_common(p, engine=False)
     _add_overwrite(p)
     p.set_defaults(func=cmd_batch, outputs={"out": True}, results=_BATCH_OUTPUTS)
@@ -886,6 +897,18 @@ def _declare_bench_pipeline(commands) -> None:
     p.set_defaults(func=cmd_bench_pipeline, outputs={"out": False, "run_dir": True})
 
 
+def _declare_bench_threads(commands) -> None:
+    p = commands.add_parser("threads", help="one flow's training alone and beside other fusereg processes, per thread policy")
+    p.add_argument("--steps", type=int, default=3000, help="training steps of each flow (default 3000, the default flow's)")
+    p.add_argument("--points", type=int, default=20000, help="points of the embedding (default 20000)")
+    p.add_argument("--processes", type=int, default=2, help="processes at once in the shared runs (default 2)")
+    p.add_argument("--repeats", type=int, default=3, help="runs of each (default 3; medians)")
+    p.add_argument("--policies", default="fusereg,torch", help="fusereg (fusereg.threads), torch (torch's defaults), or both (default)")
+    p.add_argument("--out", help="results JSON")
+    _add_common(p, engine=False)
+    p.set_defaults(func=cmd_bench_threads, outputs={"out": False})
+
+
 def _declare_landmarks_pick(commands) -> None:
     p = commands.add_parser("pick", help="pick a scan's landmarks by clicking (needs a screen)")
     p.add_argument("scan", help="the scan or mesh")
@@ -924,6 +947,7 @@ def build_parser() -> argparse.ArgumentParser:
         _declare_bench_captures,
         _declare_bench_landmarks,
         _declare_bench_pipeline,
+        _declare_bench_threads,
         _declare_bench_volumes,
     ):
         declare(bench)
@@ -943,13 +967,15 @@ def _check_outputs(args) -> list:
     for dest, folder in getattr(args, "outputs", {}).items():
         path, what = getattr(args, dest, None), "--" + dest.replace("_", "-")
         if path and dest == "out" and getattr(args, "results", None):
-            claimed.append((path, claim_output_folder(path, args.command, args.results, what, args.overwrite)))
+            names = args.results(args) if callable(args.results) else args.results
+            claimed.append((path, claim_output_folder(path, args.command, names, what, args.overwrite)))
         elif path:
             check_output_path(path, what, folder)
     return claimed
 
 
 def main(argv=None) -> int:
+    threads.sleep_when_idle()  # before anything loads torch
     args = build_parser().parse_args(argv)
     _setup(args)
     claimed = []

@@ -170,7 +170,7 @@ def test_a_negative_thread_count_is_refused_by_the_parser(command, value, tmp_pa
         main([*argv[command], "--threads", value, "--out", str(tmp_path / "o")])
     assert exc.value.code == 2
     err = capsys.readouterr().err
-    assert err.splitlines()[-1].endswith(f"error: argument --threads: {value!r} is not a thread count: give 1 or more (0: torch's choice)")
+    assert err.splitlines()[-1].endswith(f"error: argument --threads: {value!r} is not a thread count: give 1 or more (0: fusereg's choice)")
     assert "Traceback" not in err and not (tmp_path / "o").exists()
 
 

@@ -20,8 +20,9 @@ from fusereg.errors import ConfigError
 from fusereg.io import write_json
 from fusereg.pipeline.graph import Graph
 from fusereg.pipeline.runner import run_graph
+from fusereg.threads import choose as choose_threads
 
-__all__ = ["BatchItem", "BatchResult", "run_batch", "batch_input_name"]
+__all__ = ["BatchItem", "BatchResult", "run_batch", "batch_input_name", "folder_names"]
 
 log = logging.getLogger(__name__)
 
@@ -94,7 +95,8 @@ def _run_shared(graph: Graph, inputs: dict, out_dir: str, threads: int | None) -
     return run_graph(graph, inputs, out_dir, report=False, threads=threads).executed
 
 
-def _folders(paths: list[Path]) -> list[str]:
+def folder_names(paths: list[Path]) -> list[str]:
+    """One folder name per input: its stem, numbered where stems repeat (never ``shared``)."""
     seen: dict[str, int] = {}
     names = []
     for p in paths:
@@ -113,7 +115,7 @@ def run_batch(
     fixed: dict[str, str | Path] | None = None,
     workers: int = 2,
     scheduler: str | None = None,
-    threads: int | None = 1,
+    threads: int | None = None,
 ) -> BatchResult:
     """Run ``graph`` once per file in ``paths`` (see module doc).
 
@@ -123,11 +125,14 @@ def run_batch(
         workers: local worker processes (ignored with ``scheduler``).
         scheduler: address of a dask.distributed scheduler (e.g. ``tcp://host:8786``); None runs
             a local process pool.
-        threads: torch threads per task (1 keeps parallel tasks from fighting over cores).
+        threads: CPU threads per task; None: :func:`fusereg.threads.choose` shares this
+            machine's cores among the local workers, and a cluster's tasks take 1 each (a Dask
+            worker runs one task per thread).
     """
     from fusereg.io import check_output_path
 
     out_dir = check_output_path(out_dir)
+    threads = (threads or 1) if scheduler is not None else choose_threads(threads, workers)
     vary = batch_input_name(graph, vary)
     fixed = {k: str(v) for k, v in (fixed or {}).items()}
     if vary in fixed:
@@ -139,7 +144,7 @@ def run_batch(
     shared_dir = out_dir / "shared"
     shared_nodes = [n for n in graph.nodes if not graph.depends_on(n, vary)]
     shared_inputs = {k: v for k, v in fixed.items() if any(r.node is None and r.output == k for n in shared_nodes for r in graph.nodes[n].inputs.values())}
-    names = _folders(paths)
+    names = folder_names(paths)
     jobs = [(graph, {**fixed, vary: str(p)}, str(out_dir / name), str(shared_dir), threads) for p, name in zip(paths, names)]
 
     if scheduler is not None:

@@ -34,6 +34,7 @@ from fusereg.errors import ConfigError, FuseregError
 from fusereg.io import atomic_path, read_json, require_file, write_json
 from fusereg.pipeline.graph import Graph, Node, Ref
 from fusereg.pipeline.kinds import KINDS, file_hash
+from fusereg.threads import use as use_threads
 
 __all__ = ["NodeResult", "RunResult", "NodeError", "NodeBug", "run_graph", "node_key", "MANIFEST_FORMAT"]
 
@@ -242,9 +243,7 @@ def _check_inputs(graph: Graph, inputs: dict[str, str | Path]) -> dict[str, Path
 
 def _limit_threads(threads: int | None) -> None:
     if threads:
-        import torch
-
-        torch.set_num_threads(threads)
+        use_threads(threads)
 
 
 def run_graph(
@@ -262,7 +261,7 @@ def run_graph(
         reuse: other output folders whose valid node results are read instead of recomputed
             (not copied), e.g. a batch's shared folder.
         report: write ``report.md`` (and its pictures' references) at the end.
-        threads: torch CPU threads for the stages that compute (None: torch's default).
+        threads: CPU threads for the stages that compute (:func:`fusereg.threads.use`; None: as set).
 
     Raises:
         ConfigError / FileNotFoundError / FuseregError for bad inputs or an ``out_dir`` that
