@@ -21,6 +21,7 @@ import numpy as np
 __all__ = [
     "atomic_path",
     "write_json",
+    "write_text",
     "write_npz",
     "read_json",
     "check_output_path",
@@ -90,6 +91,13 @@ def write_json(path: str | Path, data) -> Path:
 
 class _DuplicateKey(Exception):
     pass
+
+
+def write_text(path: str | Path, text: str) -> Path:
+    """Write ``text`` to ``path`` atomically (a report: never half-written)."""
+    with atomic_path(path) as tmp:
+        Path(tmp).write_text(text)
+    return Path(path)
 
 
 def _unique_keys(pairs: list) -> dict:

@@ -203,7 +203,7 @@ def match_files(
         The summary also written to ``summary.json``.
     """
     from fusereg.correspondence.metrics import coverage
-    from fusereg.io import atomic_path, check_output_path, write_json
+    from fusereg.io import check_output_path, write_json, write_text
     from fusereg.shapes import load_shape
 
     if source_landmarks is None:
@@ -270,8 +270,7 @@ def match_files(
         "config": config.to_dict(),
         "versions": software_versions(),
     }
-    with atomic_path(out_dir / "report.md") as tmp:
-        Path(tmp).write_text(match_report(summary))
+    write_text(out_dir / "report.md", match_report(summary))
     write_json(out_dir / "summary.json", summary)
     log.info("wrote %s", out_dir)
     return summary

@@ -185,7 +185,7 @@ def run_demo(out_dir: Path, config: FuseConfig = FuseConfig(), seed: int = 0, ca
     from fusereg.correspondence.metrics import max_pairwise_distance
     from fusereg.correspondence.refine import refine_between
     from fusereg.correspondence.spectral import SpectralCache
-    from fusereg.io import atomic_path, write_json, write_npz
+    from fusereg.io import write_json, write_npz, write_text
     from fusereg.jobs.match import match_shapes, software_versions
 
     out_dir = Path(out_dir)
@@ -251,7 +251,6 @@ def run_demo(out_dir: Path, config: FuseConfig = FuseConfig(), seed: int = 0, ca
         "versions": software_versions(),
     }
     write_json(out_dir / "summary.json", summary)
-    with atomic_path(out_dir / "report.md") as tmp:
-        Path(tmp).write_text(_report(summary))
+    write_text(out_dir / "report.md", _report(summary))
     log.info("demo: wrote %s (report.md, correspondence.png, error.png)", out_dir)
     return summary

@@ -9,7 +9,7 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-from fusereg.io import atomic_path, read_json
+from fusereg.io import read_json, write_text
 from fusereg.pipeline.graph import Graph
 
 __all__ = ["write_report"]
@@ -49,7 +49,4 @@ def write_report(graph: Graph, result) -> Path:
         for name, path in pictures:
             rel = Path(os.path.relpath(path, out_dir)).as_posix()
             lines += ["", f"### {name}", "", f"![{name}]({rel})"]
-    path = out_dir / "report.md"
-    with atomic_path(path) as tmp:
-        Path(tmp).write_text("\n".join(lines) + "\n")
-    return path
+    return write_text(out_dir / "report.md", "\n".join(lines) + "\n")
