@@ -383,23 +383,31 @@ def cmd_demo(args) -> int:
 
 
 def cmd_register(args) -> int:
+    from fusereg.errors import ConfigError
     from fusereg.jobs.register import register_scan
 
-    reg = register_scan(
-        args.scan if len(args.scan) > 1 else args.scan[0],
-        Path(args.out),
+    options = dict(
         body=args.body,
         model_path=args.model_path,
         gender=args.gender,
         pose=args.pose,
-        landmarks=args.landmarks,
         config=args.config,
         overrides=tuple(args.set or ()),
         threads=args.threads,
-        views_aligned=args.views_aligned,
-        joints=args.joints,
         time_budget=args.time_budget,
         routes=tuple(r.strip() for r in args.routes.split(",") if r.strip()),
+    )
+    if args.each:
+        return _register_each(args, options)
+    if args.workers is not None or args.scheduler:
+        raise ConfigError("--workers and --scheduler are for --each (many scans, each on its own)")
+    reg = register_scan(
+        args.scan if len(args.scan) > 1 else args.scan[0],
+        Path(args.out),
+        landmarks=args.landmarks,
+        views_aligned=args.views_aligned,
+        joints=args.joints,
+        **options,
     )
     from fusereg.jobs.register import FAILED_EXIT_CODE
 
@@ -427,6 +435,20 @@ def cmd_register(args) -> int:
         )
     print(f"results: {reg.out_dir}   report: {reg.out_dir / 'report.md'}")
     return 0
+
+
+def _register_each(args, options: dict) -> int:
+    from fusereg.errors import ConfigError
+    from fusereg.jobs.register_many import register_many, table
+
+    given = [flag for flag, value in (("--landmarks", args.landmarks), ("--joints", args.joints), ("--views-aligned", args.views_aligned)) if value]
+    if given:
+        raise ConfigError(f"{', '.join(given)}: for one scan (or its views), not with --each; register that scan on its own to give them")
+    many = register_many(args.scan, Path(args.out), workers=args.workers or 2, scheduler=args.scheduler, **options)
+    print("\n".join(table(many.outcomes)))
+    counts = ", ".join(f"{many.count(s)} {s}" for s in ("ok", "refused", "failed"))
+    print(f"register: {len(many.outcomes)} scans, {counts} in {many.seconds:.0f} s   table: {many.report}")
+    return many.exit_code
 
 
 def _inputs(items) -> dict[str, str]:
@@ -580,19 +602,26 @@ def _add_common(p: argparse.ArgumentParser, engine: bool = True) -> None:
 # reruns reuse them); a rerun removes the previous run's before it writes (io.claim_output_folder).
 _MATCH_OUTPUTS = ("correspondence.npz", "source_colored.ply", "correspondence.png", "report.md", "summary.json")
 _MATCH_VOLUMES_OUTPUTS = ("map.npz", "source_mapped.vtu", "source.vtu", "target.vtu", "correspondence.png", "summary.json", "report.md", "landmarks_both.json")
-_REGISTER_OUTPUTS = (
-    *("params.json", "params.npz", "fitted_body.ply", "scan_cleaned.ply", "reposed_lbs.ply", "reposed_offsets.ply", "landmarks.json", "residuals.npy"),
-    *("correspondence.npz", "correspondence_fuse.npz", "correspondence_start.npz", "correspondence.png", "fit.png", "residuals.png", "reposed.png"),
-    *("summary.json", "report.md", "views/merged.ply"),
-)
 _DEMO_OUTPUTS = (
-    *_REGISTER_OUTPUTS,
-    *("truth/true_body.ply", "truth/true_params.json", "truth/scan.ply", "demo_summary.json"),  # the scan demo
+    *("truth/true_body.ply", "truth/true_params.json", "truth/scan.ply", "demo_summary.json"),  # the scan demo (and register's)
     *("source.ply", "target.ply", "error.png"),  # --match
     *_MATCH_VOLUMES_OUTPUTS,  # --volumes
 )
 _RUN_OUTPUTS = ("run.json", "report.md")
 _BATCH_OUTPUTS = ("batch.json",)
+
+
+def _register_outputs(args) -> tuple[str, ...]:
+    from fusereg.jobs.register import RESULTS
+    from fusereg.jobs.register_many import SUMMARY
+
+    return SUMMARY if getattr(args, "each", False) else RESULTS
+
+
+def _demo_outputs(args) -> tuple[str, ...]:
+    from fusereg.jobs.register import RESULTS
+
+    return (*RESULTS, *_DEMO_OUTPUTS)
 
 
 def _add_overwrite(p: argparse.ArgumentParser) -> None:
@@ -664,7 +693,7 @@ def _declare_demo(commands) -> None:
     p.add_argument("--volumes", action="store_true", help="instead: FUSE between the tet volumes of two Anny bodies, scored against their known truth")
     _add_common(p)
     _add_overwrite(p)
-    p.set_defaults(func=cmd_demo, outputs={"out": True}, results=_DEMO_OUTPUTS)
+    p.set_defaults(func=cmd_demo, outputs={"out": True}, results=_demo_outputs)
 
 
 def _declare_register(commands) -> None:
@@ -678,6 +707,14 @@ def _declare_register(commands) -> None:
         help="the raw scan: point cloud (PLY, PCD, XYZ, NPY) or mesh; several: views of one still person (a turn in front of one camera), aligned and fitted as one",
     )
     p.add_argument("--views-aligned", action="store_true", help="several views are already in one frame (a calibrated rig): merge them as they are")
+    p.add_argument(
+        "--each",
+        action="store_true",
+        help="register each scan on its own (a folder of scans; quoted globs such as 'scans/*.ply' are expanded) into OUT/<name>/, "
+        "with one table of ok / refused / failed in OUT/report.md; exit 0 all ok, 3 some refused, 2 some failed",
+    )
+    p.add_argument("--workers", type=int, help="with --each: local worker processes (default 2; the cores are divided among them)")
+    p.add_argument("--scheduler", help="with --each: a dask.distributed scheduler address (tcp://host:8786) instead of local workers")
     p.add_argument("--out", required=True, help="output folder (results under readable names, run/ keeps the pipeline's nodes)")
     p.add_argument("--body", default="anny", choices=("anny", "smplx"), help="body model (default anny: needs nothing)")
     p.add_argument("--model-path", help="SMPL-X model folder or SMPLX_*.npz file (for --body smplx)")
@@ -704,7 +741,7 @@ def _declare_register(commands) -> None:
     _add_threads(p)
     _add_common(p, engine=False)
     _add_overwrite(p)
-    p.set_defaults(func=cmd_register, outputs={"out": True}, results=_REGISTER_OUTPUTS)
+    p.set_defaults(func=cmd_register, outputs={"out": True}, results=_register_outputs)
 
 
 def _declare_run(commands) -> None:

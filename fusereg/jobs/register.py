@@ -65,13 +65,13 @@ import numpy as np
 
 from fusereg.body.model import NAMED_POSES
 from fusereg.errors import ConfigError, LandmarkError
-from fusereg.io import atomic_path, write_json, write_npz
+from fusereg.io import write_json, write_npz, write_text
 from fusereg.pipeline.graph import shipped_graph
 
 if TYPE_CHECKING:
     from fusereg.pipeline.runner import RunResult
 
-__all__ = ["Registration", "register_scan", "ROUTES", "merge_view_files", "write_report", "GRAPH", "FAILED_EXIT_CODE", "ANCHOR_WEIGHT"]
+__all__ = ["Registration", "register_scan", "prepare_template", "RESULTS", "ROUTES", "merge_view_files", "write_report", "GRAPH", "FAILED_EXIT_CODE", "ANCHOR_WEIGHT"]
 
 log = logging.getLogger(__name__)
 
@@ -79,6 +79,12 @@ log = logging.getLogger(__name__)
 GRAPH = shipped_graph("scan_to_body")
 #: Exit code of ``fusereg register`` when the registration failed its tests (2: bad input).
 FAILED_EXIT_CODE = 3
+#: The files a registration writes in its folder (module doc); caches such as run/ are kept.
+RESULTS = (
+    *("params.json", "params.npz", "fitted_body.ply", "scan_cleaned.ply", "reposed_lbs.ply", "reposed_offsets.ply", "landmarks.json", "residuals.npy"),
+    *("correspondence.npz", "correspondence_fuse.npz", "correspondence_start.npz", "correspondence.png", "fit.png", "residuals.png", "reposed.png"),
+    *("summary.json", "report.md", "views/merged.ply"),
+)
 #: Where a registration's fits may start (register_scan's ``routes``).
 ROUTES = ("fuse", "start")
 
@@ -146,6 +152,7 @@ def register_scan(
     joints: str | Path | None = None,
     time_budget: float = 150.0,
     routes: tuple[str, ...] = ROUTES,
+    reuse: tuple[str | Path, ...] = (),
 ) -> Registration:
     """Register ``scan`` to a body model and re-pose it (module doc).
 
@@ -173,6 +180,8 @@ def register_scan(
         routes: where fits may start (:data:`ROUTES`): "fuse" (FUSE's map under the landmark
             labellings), "start" (the landmark-free starts of :mod:`fusereg.body.start`: the
             canonical poses, and the capture's joints when given).
+        reuse: run folders whose valid node results are read instead of recomputed, e.g. the
+            template's from :func:`prepare_template` for many scans.
 
     Returns the :class:`Registration`; ``registration.ok`` is False when it failed (module doc).
     """
@@ -189,21 +198,8 @@ def register_scan(
     paths = [Path(p) for p in scan] if isinstance(scan, (list, tuple)) else [Path(scan)]
     if not paths:
         raise ConfigError("register: no scan given")
-    inputs: dict[str, str | Path] = {"scan": paths[0]}
-    # Typed settings in the --set layer, before the user's items (which may override them).
-    sets = {"body": body, "gender": gender}
-    if body == "smplx":
-        from fusereg.body.smplx_model import model_file
-
-        inputs["body_model"] = model_file(model_path, gender)
-    elif model_path is not None:
-        raise ConfigError(f"--model-path is for --body smplx; the {body} model needs no files")
-    if str(pose) in NAMED_POSES:
-        sets["pose"] = str(pose)
-    elif Path(pose).is_file():
-        inputs["pose_file"] = pose
-    else:
-        raise ConfigError(f"pose {str(pose)!r}: neither a named pose {list(NAMED_POSES)} nor a pose file")
+    inputs, sets = _model_settings(body, model_path, gender, pose)
+    inputs["scan"] = paths[0]
     if landmarks is not None:
         inputs["scan_landmarks"] = landmarks
     if joints is not None:
@@ -222,7 +218,58 @@ def register_scan(
             attempt["body_fit"] = {"fit": {"landmark_weight": ANCHOR_WEIGHT}}
         return load_graph(GRAPH, config, [*base, attempt])
 
-    return _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin, report, views, time_budget, routes).register()
+    return _Attempts(graph, inputs, out_dir, threads, max_attempts, arbitration_margin, report, views, time_budget, routes, tuple(map(Path, reuse))).register()
+
+
+def _model_settings(body: str, model_path, gender: str, pose) -> tuple[dict, dict]:
+    """The graph inputs and typed settings the body model and target pose make."""
+    inputs: dict[str, str | Path] = {}
+    # Typed settings in the --set layer, before the user's items (which may override them).
+    sets = {"body": body, "gender": gender}
+    if body == "smplx":
+        from fusereg.body.smplx_model import model_file
+
+        inputs["body_model"] = model_file(model_path, gender)
+    elif model_path is not None:
+        raise ConfigError(f"--model-path is for --body smplx; the {body} model needs no files")
+    if str(pose) in NAMED_POSES:
+        sets["pose"] = str(pose)
+    elif Path(pose).is_file():
+        inputs["pose_file"] = pose
+    else:
+        raise ConfigError(f"pose {str(pose)!r}: neither a named pose {list(NAMED_POSES)} nor a pose file")
+    return inputs, sets
+
+
+def prepare_template(
+    out_dir: str | Path,
+    *,
+    body: str = "anny",
+    model_path: str | Path | None = None,
+    gender: str = "neutral",
+    pose: str | Path = "T",
+    config: str | Path | dict | None = None,
+    overrides: tuple[str, ...] = (),
+    threads: int | None = None,
+) -> Path:
+    """Make the template's nodes (shape, landmarks, embedding, flow) of the register graph in
+    ``out_dir`` once, for many registrations to read (:func:`register_scan`'s ``reuse``), with
+    the same settings as theirs. The template's embedding is built on the landmarks that a scan's
+    detection labels, so the graph runs up to the template's flow on the template itself as its
+    scan: every scan whose five landmarks are found then reads that flow (one with a hidden hand
+    or foot makes its own, on four). Returns ``out_dir``."""
+    from fusereg.pipeline import load_graph, run_graph
+    from fusereg.shapes import save_shape
+
+    out_dir = Path(out_dir)
+    inputs, sets = _model_settings(body, model_path, gender, pose)
+    graph = load_graph(GRAPH, config, [sets, *overrides])
+    made = lambda nodes, given: run_graph(graph.subgraph(graph.upstream(nodes)), given, out_dir, report=False, threads=threads)
+    model_inputs = {k: v for k, v in inputs.items() if k == "body_model"}
+    template = made(["template"], model_inputs).value("template", "template")
+    scan = save_shape(template, out_dir / "template_as_scan.ply")
+    made(["template_flow"], {**model_inputs, "scan": scan})
+    return Path(out_dir)
 
 
 def merge_view_files(paths: list[Path], out_path: Path, aligned: bool = False) -> tuple[Path, dict]:
@@ -302,6 +349,7 @@ class _Attempts:
     views: dict | None = None
     time_budget: float = 150.0
     routes: tuple[str, ...] = ("fuse", "start")
+    shared: tuple[Path, ...] = ()  # other registrations' folders to read (prepare_template)
     t0: float = dataclasses.field(default_factory=time.perf_counter)
     folders: list = dataclasses.field(default_factory=list)
     fit_seconds: list = dataclasses.field(default_factory=list)  # of the full fits after the first run
@@ -317,7 +365,7 @@ class _Attempts:
         graph = self.graph(a)
         graph = graph.subgraph(graph.upstream(nodes))
         folder = self.folder(a)
-        reuse = tuple(f for f in [self.out_dir / "run", *self.folders] if f != folder)
+        reuse = tuple(f for f in [self.out_dir / "run", *self.folders] if f != folder) + self.shared
         inputs = {k: v for k, v in self.inputs.items() if k in graph.inputs}  # those these nodes read
         run = run_graph(graph, inputs, folder, reuse=reuse, report=False, threads=self.threads)
         if folder not in self.folders:
@@ -423,7 +471,7 @@ class _Attempts:
                 reasons = [f"{_described(best[0])} and {_described(ok[1][0])} fit different bodies equally well ({scores}): the labelling is undecided"]
         chosen = best[0]
         graph = self.graph(chosen)
-        reuse = tuple(f for f in self.folders if f != self.out_dir / "run")
+        reuse = tuple(f for f in self.folders if f != self.out_dir / "run") + self.shared
         graph = graph.subgraph(graph.upstream([*_MADE, chosen.start_node]))
         inputs = {k: v for k, v in self.inputs.items() if k in graph.inputs}
         run = run_graph(graph, inputs, self.out_dir / "run", reuse=reuse, threads=self.threads)
@@ -639,6 +687,4 @@ def write_report(path: Path, summary: dict, run: RunResult | None, extra: str = 
             "Files: params.json / params.npz (fitted parameters), fitted_body.ply, scan_cleaned.ply, reposed_lbs.ply, "
             "reposed_offsets.ply, correspondence.npz (from the fit), correspondence_fuse.npz (FUSE), landmarks.json, residuals.npy, summary.json."
         )
-    with atomic_path(path) as tmp:
-        Path(tmp).write_text("\n".join(lines) + "\n")
-    return path
+    return write_text(path, "\n".join(lines) + "\n")

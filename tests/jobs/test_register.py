@@ -8,7 +8,6 @@ one nearest-surface round in the fit.
 
 from __future__ import annotations
 
-import dataclasses
 import json
 import shutil
 
@@ -17,18 +16,16 @@ import pytest
 import trimesh
 from PIL import Image
 
-from fusereg.body import BodyParams, random_body
+from fusereg.body import BodyParams
 from fusereg.body.fit import closest_surface
 from fusereg.body.repose import target_params
 from fusereg.cli import main
 from fusereg.errors import ConfigError, FuseregError
 from fusereg.jobs.register import FAILED_EXIT_CODE, input_summary, register_scan, write_report
 from fusereg.landmarks.format import load_landmarks
-from fusereg.scan.scanner import PROFILES, load_scan_truth, save_scan, scan_mesh
+from fusereg.scan.scanner import load_scan_truth
 from fusereg.shapes import load_shape
 
-FAST = ("train.steps=300", "cleaned.cleanup.target_points=3000", "fit.refine_rounds=1")
-SCANNER = dataclasses.replace(PROFILES["body_scanner"], name="small_body_scanner", width=64, height=96, distance=3.2)
 
 # Every file of the fusereg.jobs.register module doc.
 FILES = (
@@ -52,22 +49,15 @@ FILES = (
 
 
 @pytest.fixture(scope="module")
-def truth(anny_body, tmp_path_factory):
+def truth(anny_scan):
     """A seeded Anny body and its saved virtual scan (floor and 2 % outliers, as a real booth gives)."""
-    phenotype, pose_dict = random_body(1, anny_body)
-    pose = np.zeros((anny_body.n_joints, 3))
-    pose[anny_body.joint_index(list(pose_dict))] = np.array(list(pose_dict.values()))
-    params = anny_body.params(shape=[phenotype[k] for k in anny_body.shape_labels], pose=pose)
-    mesh = anny_body.forward(params).mesh("anny_1")
-    scan = scan_mesh(mesh, SCANNER, seed=1, floor=True, outliers=0.02)
-    path = save_scan(scan, tmp_path_factory.mktemp("scan") / "anny_1_scan.ply")
-    return {"params": params, "vertices": mesh.vertices, "scan": path}
+    return anny_scan(1)
 
 
 @pytest.fixture(scope="module")
-def registered(truth, tmp_path_factory):
+def registered(fast, truth, tmp_path_factory):
     out = tmp_path_factory.mktemp("registered")
-    return register_scan(truth["scan"], out, overrides=FAST)
+    return register_scan(truth["scan"], out, overrides=fast)
 
 
 def test_register_writes_every_documented_file(anny_body, registered):
@@ -219,12 +209,12 @@ def test_landmarks_json_holds_the_fitted_landmarks_and_reads_back(anny_body, tru
 
 
 @pytest.mark.slow
-def test_without_landmarks_the_body_stood_up_in_the_scan_is_fitted(anny_body, truth, registered, tmp_path):
+def test_without_landmarks_the_body_stood_up_in_the_scan_is_fitted(fast, anny_body, truth, registered, tmp_path):
     # As on fused captures, whose extremities the detector cannot find: the registration starts
     # from the canonical poses (fusereg.body.start), the fuse route off here.
     out = tmp_path / "canonical"
     shutil.copytree(registered.out_dir / "run", out / "run")
-    reg = register_scan(truth["scan"], out, overrides=(*FAST, "start.max_coarse=2", "start.sample_points=1500"), routes=("start",))
+    reg = register_scan(truth["scan"], out, overrides=(*fast, "start.max_coarse=2", "start.sample_points=1500"), routes=("start",))
     assert reg.ok and reg.summary["route"] == "canonical", reg.reasons
     assert reg.summary["landmarks"]["source"] == "body start (canonical)"
     assert {a["route"] for a in reg.summary["attempts"]} == {"canonical"}
@@ -257,10 +247,10 @@ def test_no_fit_is_begun_that_would_end_past_the_budget(tmp_path):
 
 
 @pytest.mark.slow
-def test_an_implausible_fit_fails_loudly_and_writes_no_results(truth, registered, tmp_path, capsys):
+def test_an_implausible_fit_fails_loudly_and_writes_no_results(fast, truth, registered, tmp_path, capsys):
     out = tmp_path / "strict"
     shutil.copytree(registered.out_dir / "run", out / "run")  # the nodes before the verdict are reused
-    sets = [a for o in FAST for a in ("--set", o)] + ["--set", "verdict.checks.max_mean_distance=0.0005"]
+    sets = [a for o in fast for a in ("--set", o)] + ["--set", "verdict.checks.max_mean_distance=0.0005"]
     assert main(["register", str(truth["scan"]), "--out", str(out), "-q", *sets]) == FAILED_EXIT_CODE
     err = capsys.readouterr().err
     assert "FAILED" in err and "from the fitted surface on average" in err
@@ -274,9 +264,9 @@ def test_an_implausible_fit_fails_loudly_and_writes_no_results(truth, registered
     assert (out / "fit.png").is_file()  # the best attempt, to see why
 
 
-def test_rerun_reuses_every_node(truth, registered):
+def test_rerun_reuses_every_node(fast, truth, registered):
     before = (registered.out_dir / "params.json").read_bytes()
-    again = register_scan(truth["scan"], registered.out_dir, overrides=FAST)
+    again = register_scan(truth["scan"], registered.out_dir, overrides=fast)
     assert again.run.executed == []
     assert {r.status for r in again.run.nodes.values()} == {"cached"}
     assert (registered.out_dir / "params.json").read_bytes() == before
@@ -284,10 +274,10 @@ def test_rerun_reuses_every_node(truth, registered):
     assert timeless(again.summary) == timeless(registered.summary)
 
 
-def test_another_target_pose_reruns_only_the_reposing(truth, registered, tmp_path):
+def test_another_target_pose_reruns_only_the_reposing(fast, truth, registered, tmp_path):
     out = tmp_path / "copy"
     shutil.copytree(registered.out_dir, out)
-    again = register_scan(truth["scan"], out, pose="A", overrides=FAST)
+    again = register_scan(truth["scan"], out, pose="A", overrides=fast)
     assert sorted(again.run.executed) == ["reposed_lbs", "reposed_offsets", "reposed_picture"]
     first = trimesh.load(registered.out_dir / "reposed_lbs.ply", process=False).vertices
     assert np.abs(trimesh.load(out / "reposed_lbs.ply", process=False).vertices - first).max() > 0.05
@@ -300,17 +290,17 @@ def test_another_target_pose_reruns_only_the_reposing(truth, registered, tmp_pat
         ("empty_scan.ply", ""),
     ],
 )
-def test_a_broken_scan_file_is_refused_naming_it(tmp_path, name, content):
+def test_a_broken_scan_file_is_refused_naming_it(fast, tmp_path, name, content):
     path = tmp_path / name
     path.write_text(content)
     out = tmp_path / "out"
     with pytest.raises(FuseregError) as info:
-        register_scan(path, out, overrides=FAST)
+        register_scan(path, out, overrides=fast)
     assert not (out / "params.json").exists()
     assert name in str(info.value)
 
 
-def test_a_scan_mostly_nan_is_refused_before_any_result(tmp_path):
+def test_a_scan_mostly_nan_is_refused_before_any_result(fast, tmp_path):
     # NaN points are dropped (scanners write them for missed pixels); too few left is refused.
     rng = np.random.default_rng(0)
     points = rng.normal(size=(40, 3))
@@ -318,7 +308,7 @@ def test_a_scan_mostly_nan_is_refused_before_any_result(tmp_path):
     path = tmp_path / "scan.xyz"
     path.write_text("".join(f"{x} {y} {z}\n" for x, y, z in points))
     with pytest.raises(FuseregError, match=r"scan\.xyz: only 10 points, fewer than the 31"):
-        register_scan(path, tmp_path / "out", overrides=FAST)
+        register_scan(path, tmp_path / "out", overrides=fast)
     assert not list((tmp_path / "out").glob("*.json")) and not list((tmp_path / "out").glob("*.ply"))
 
 
