@@ -22,13 +22,13 @@ import time
 from pathlib import Path
 
 from fusereg.errors import FAILED_EXIT_CODE, ConfigError, FuseregError
-from fusereg.io import claim_output_folder, write_json
+from fusereg.io import claim_output_folder, write_json, write_text
 from fusereg.jobs.register import RESULTS, prepare_template, register_scan
 from fusereg.pipeline.batch import folder_names
 from fusereg.progress import progress
 from fusereg.threads import choose as choose_threads
 
-__all__ = ["ScanOutcome", "ManyRegistrations", "expand_scans", "register_many", "SUMMARY"]
+__all__ = ["ScanOutcome", "ManyRegistrations", "expand_scans", "register_many", "table", "SUMMARY"]
 
 log = logging.getLogger(__name__)
 
@@ -209,7 +209,5 @@ def table(outcomes) -> list[str]:
 
 
 def _write_report(path: Path, outcomes, counts: dict, seconds: float) -> Path:
-    from fusereg.io import write_text
-
     head = f"# fusereg register: {len(outcomes)} scans, {counts['ok']} ok, {counts['refused']} refused, {counts['failed']} failed ({seconds:.0f} s)"
     return write_text(path, "\n".join([head, "", *table(outcomes), ""]))
