@@ -154,6 +154,7 @@ def register_many(
         raise ConfigError(f"workers must be >= 1, got {workers}")
     paths = expand_scans(scans)
     out_dir = Path(out_dir)
+    alone = choose_threads(threads)  # the template is made before the scans, with every core
     threads = (threads or 1) if scheduler is not None else choose_threads(threads, min(workers, len(paths)))
     t0 = time.perf_counter()
     shared = out_dir / "shared"
@@ -171,7 +172,7 @@ def register_many(
                     rows.append(future.result())
                     bar.update(1)
         else:
-            prepare_template(shared, threads=threads, **template_options)
+            prepare_template(shared, threads=alone, **template_options)
             if workers == 1 or len(jobs) == 1:
                 for job in jobs:
                     rows.append(_register_one(*job))
