@@ -93,6 +93,17 @@ class FitConfig:
             first rounds to pull limbs from tens of centimetres away); None: ``refine_sigma``
             throughout.
         pose_prior, shape_prior: weights of the priors (module doc).
+        hinge_prior: weight of the hinge prior: each knee's and elbow's lower bone out of its
+            flexion plane by more than ``hinge_free_deg``
+            (:meth:`~fusereg.body.model.ParametricBody.hinges`) costs like 1 cm^2 of the data
+            term per 0.1 of the sine beyond (0: off). An arm is nearly a cylinder, so without it
+            a fit can lay the upper arm turned about its bone and bend the elbow sideways: FAUST
+            tr_reg_003's and tr_reg_047's fits had elbows 55-71 degrees out of plane and failed
+            the pose verdict; with it they are 15 degrees out and pass (``fusereg bench
+            register-pairs``, the 10 FAUST meshes: 8 -> 10 registered, 0.0138 -> 0.0137 through
+            the fits).
+        hinge_free_deg: the side angle the hinge prior leaves free (right fits read up to
+            ~15 degrees at a straight joint).
         model_to_scan: weight, in the refine rounds, of each model vertex's distance to its
             nearest scan point (0: off), which the scan -> model term alone does not see.
         tangential_weight: in the nearest-surface rounds, the weight of the part of each offset
@@ -125,6 +136,8 @@ class FitConfig:
     refine_sigma_start: float | None = None
     pose_prior: float = 0.01
     shape_prior: float = 0.01
+    hinge_prior: float = 1.0
+    hinge_free_deg: float = 15.0
     model_to_scan: float = 1.0
     tangential_weight: float = 0.03
     fit_scale: bool = False
@@ -142,7 +155,9 @@ class FitConfig:
                 raise ConfigError(f"fit.{name} must be > 0, got {getattr(self, name)}")
         if self.refine_sigma_start is not None and not self.refine_sigma_start > 0:
             raise ConfigError(f"fit.refine_sigma_start must be > 0 or None, got {self.refine_sigma_start}")
-        for name in ("pose_prior", "shape_prior", "landmark_weight"):
+        if not 0.0 <= self.hinge_free_deg < 90.0:
+            raise ConfigError(f"fit.hinge_free_deg must lie in [0, 90), got {self.hinge_free_deg}")
+        for name in ("pose_prior", "shape_prior", "hinge_prior", "landmark_weight"):
             if getattr(self, name) < 0:
                 raise ConfigError(f"fit.{name} must be >= 0, got {getattr(self, name)}")
         if not 0.0 <= self.tangential_weight <= 1.0:
@@ -378,6 +393,11 @@ def fit_body(
     lm_idx_t = None if lm_idx is None else torch.as_tensor(lm_idx)
     lm_pos_t = None if lm_pos is None else torch.as_tensor(lm_pos, dtype=dt)
 
+    hinges = body.hinges()
+    hinge_joint = torch.as_tensor([h[1] for h in hinges])
+    hinge_lower, hinge_axis = (torch.as_tensor(np.array([h[k] for h in hinges]), dtype=dt) for k in (3, 4))
+    hinge_free = float(np.sin(np.radians(config.hinge_free_deg)))
+
     def full_pose():
         p = torch.zeros(body.n_joints, 3, dtype=dt)
         return p.index_put((fit_idx,), pose)
@@ -407,8 +427,20 @@ def fit_body(
         if terms.landmarks:
             r2 = ((v[lm_idx_t] - lm_pos_t) ** 2).sum(dim=1)
             data = data + config.landmark_weight * robust(r2, config.landmark_sigma).mean() / _SIGMA_REF**2
-        prior = config.pose_prior * (pose_weight * pose**2).sum() + config.shape_prior * (((shape - mean_shape) / span) ** 2).sum()
+        prior = pose_priors() + config.shape_prior * (((shape - mean_shape) / span) ** 2).sum()
         return data + prior
+
+    def pose_priors():
+        value = config.pose_prior * (pose_weight * pose**2).sum()
+        if config.hinge_prior > 0:
+            # Each hinge's lower bone turned by its joint (Rodrigues), its sine out of the plane.
+            r = full_pose()[hinge_joint]
+            angle = torch.sqrt((r**2).sum(dim=1, keepdim=True) + 1e-12)
+            k = r / angle
+            v = hinge_lower * torch.cos(angle) + torch.cross(k, hinge_lower, dim=1) * torch.sin(angle) + k * (k * hinge_lower).sum(dim=1, keepdim=True) * (1 - torch.cos(angle))
+            beyond = torch.relu((v * hinge_axis).sum(dim=1).abs() - hinge_free)
+            value = value + config.hinge_prior * (beyond**2).sum() / 0.1**2
+        return value
 
     if parts:
         part_joint = torch.as_tensor([p[0] for p in parts])
@@ -421,7 +453,7 @@ def fit_body(
         _, transforms, _, _ = body.torch_forward(shape, full_pose(), rotation, translation, torch.exp(log_scale))
         turned = torch.einsum("pab,pb->pa", transforms[part_joint, :3, :3], part_rest)
         gap = (part_weight * ((turned - part_target) ** 2).sum(dim=1)).sum() / part_weight.sum() / 0.1**2
-        return gap + config.pose_prior * (pose_weight * pose**2).sum()
+        return gap + pose_priors()
 
     def objective(name, terms):
         return orient_loss() if name == "orient" else loss_of(posed(), terms)

@@ -336,29 +336,38 @@ class ParametricBody:
                     out[f"{label}.{side}"] = float((twist + 180.0) % 360.0 - 180.0)
         return out
 
-    def joint_bends(self, pose: np.ndarray) -> dict[str, tuple[float, float]]:
-        """Each knee's and elbow's ``(bend, side)`` in degrees. ``bend``: the angle between the
-        upper and the lower bone in the joint's flexion plane (0 straight, positive flexed: a
-        knee's shin back, an elbow's forearm forward; negative bent backwards); ``side``: the
-        lower bone's angle out of that plane (a hinge barely leaves it). The plane is the one of
-        the rest pose's bones and the body's front, turned with the upper bone; a limb turned
-        about its own bone shows here as a side bend. Keys ``"knee.L"``, ``"elbow.L"``, ``.R``."""
-        from scipy.spatial.transform import Rotation
-
-        pose = np.asarray(pose, dtype=np.float64).reshape(self.n_joints, 3)
+    def hinges(self) -> list[tuple[str, int, np.ndarray, np.ndarray, np.ndarray]]:
+        """The knees and elbows as hinges: ``(key, joint, upper, lower, axis)`` each, with the
+        joint's index, the rest pose's unit upper and lower bones, and the unit axis about which
+        a positive turn flexes it (a knee's shin back, an elbow's forearm forward). The flexion
+        plane is the one of the rest bones and the body's front. Keys ``"knee.L"``, ``"elbow.L"``,
+        ``.R``."""
         rest = self.forward(self.params()).joints
         front = np.cross(self.left, self.up)
         unit = lambda v: v / np.linalg.norm(v)
-        out = {}
+        out = []
         for side in ("L", "R"):
             for names, label, towards in ((self.leg_joints[side], "knee", -front), (self.arm_joints[side], "elbow", front)):
                 i0, i1, i2 = self.joint_index(names)
                 upper, lower = unit(rest[i1] - rest[i0]), unit(rest[i2] - rest[i1])
-                axis = unit(np.cross(lower, towards))  # a positive turn about it flexes the joint
-                v = Rotation.from_rotvec(pose[i1]).apply(lower)
-                in_plane = v - (v @ axis) * axis
-                bend = np.degrees(np.arctan2(np.cross(upper, in_plane) @ axis, upper @ in_plane))
-                out[f"{label}.{side}"] = (float(bend), float(np.degrees(np.arcsin(np.clip(v @ axis, -1.0, 1.0)))))
+                out.append((f"{label}.{side}", int(i1), upper, lower, unit(np.cross(lower, towards))))
+        return out
+
+    def joint_bends(self, pose: np.ndarray) -> dict[str, tuple[float, float]]:
+        """Each knee's and elbow's ``(bend, side)`` in degrees (:meth:`hinges`). ``bend``: the
+        angle between the upper and the lower bone in the joint's flexion plane (0 straight,
+        positive flexed; negative bent backwards); ``side``: the lower bone's angle out of that
+        plane (a hinge barely leaves it). The plane turns with the upper bone, so a limb turned
+        about its own bone shows here as a side bend."""
+        from scipy.spatial.transform import Rotation
+
+        pose = np.asarray(pose, dtype=np.float64).reshape(self.n_joints, 3)
+        out = {}
+        for key, joint, upper, lower, axis in self.hinges():
+            v = Rotation.from_rotvec(pose[joint]).apply(lower)
+            in_plane = v - (v @ axis) * axis
+            bend = np.degrees(np.arctan2(np.cross(upper, in_plane) @ axis, upper @ in_plane))
+            out[key] = (float(bend), float(np.degrees(np.arcsin(np.clip(v @ axis, -1.0, 1.0)))))
         return out
 
     def load_pose(self, path: str | Path) -> np.ndarray:

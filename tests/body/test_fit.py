@@ -141,6 +141,8 @@ def test_stages_of_zero_steps_are_skipped(anny_body, known):
         ({"sigma": -0.01}, "sigma"),
         ({"pose_prior": -1.0}, "pose_prior"),
         ({"min_confidence": 1.0}, "min_confidence"),
+        ({"hinge_prior": -1.0}, "hinge_prior"),
+        ({"hinge_free_deg": 90.0}, "hinge_free_deg"),
     ],
 )
 def test_fit_config_refuses_bad_settings(changes, field):
@@ -317,3 +319,23 @@ def test_a_one_view_fit_holds_only_the_side_the_camera_saw_to_the_scan(anny_body
         assert mm[True] < 0.8 * mm[False], mm
     else:
         assert mm[True] < mm[False] + 1.5, mm
+
+
+def test_the_hinge_prior_keeps_an_elbow_in_its_plane(anny_body):
+    # Correspondences of a body whose left elbow is bent 60 degrees sideways (a pose no arm takes):
+    # without the prior the fit follows them part way; with it the forearm stays near its plane.
+    key, joint, _, lower, axis = next(h for h in anny_body.hinges() if h[0] == "elbow.L")
+    pose = np.zeros((anny_body.n_joints, 3))
+    pose[joint] = np.radians(-60.0) * np.cross(lower, axis)  # a turn carrying the forearm along the axis
+    truth = anny_body.forward(anny_body.params(pose=pose))
+    rng = np.random.default_rng(0)
+    tri = rng.integers(0, len(anny_body.faces), 4000)
+    bary = rng.dirichlet(np.ones(3), len(tri))
+    points = surface_points(truth.vertices, anny_body.faces, tri, bary)
+    assert abs(anny_body.joint_bends(pose)[key][1]) == pytest.approx(60.0, abs=1.0)
+    side = {}
+    for weight in (0.0, 1.0):
+        fit = fit_body(anny_body, points, tri, bary, config=dataclasses.replace(FAST, shape_steps=0, hinge_prior=weight), progress=False)
+        side[weight] = abs(anny_body.joint_bends(fit.params.pose)[key][1])
+    # Measured: 28 degrees without (the pose prior trades part of it for a turned upper arm), 15 with.
+    assert side[0.0] > 24.0 and side[1.0] < 18.0
