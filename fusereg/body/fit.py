@@ -6,9 +6,11 @@ template is the model's mean body in its rest pose, so the same triangle exists 
 The fit minimizes
 
     sum_i w_i rho(|x_i - m_i|^2) / sum_i w_i / sigma_ref^2  +  pose_prior sum_j |pose_j / spread_j|^2  +  shape_prior |(shape - mean) / range|^2
+        +  hinge_prior sum_h max(0, |sin side_h| - sin free)^2 / 0.1^2
 
-with w_i the correspondence confidence, rho(r2) = r2 / (1 + r2 / sigma^2) a Geman-McClure weight
-that caps a bad correspondence's pull at sigma (so a hand mapped onto the wrong side cannot drag
+with side_h each knee's and elbow's lower bone's angle out of its flexion plane (a hinge barely
+leaves it; :meth:`~fusereg.body.model.ParametricBody.hinges`; ``free``: ``hinge_free_deg``), w_i
+the correspondence confidence, rho(r2) = r2 / (1 + r2 / sigma^2) a Geman-McClure weight that caps a bad correspondence's pull at sigma (so a hand mapped onto the wrong side cannot drag
 the body), and sigma_ref = 1 cm only to make the terms read in cm^2. Shape values are clamped to
 the model's bounds after every step. With ``landmark_weight`` > 0 a landmark term joins the
 correspondence stages (not the refine rounds): each given model vertex to its scan position,
