@@ -10,8 +10,9 @@ The fit minimizes
 
 with side_h each knee's and elbow's lower bone's angle out of its flexion plane (a hinge barely
 leaves it; :meth:`~fusereg.body.model.ParametricBody.hinges`; ``free``: ``hinge_free_deg``), w_i
-the correspondence confidence, rho(r2) = r2 / (1 + r2 / sigma^2) a Geman-McClure weight that caps a bad correspondence's pull at sigma (so a hand mapped onto the wrong side cannot drag
-the body), and sigma_ref = 1 cm only to make the terms read in cm^2. Shape values are clamped to
+the correspondence confidence, rho(r2) = r2 / (1 + r2 / sigma^2) a Geman-McClure weight that
+caps a bad correspondence's pull at sigma (so a hand mapped onto the wrong side cannot drag the
+body), and sigma_ref = 1 cm only to make the terms read in cm^2. Shape values are clamped to
 the model's bounds after every step. With ``landmark_weight`` > 0 a landmark term joins the
 correspondence stages (not the refine rounds): each given model vertex to its scan position,
 under a Geman-McClure kernel of ``landmark_sigma``; ``fusereg register`` turns it on for its
