@@ -1,5 +1,6 @@
 # fusereg: `make demo` runs the FUSE demo on two generated Anny bodies, `make test` the tests
-# (under 10 minutes: the slow ones left out), `make test-slow` the slow ones (.ci/run runs both).
+# (under 10 minutes: the slow ones left out), `make test-slow` the slow ones, `make test-all`
+# both (as .ci/run does).
 # `make setup` (run by both) creates .venv once; it reruns only when pyproject.toml changes.
 
 VENV   := .venv
@@ -8,7 +9,7 @@ PIP    := $(VENV)/bin/pip
 # The stamp's name carries a hash of pyproject.toml, so editing dependencies triggers a reinstall.
 STAMP  := $(VENV)/.setup-$(shell (sha256sum pyproject.toml 2>/dev/null || shasum -a 256 pyproject.toml) | cut -c1-16)
 
-.PHONY: setup demo test test-slow clean-setup
+.PHONY: setup demo test test-slow test-all clean-setup
 
 setup: $(STAMP)
 
@@ -35,6 +36,8 @@ test: setup
 
 test-slow: setup
 	$(PY) -m pytest -q -m slow
+
+test-all: test test-slow
 
 clean-setup:
 	rm -f $(VENV)/.setup-*
