@@ -603,7 +603,7 @@ def _add_common(p: argparse.ArgumentParser, engine: bool = True) -> None:
 _MATCH_OUTPUTS = ("correspondence.npz", "source_colored.ply", "correspondence.png", "report.md", "summary.json")
 _MATCH_VOLUMES_OUTPUTS = ("map.npz", "source_mapped.vtu", "source.vtu", "target.vtu", "correspondence.png", "summary.json", "report.md", "landmarks_both.json")
 _DEMO_OUTPUTS = (
-    *("truth/true_body.ply", "truth/true_params.json", "truth/scan.ply", "demo_summary.json"),  # the scan demo (and register's)
+    *("truth/true_body.ply", "truth/true_params.json", "truth/scan.ply", "demo_summary.json"),  # the scan demo (register's files too: _demo_outputs)
     *("source.ply", "target.ply", "error.png"),  # --match
     *_MATCH_VOLUMES_OUTPUTS,  # --volumes
 )
