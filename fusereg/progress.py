@@ -7,7 +7,7 @@ import sys
 
 from tqdm.auto import tqdm
 
-__all__ = ["progress", "set_quiet"]
+__all__ = ["progress", "set_quiet", "is_quiet"]
 
 _QUIET = [os.environ.get("FUSEREG_QUIET", "") not in ("", "0")]
 
@@ -15,6 +15,11 @@ _QUIET = [os.environ.get("FUSEREG_QUIET", "") not in ("", "0")]
 def set_quiet(quiet: bool) -> None:
     """Silence (or restore) every progress bar of this process."""
     _QUIET[0] = bool(quiet)
+
+
+def is_quiet() -> bool:
+    """Whether bars are silenced (handed on to worker processes)."""
+    return _QUIET[0]
 
 
 def progress(iterable=None, desc: str = "", total: int | None = None, disable: bool = False, **kw):

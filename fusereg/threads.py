@@ -21,12 +21,14 @@ import sys
 
 from fusereg.errors import ConfigError
 
-__all__ = ["ENV", "cores", "choose", "use", "sleep_when_idle"]
+__all__ = ["ENV", "cores", "choose", "use", "current", "sleep_when_idle"]
 
 log = logging.getLogger(__name__)
 
 #: Environment variable with the default thread count (a whole number >= 1).
 ENV = "FUSEREG_THREADS"
+
+_current: int | None = None  # set by use()
 
 
 def cores() -> int:
@@ -75,8 +77,16 @@ def use(threads: int) -> int:
     if torch is not None and torch.get_num_threads() != threads:
         torch.set_num_threads(threads)
     threadpool_limits(threads)
+    global _current
+    _current = int(threads)
     log.debug("compute threads: %d (of %d cores)", threads, cores())
     return threads
+
+
+def current() -> int:
+    """The thread count this process computes with: the last :func:`use`, else :func:`choose`'s
+    (for libraries that take a count per call, such as fTetWild)."""
+    return _current or choose()
 
 
 def sleep_when_idle() -> None:

@@ -48,6 +48,7 @@ def test_use_sets_torch_blas_and_the_environment_of_later_workers(monkeypatch):
         assert threads.use(2) == 2
         assert torch.get_num_threads() == 2 and os.environ["OMP_NUM_THREADS"] == "2"
         assert all(pool["num_threads"] <= 2 for pool in threadpool_info())
+        assert threads.current() == 2  # what fTetWild is handed
     finally:
         threads.use(before)
 

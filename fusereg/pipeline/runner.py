@@ -241,11 +241,6 @@ def _check_inputs(graph: Graph, inputs: dict[str, str | Path]) -> dict[str, Path
     return paths
 
 
-def _limit_threads(threads: int | None) -> None:
-    if threads:
-        use_threads(threads)
-
-
 def run_graph(
     graph: Graph,
     inputs: dict[str, str | Path],
@@ -254,6 +249,7 @@ def run_graph(
     reuse: tuple[str | Path, ...] = (),
     report: bool = True,
     threads: int | None = None,
+    branches: int = 1,
 ) -> RunResult:
     """Run ``graph`` on ``inputs`` (graph input name -> file) into ``out_dir`` (see module doc).
 
@@ -262,6 +258,10 @@ def run_graph(
             (not copied), e.g. a batch's shared folder.
         report: write ``report.md`` (and its pictures' references) at the end.
         threads: CPU threads for the stages that compute (:func:`fusereg.threads.use`; None: as set).
+        branches: how many nodes may run at once. With more than 1, whenever two or more nodes
+            that do not depend on each other are due (a source's and a target's branch), they
+            run in that many worker processes, which share this process's threads; a node due
+            alone runs here with all of them.
 
     Raises:
         ConfigError / FileNotFoundError / FuseregError for bad inputs or an ``out_dir`` that
@@ -277,7 +277,6 @@ def run_graph(
     nodes_dir = out_dir / "nodes"
     results: dict[str, NodeResult] = {}
     values: dict[tuple[str, str], object] = {}  # values computed or loaded in this run
-    threads_set = False
 
     def value_of(ref: Ref):
         if ref.node is None:
@@ -289,29 +288,34 @@ def run_graph(
             values[key] = kind.load(res.outputs[ref.output])
         return values[key]
 
+    def due(name: str) -> tuple[str, dict, NodeResult | None]:
+        """The node's key, its inputs' hashes, and its valid earlier result if there is one."""
+        node = graph.nodes[name]
+        hashes = {port: (input_hashes.get(ref.output) if ref.node is None else results[ref.node].hashes[ref.output]) for port, ref in node.inputs.items()}
+        key = node_key(node, hashes)
+        for status, directory in [("cached", nodes_dir / name)] + [("reused", Path(r) / "nodes" / name) for r in reuse]:
+            manifest = _valid(directory, key)
+            if manifest is not None:
+                return key, hashes, _from_manifest(node, directory, manifest, status)
+        return key, hashes, None
+
+    def done(name: str, found: NodeResult) -> None:
+        results[name] = found
+        when = f"{found.seconds:.2f} s" if found.status == "ran" else f"(took {found.seconds:.2f} s when computed)"
+        log.info("[%d/%d] %-24s %-7s %s", len(results), len(graph.nodes), name, found.status, when)
+
     with _locked(out_dir):
         _clean_partial(nodes_dir)
-        total = len(graph.nodes)
-        for i, (name, node) in enumerate(graph.nodes.items(), 1):
-            hashes = {
-                port: (input_hashes.get(ref.output) if ref.node is None else results[ref.node].hashes[ref.output])
-                for port, ref in node.inputs.items()
-            }
-            key = node_key(node, hashes)
-            found = None
-            for status, directory in [("cached", nodes_dir / name)] + [("reused", Path(r) / "nodes" / name) for r in reuse]:
-                manifest = _valid(directory, key)
-                if manifest is not None:
-                    found = _from_manifest(node, directory, manifest, status)
-                    break
-            if found is None:
-                if not threads_set:
-                    _limit_threads(threads)
-                    threads_set = True
-                found = _execute(node, key, hashes, {p: value_of(r) for p, r in node.inputs.items()}, nodes_dir, values)
-            results[name] = found
-            when = "" if found.status == "ran" else f" (took {found.seconds:.2f} s when computed)"
-            log.info("[%d/%d] %-24s %-7s %s", i, total, name, found.status, f"{found.seconds:.2f} s" if found.status == "ran" else when.strip())
+        if threads:
+            use_threads(threads)
+        if branches > 1:
+            _run_branches(graph, branches, due, done, results, paths, nodes_dir, values, value_of)
+        else:
+            for name, node in graph.nodes.items():
+                key, hashes, found = due(name)
+                if found is None:
+                    found = _execute(node, key, hashes, {p: value_of(r) for p, r in node.inputs.items()}, nodes_dir, values)
+                done(name, found)
         result = RunResult(graph.name, out_dir, results, time.perf_counter() - t_start)
         _write_run(graph, paths, input_hashes, result)
         if report:
@@ -319,6 +323,74 @@ def run_graph(
 
             write_report(graph, result)
     return result
+
+
+def _run_branches(graph: Graph, branches: int, due, done, results: dict, paths: dict, nodes_dir: Path, values: dict, value_of) -> None:
+    """Run the nodes as their inputs become ready: a node due alone here, nodes due together in
+    ``branches`` worker processes (spawned, so no OpenMP state is forked), each with this
+    process's threads divided among them. A worker reads its inputs from their files."""
+    import multiprocessing
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+
+    from fusereg.progress import is_quiet
+    from fusereg.threads import current
+
+    pending = list(graph.nodes)
+    running: dict = {}  # future -> node name
+    pool = None
+    try:
+        while pending or running:
+            ready = [n for n in pending if all(r.node is None or r.node in results for r in graph.nodes[n].inputs.values())]
+            to_run = []
+            for name in ready:
+                pending.remove(name)
+                key, hashes, found = due(name)
+                if found is None:
+                    to_run.append((name, key, hashes))
+                else:
+                    done(name, found)
+            if len(to_run) == 1 and not running:
+                name, key, hashes = to_run[0]
+                node = graph.nodes[name]
+                done(name, _execute(node, key, hashes, {p: value_of(r) for p, r in node.inputs.items()}, nodes_dir, values))
+                continue
+            if to_run and pool is None:
+                worker_threads = max(1, current() // branches)
+                context = multiprocessing.get_context("spawn")
+                pool = ProcessPoolExecutor(branches, mp_context=context, initializer=_branch_worker, initargs=(worker_threads, logging.getLogger().level, is_quiet()))
+            for name, key, hashes in to_run:
+                node = graph.nodes[name]
+                files = {p: (None, paths.get(r.output)) if r.node is None else (results[r.node].kinds[r.output], results[r.node].outputs[r.output]) for p, r in node.inputs.items()}
+                running[pool.submit(_execute_from_files, node, key, hashes, files, nodes_dir)] = name
+            if running:
+                finished, _ = wait(running, return_when=FIRST_COMPLETED)
+                for future in finished:
+                    done(running.pop(future), future.result())
+            elif not ready:
+                raise FuseregError(f"{graph.source}: nodes {pending} wait on nodes that never ran")  # a bug of the graph's order
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+    ordered = {name: results[name] for name in graph.nodes}  # dependency order, as a sequential run
+    results.clear()
+    results.update(ordered)
+
+
+def _branch_worker(threads: int, level: int, quiet: bool) -> None:
+    from fusereg.progress import set_quiet
+    from fusereg.threads import sleep_when_idle, use
+
+    sleep_when_idle()
+    use(threads)
+    set_quiet(quiet)
+    logging.basicConfig(level=level, format="%(message)s")
+
+
+def _execute_from_files(node: Node, key: str, input_hashes: dict, files: dict, nodes_dir: Path) -> NodeResult:
+    """:func:`_execute` in a worker process: ``files`` maps each input port to (kind, file), kind
+    None for a graph input (the path itself is the value)."""
+    kwargs = {port: path if kind is None else KINDS[kind].load(path) for port, (kind, path) in files.items()}
+    return _execute(node, key, input_hashes, kwargs, nodes_dir, {})
 
 
 def _execute(node: Node, key: str, input_hashes: dict, kwargs: dict, nodes_dir: Path, values: dict) -> NodeResult:

@@ -307,3 +307,23 @@ def test_an_out_dir_that_is_a_file_is_refused_before_any_work(tmp_path, inputs):
         run_graph(_graph(), inputs, out)
     with pytest.raises(FuseregError, match=f"output folder {out / 'sub'}: {out} is an existing file"):
         run_graph(_graph(), inputs, out / "sub")
+
+
+def test_branches_run_in_worker_processes_with_the_same_results(tmp_path, inputs):
+    one = run_graph(_graph(), inputs, tmp_path / "one")
+    two = run_graph(_graph(), inputs, tmp_path / "two", branches=2)
+    assert list(two.nodes) == list(one.nodes) and two.executed == list(one.nodes)
+    for node in ("source_shape", "target_shape", "source_gfe", "target_gfe"):
+        assert two.nodes[node].hashes == one.nodes[node].hashes
+    assert two.nodes["source_flow"].key == one.nodes["source_flow"].key  # same inputs, same settings
+    a, b = np.load(one.output("map"))["target_index"], np.load(two.output("map"))["target_index"]
+    assert (a == b).mean() > 0.95  # flows trained with other thread counts round differently
+    assert run_graph(_graph(), inputs, tmp_path / "two", branches=2).executed == []
+
+
+def test_a_failing_branch_names_its_node(tmp_path, inputs, capsule_dataset):
+    bad = tmp_path / "bad_landmarks.json"
+    bad.write_text(json.dumps({"landmarks": {"head_top": 0}}))
+    with pytest.raises(NodeError, match="source_gfe|target_gfe"):
+        run_graph(_graph(), dict(inputs, landmarks=bad), tmp_path / "out", branches=2)
+    assert (tmp_path / "out" / "nodes" / "source_shape" / "manifest.json").is_file()
