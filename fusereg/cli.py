@@ -311,6 +311,7 @@ def cmd_match_volumes(args) -> int:
         config=args.config,
         overrides=tuple(args.set or ()),
         threads=args.threads,
+        branches=args.branches,
         render=not args.no_render,
     )
     if not result.ok:
@@ -338,7 +339,7 @@ def cmd_demo(args) -> int:
     if args.volumes:
         from fusereg.jobs.volume_demo import run_volume_demo
 
-        s = run_volume_demo(Path(args.out), seed=args.seed, config=args.config, overrides=tuple(args.set or ()))
+        s = run_volume_demo(Path(args.out), seed=args.seed, config=args.config, overrides=tuple(args.set or ()), branches=None)
         if s["status"] != "ok":
             from fusereg.jobs.match_volumes import FAILED_EXIT_CODE
 
@@ -485,7 +486,7 @@ def cmd_run(args) -> int:
     from fusereg.pipeline import run_graph
 
     graph = _graph(args)
-    result = run_graph(graph, _inputs(args.input), Path(args.out), threads=args.threads)
+    result = run_graph(graph, _inputs(args.input), Path(args.out), threads=args.threads, branches=args.branches or 1)
     ran = len(result.executed)
     print(f"{graph.name}: {len(result.nodes)} nodes, {ran} computed, {len(result.nodes) - ran} reused, {result.seconds:.1f} s")
     print(f"outputs: {Path(args.out) / 'nodes'}   report: {Path(args.out) / 'report.md'}")
@@ -584,6 +585,10 @@ def _add_threads(p: argparse.ArgumentParser, help: str = "CPU threads of torch a
     p.add_argument("--threads", type=_thread_count, default=None, help=help)
 
 
+def _add_branches(p: argparse.ArgumentParser, help: str) -> None:
+    p.add_argument("--branches", type=_thread_count, default=None, metavar="N", help=help)
+
+
 def _add_graph_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("pipeline", help="graph file (or the name of one in pipelines/, e.g. match_meshes)")
     _add_settings(p)
@@ -679,6 +684,7 @@ def _declare_match_volumes(commands) -> None:
     p.add_argument("--no-render", action="store_true", help="skip the picture")
     _add_settings(p)
     _add_threads(p)
+    _add_branches(p, "processes the source's and the target's fill, geodesics and flow run in, side by side (default: 2 where there are 2 threads or more)")
     _add_common(p, engine=False)
     _add_overwrite(p)
     p.set_defaults(func=cmd_match_volumes, outputs={"out": True}, results=_MATCH_VOLUMES_OUTPUTS)
@@ -750,6 +756,7 @@ def _declare_run(commands) -> None:
     p.add_argument("--input", action="append", metavar="NAME=PATH", help="a graph input file (repeatable)")
     p.add_argument("--out", required=True, help="output folder (nodes/, run.json, report.md)")
     _add_threads(p)
+    _add_branches(p, "nodes that do not depend on each other run side by side in this many processes, sharing the threads (default 1)")
     _add_common(p, engine=False)
     _add_overwrite(p)
     p.set_defaults(func=cmd_run, outputs={"out": True}, results=_RUN_OUTPUTS)

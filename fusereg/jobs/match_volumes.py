@@ -72,6 +72,7 @@ def match_volumes(
     config: str | Path | dict | None = None,
     overrides: tuple = (),
     threads: int | None = None,
+    branches: int | None = 1,
     render: bool = True,
 ) -> VolumeMatch:
     """Map the volume ``source`` onto ``target`` (module doc).
@@ -87,6 +88,10 @@ def match_volumes(
         method: a matcher of :data:`fusereg.correspondence.maps.MATCHERS`.
         config, overrides: settings for the graph's nodes, as for ``fusereg run``.
         threads: torch CPU threads.
+        branches: processes the source's and the target's branches (fill, geodesics, flow) run
+            in, side by side (1: one after the other, here); None or 0: 2 where there are 2
+            threads or more, else 1 (the command line's default). Worker processes are spawned:
+            a script that asks for them needs the ``if __name__ == "__main__":`` guard.
         render: draw correspondence.png.
     """
     from fusereg.io import check_output_path, write_json, write_npz
@@ -106,7 +111,11 @@ def match_volumes(
         inputs["target_landmarks"] = target_landmarks
     if not render:
         graph = graph.subgraph([n for n in graph.nodes if n != "picture"])
-    run = run_graph(graph, inputs, out_dir / "run", threads=threads)
+    if not branches:
+        from fusereg.threads import current
+
+        branches = min(2, threads or current())
+    run = run_graph(graph, inputs, out_dir / "run", threads=threads, branches=branches)
     corr, verdict = run.value("map"), run.value("verdict")
     ok = verdict["status"] == "ok"
     files = {}

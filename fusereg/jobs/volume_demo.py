@@ -20,8 +20,8 @@ from fusereg.volume.tetrahedralize import TetrahedralizeConfig
 
 __all__ = ["DEMO_TETS", "run_volume_demo"]
 
-#: Coarser than the benchmark's bodies, so a fresh demo fills three solids quickly.
-DEMO_TETS = TetrahedralizeConfig(edge_length_fac=0.015, epsilon=3e-3, num_threads=1)
+#: The default fill (coarser than the benchmark's bodies), so a fresh demo fills three solids quickly.
+DEMO_TETS = TetrahedralizeConfig()
 
 
 def demo_pair(seed: int = 0, config: TetrahedralizeConfig = DEMO_TETS, root: str | Path | None = None) -> Path:
@@ -36,8 +36,11 @@ def demo_pair(seed: int = 0, config: TetrahedralizeConfig = DEMO_TETS, root: str
     return root
 
 
-def run_volume_demo(out_dir: str | Path, seed: int = 0, config=None, overrides: tuple = (), tets: TetrahedralizeConfig = DEMO_TETS) -> dict:
-    """Generate (or reuse) the pair, match it, and return summary.json's contents with the truth's errors."""
+def run_volume_demo(
+    out_dir: str | Path, seed: int = 0, config=None, overrides: tuple = (), tets: TetrahedralizeConfig = DEMO_TETS, branches: int | None = 1
+) -> dict:
+    """Generate (or reuse) the pair, match it (``branches`` as for :func:`~fusereg.jobs.match_volumes.match_volumes`),
+    and return summary.json's contents with the truth's errors."""
     from fusereg.bench.volumes import load_volume_dataset
     from fusereg.jobs.match_volumes import match_volumes
 
@@ -45,6 +48,6 @@ def run_volume_demo(out_dir: str | Path, seed: int = 0, config=None, overrides: 
     data = load_volume_dataset(root)
     a, b = data.names[:2]
     result = match_volumes(
-        root / f"{a}.vtu", root / f"{b}.vtu", root / "landmarks.json", out_dir, truth=root / "gt" / f"{a}__{b}.npy", config=config, overrides=overrides
+        root / f"{a}.vtu", root / f"{b}.vtu", root / "landmarks.json", out_dir, truth=root / "gt" / f"{a}__{b}.npy", config=config, overrides=overrides, branches=branches
     )
     return {**result.summary, "dataset": str(root), "tets": dataclasses.asdict(tets)}
