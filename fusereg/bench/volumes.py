@@ -89,7 +89,7 @@ log = logging.getLogger(__name__)
 #: (measured, seed 0, six bodies: 14.7k-23.6k vertices, 69k-117k tets; the mean body at rest
 #: 18.2k / 87k), at 170-250 s each with one thread on a loaded 2-core machine. At 0.01 a body
 #: had 11.7k vertices (137 s, two threads); at 0.03, 2k (22 s).
-VOLUME_TET_CONFIG = TetrahedralizeConfig(edge_length_fac=0.009, epsilon=3e-3, num_threads=0)
+VOLUME_TET_CONFIG = TetrahedralizeConfig(edge_length_fac=0.009, epsilon=3e-3, num_threads=0, stop_energy=10.0, num_opt_iter=80)
 
 #: Keys of the benchmark's ``summary`` (errors: means of per-map means, lower is better).
 SUMMARY_KEYS = (

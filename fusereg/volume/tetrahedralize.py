@@ -32,26 +32,27 @@ class TetrahedralizeConfig:
 
     Attributes:
         edge_length_fac: target tet edge length as a fraction of the bounding-box diagonal;
-            smaller gives more tets. The default, 0.01 (2 cm on a 2 m body), gives a FAUST body
-            about 16k vertices and 76k tets; 0.02 about 6k vertices (the surface's detail sets a
-            floor), 0.0075 about 36k. fTetWild's time grows faster than the count.
+            smaller gives more tets. The default, 0.015 (3 cm on a 2 m body), gives a FAUST body
+            about 5k vertices and 21k tets; 0.01 about 16k vertices and 76k tets, 0.02 about 2.7k
+            (the surface's detail sets a floor). fTetWild's time grows faster than the count.
         epsilon: how far the tet boundary may stray from the input surface, as a fraction of
             the bounding-box diagonal; larger is faster (on that body, 3e-3 instead of fTetWild's
             1e-3 halves the time) and smoother, smaller follows the input more closely.
-        num_threads: threads fTetWild uses (0: all cores).
+        num_threads: threads fTetWild uses (0: fusereg's thread count, :mod:`fusereg.threads`).
         stop_energy: fTetWild stops improving tets once their worst AMIPS energy is below this
-            (its default 10; 3 is a perfect tet). With ``num_opt_iter``, the speed knob:
-            measured on FAUST tr_reg_000 at edge_length_fac 0.015, one thread, stop_energy 100
-            and 20 iterations take 26 s instead of 56 s (4.9k vertices instead of 5.8k), at the
-            price of flatter tets (a poorer Laplacian); the defaults keep fTetWild's quality.
+            (fTetWild's own default is 10; 3 is a perfect tet). With ``num_opt_iter``, the speed
+            knob. Measured on FAUST tr_reg_000, one thread: at edge_length_fac 0.015, 100 and 20
+            rounds take 15.5 s against 33 s for fTetWild's 10 and 80 (4.9k vertices instead of
+            5.8k), and the FUSE map tr_reg_000 -> tr_reg_003 through these volumes is as good
+            (0.0254 of the body's extent, against 0.0255 through fTetWild's defaults at 0.01).
         num_opt_iter: most rounds of tet improvement (fTetWild's default 80).
     """
 
-    edge_length_fac: float = 0.01
+    edge_length_fac: float = 0.015
     epsilon: float = 3e-3
     num_threads: int = 0
-    stop_energy: float = 10.0
-    num_opt_iter: int = 80
+    stop_energy: float = 100.0
+    num_opt_iter: int = 20
 
     def __post_init__(self):
         if not 0 < self.edge_length_fac <= 1:
@@ -59,7 +60,7 @@ class TetrahedralizeConfig:
         if not 0 < self.epsilon < 1:
             raise ConfigError(f"epsilon must lie in (0, 1), got {self.epsilon}")
         if self.num_threads < 0:
-            raise ConfigError(f"num_threads must be >= 0 (0: all cores), got {self.num_threads}")
+            raise ConfigError(f"num_threads must be >= 0 (0: fusereg's thread count), got {self.num_threads}")
         if not self.stop_energy > 3:
             raise ConfigError(f"stop_energy must be > 3 (the energy of a perfect tet), got {self.stop_energy}")
         if self.num_opt_iter < 1:
@@ -104,6 +105,8 @@ def tetrahedralize(mesh: TriangleMesh, config: TetrahedralizeConfig = Tetrahedra
     vertices; positively oriented tets)."""
     import pytetwild  # lazy: compiled extension
 
+    from fusereg.threads import current as current_threads
+
     check_closed(mesh)
     start = time.perf_counter()
     # fTetWild writes a working file (__tracked_surface.stl) into the current folder: keep it
@@ -114,7 +117,7 @@ def tetrahedralize(mesh: TriangleMesh, config: TetrahedralizeConfig = Tetrahedra
             mesh.faces.astype(np.int32),
             edge_length_fac=config.edge_length_fac,
             epsilon=config.epsilon,
-            num_threads=config.num_threads,
+            num_threads=config.num_threads or current_threads(),
             stop_energy=config.stop_energy,
             num_opt_iter=config.num_opt_iter,
             # fTetWild's own corner order is inverted (negative volumes) for VTK and for TetMesh.

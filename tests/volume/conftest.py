@@ -49,11 +49,12 @@ def cube() -> TetMesh:
 
 @pytest.fixture(scope="session")
 def ball():
-    """The unit ball: a 642-vertex icosphere filled by fTetWild (about 1400 vertices, 6000 tets)."""
+    """The unit ball: a 642-vertex icosphere filled by fTetWild (about 1400 vertices, 6000 tets),
+    with fTetWild's own tet quality (the solver's accuracy is measured on it, not the fill's)."""
     from fusereg.volume.tetrahedralize import TetrahedralizeConfig, tetrahedralize
 
     sphere = trimesh.creation.icosphere(subdivisions=3)
-    return tetrahedralize(TriangleMesh(sphere.vertices, sphere.faces, name="ball"), TetrahedralizeConfig(edge_length_fac=0.05))
+    return tetrahedralize(TriangleMesh(sphere.vertices, sphere.faces, name="ball"), TetrahedralizeConfig(edge_length_fac=0.05, stop_energy=10, num_opt_iter=80))
 
 
 #: The L block: [0, 2] x [0, 2] x [0, 0.5] without the quarter [1, 2] x [1, 2]; its inner corner
