@@ -97,7 +97,7 @@ def test_batch_reports_each_input(tmp_path, capsule_dataset, tiny_config, capsys
 def test_stages_lists_parameters(capsys):
     assert main(["stages"]) == 0
     out = capsys.readouterr().out
-    for text in ("train_flow:", "param train: TrainConfig(steps=3000", "in   gfe: GeodesicEmbedding", "match:", "param method: one of fuse|fuse_anchor|knn|ot = 'fuse'"):
+    for text in ("train_flow:", "param train: TrainConfig(steps=2000", "in   gfe: GeodesicEmbedding", "match:", "param method: one of fuse|fuse_anchor|knn|ot = 'fuse'"):
         assert text in out
 
 

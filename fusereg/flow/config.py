@@ -85,9 +85,12 @@ class TrainConfig:
         device: "auto" (CUDA when present), "cpu" or "cuda".
     """
 
-    steps: int = 3000
-    batch_size: int = 2048
-    lr: float = 3e-3
+    # Chosen by `fusereg bench match --methods fuse` on the 10 FAUST shapes (45 pairs, 2-core CPU,
+    # 2026-12-24): 3000 steps of 2048 at 3e-3 gave 0.0234 in 39 s per flow; 2000 of 1024 at 3e-3
+    # 0.0246 in 14 s, at 6e-3 0.0238, at 1e-2 0.0232 in 15 s. A flow's time is its samples.
+    steps: int = 2000
+    batch_size: int = 1024
+    lr: float = 1e-2
     weight_decay: float = 1e-4
     schedule: str = "onecycle"
     warmup: float = 0.1
