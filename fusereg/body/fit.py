@@ -83,6 +83,8 @@ class FitConfig:
         orient_steps, global_steps, pose_steps, shape_steps: optimizer iterations of each stage
             (module doc; 0 orient steps: the pose starts at rest).
         refine_rounds, refine_steps: nearest-surface rounds (0 rounds: off) and iterations per round.
+        refine_min_gain: stop the rounds early once one lowers the loss by less than this share
+            of the round before's (0: run them all).
         optimizer: "lbfgs" (default: on exact correspondences of an Anny scan it reaches 2-4 mm
             vertex error where Adam with twice the iterations stops at 4-7 mm) or "adam".
         lbfgs_iter: L-BFGS iterations per restart (the shape bounds are enforced between restarts).
@@ -130,6 +132,7 @@ class FitConfig:
     shape_steps: int = 100
     refine_rounds: int = 24
     refine_steps: int = 20
+    refine_min_gain: float = 0.0
     optimizer: Literal["lbfgs", "adam"] = "lbfgs"
     lbfgs_iter: int = 20
     lr: float = 0.02
@@ -158,6 +161,8 @@ class FitConfig:
                 raise ConfigError(f"fit.{name} must be > 0, got {getattr(self, name)}")
         if self.refine_sigma_start is not None and not self.refine_sigma_start > 0:
             raise ConfigError(f"fit.refine_sigma_start must be > 0 or None, got {self.refine_sigma_start}")
+        if not 0.0 <= self.refine_min_gain < 1.0:
+            raise ConfigError(f"fit.refine_min_gain must lie in [0, 1), got {self.refine_min_gain}")
         if not 0.0 <= self.hinge_free_deg < 90.0:
             raise ConfigError(f"fit.hinge_free_deg must lie in [0, 90), got {self.hinge_free_deg}")
         for name in ("pose_prior", "shape_prior", "hinge_prior", "landmark_weight"):
@@ -474,8 +479,8 @@ def fit_body(
 
     def run(stages, pbar, log_as: str = "") -> float:
         """Run stages one after the other; the last stage's final loss."""
-        terms, value = first, float("nan")
-        for name, steps, variables in stages:
+        terms, value, last_round = first, float("nan"), None
+        for i, (name, steps, variables) in enumerate(stages):
             if not name.startswith("refine"):
                 terms = dataclasses.replace(terms, sigma=config.sigma)
             else:
@@ -540,6 +545,11 @@ def fit_body(
                     pbar.update(1)
             losses[log_as + name] = value
             log.debug("fit stage %s%s: loss %.4g", log_as, name, value)
+            if name.startswith("refine") and config.refine_min_gain > 0:
+                if last_round is not None and last_round - value < config.refine_min_gain * abs(last_round):
+                    pbar.update(sum(s[1] for s in stages[i + 1 :]))  # the rounds left (always last)
+                    break
+                last_round = value
         return value
 
     state = lambda: [t.detach().clone() for t in (rotation, translation, log_scale, pose, shape)]

@@ -143,6 +143,7 @@ def test_stages_of_zero_steps_are_skipped(anny_body, known):
         ({"min_confidence": 1.0}, "min_confidence"),
         ({"hinge_prior": -1.0}, "hinge_prior"),
         ({"hinge_free_deg": 90.0}, "hinge_free_deg"),
+        ({"refine_min_gain": 1.0}, "refine_min_gain"),
     ],
 )
 def test_fit_config_refuses_bad_settings(changes, field):
@@ -196,6 +197,17 @@ def test_body_fit_kind_round_trips_exactly(tmp_path, fitted):
 
 
 @pytest.mark.slow
+def test_refine_rounds_stop_once_a_round_gains_too_little(anny_body, known):
+    args = (anny_body, known["points"], known["triangle"], known["barycentric"])
+    every = fit_body(*args, config=FitConfig(pose_steps=20, shape_steps=20, refine_rounds=6, refine_steps=5), progress=False)
+    early = fit_body(*args, config=FitConfig(pose_steps=20, shape_steps=20, refine_rounds=6, refine_steps=5, refine_min_gain=0.5), progress=False)
+    rounds = lambda fit: [k for k in fit.losses if k.startswith("refine")]
+    assert rounds(every) == [f"refine{k}" for k in range(1, 7)]
+    assert 2 <= len(rounds(early)) < 6 and rounds(early) == rounds(every)[: len(rounds(early))]
+    last, before = (early.losses[k] for k in rounds(early)[-1:-3:-1])
+    assert before - last < 0.5 * abs(before)  # it stopped at the first round that gained little
+
+
 def test_point_to_plane_rounds_undo_a_slide_along_the_surface(anny_body, known):
     # Correspondences all slid 4 cm up the template's surface: the correspondence stages land the
     # body on the scan's surface but slid along it. Point-to-plane refine rounds let it slide
